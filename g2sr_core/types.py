@@ -1,0 +1,148 @@
+"""Plain dataclasses of tensors, batched over splats and movable between devices."""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+
+def _move(obj, device=None, dtype=None):
+    """Copy of a tensor dataclass with float tensors cast to ``dtype`` and all moved to ``device``."""
+    changes = {}
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, Tensor):
+            if dtype is not None and value.is_floating_point():
+                value = value.to(dtype=dtype)
+            changes[f.name] = value.to(device) if device is not None else value
+    return replace(obj, **changes)
+
+
+@dataclass
+class Camera:
+    """Pinhole camera with its pose."""
+
+    K: Tensor  # [3, 3] intrinsics
+    T_world_cam: Tensor  # [4, 4] camera-to-world
+    width: int
+    height: int
+
+    @property
+    def T_cam_world(self) -> Tensor:  # [4, 4]
+        return torch.linalg.inv(self.T_world_cam)
+
+    @property
+    def R_cw(self) -> Tensor:  # [3, 3]
+        return self.T_cam_world[:3, :3]
+
+    @property
+    def t_cw(self) -> Tensor:  # [3]
+        return self.T_cam_world[:3, 3]
+
+    @property
+    def center(self) -> Tensor:  # [3] camera centre in world
+        return self.T_world_cam[:3, 3]
+
+    @property
+    def device(self) -> torch.device:
+        return self.K.device
+
+    def to(self, device=None, dtype=None) -> "Camera":
+        return _move(self, device, dtype)
+
+    def scaled(self, sx: float, sy: float, width: int, height: int) -> "Camera":
+        """Camera of an image resized by (sx, sy): pixel centres stay at integer coordinates."""
+        K = self.K.clone()
+        K[0, 0] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        return Camera(K, self.T_world_cam, width, height)
+
+    def cropped(self, left: int, top: int, width: int, height: int) -> "Camera":
+        K = self.K.clone()
+        K[0, 2] -= left
+        K[1, 2] -= top
+        return Camera(K, self.T_world_cam, width, height)
+
+
+@dataclass
+class Splats2D:
+    """2D Gaussian splats in one image."""
+
+    means: Tensor  # [N, 2] (u, v) pixels
+    covs: Tensor  # [N, 2, 2] pixel^2
+    colors: Tensor  # [N, 3] rgb in [0, 1]
+    opacities: Tensor  # [N] in [0, 1]
+
+    def __len__(self) -> int:
+        return self.means.shape[0]
+
+    def to(self, device=None, dtype=None) -> "Splats2D":
+        return _move(self, device, dtype)
+
+    def select(self, mask: Tensor) -> "Splats2D":
+        return Splats2D(self.means[mask], self.covs[mask], self.colors[mask], self.opacities[mask])
+
+
+@dataclass
+class Surfels:
+    """3D Gaussian surfels (flat 3D Gaussians) in the world frame."""
+
+    means: Tensor  # [N, 3] metres
+    quats: Tensor  # [N, 4] (w, x, y, z), R = [t_u t_v n]
+    scales: Tensor  # [N, 2] (s_u, s_v) metres
+    colors: Tensor  # [N, 3] rgb in [0, 1]
+    opacities: Tensor  # [N] in [0, 1]
+    valid: Optional[Tensor] = None  # [N] bool
+    residual: Optional[Tensor] = None  # [N] final squared-Hellinger objective (sum over views)
+
+    def __len__(self) -> int:
+        return self.means.shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return self.means.device
+
+    def to(self, device=None, dtype=None) -> "Surfels":
+        return _move(self, device, dtype)
+
+    def select(self, mask: Tensor) -> "Surfels":
+        return Surfels(
+            self.means[mask],
+            self.quats[mask],
+            self.scales[mask],
+            self.colors[mask],
+            self.opacities[mask],
+            None if self.valid is None else self.valid[mask],
+            None if self.residual is None else self.residual[mask],
+        )
+
+    def only_valid(self) -> "Surfels":
+        return self if self.valid is None else self.select(self.valid)
+
+    @staticmethod
+    def cat(parts: list["Surfels"]) -> "Surfels":
+        if not parts:
+            raise ValueError("Surfels.cat needs at least one part")
+
+        def opt(name):
+            vals = [getattr(p, name) for p in parts]
+            return None if any(v is None for v in vals) else torch.cat(vals)
+
+        return Surfels(
+            torch.cat([p.means for p in parts]),
+            torch.cat([p.quats for p in parts]),
+            torch.cat([p.scales for p in parts]),
+            torch.cat([p.colors for p in parts]),
+            torch.cat([p.opacities for p in parts]),
+            opt("valid"),
+            opt("residual"),
+        )
+
+    @staticmethod
+    def empty(device=None, dtype=torch.float32) -> "Surfels":
+        z = lambda *s: torch.zeros(*s, device=device, dtype=dtype)  # noqa: E731
+        return Surfels(z(0, 3), z(0, 4), z(0, 2), z(0, 3), z(0), torch.zeros(0, dtype=torch.bool, device=device), z(0))
