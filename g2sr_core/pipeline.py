@@ -1,0 +1,150 @@
+"""Detect–track–triangulate: 2 or 3 posed RGB images -> metric surfels (DESIGN.md, "The method")."""
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from g2sr_core.detect import DetectorConfig, build_detector
+from g2sr_core.flow import FlowConfig, build_flow, flow_forward_backward
+from g2sr_core.image import fit_to_multiple, to_rgb_float
+from g2sr_core.track import track_splats
+from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
+from g2sr_core.types import Camera, Splats2D, Surfels
+
+THREE_VIEW_MODES = ("joint", "pairs")
+
+
+@dataclass
+class ReconstructorConfig:
+    """Everything the reconstruction step needs; the node's parameters map onto this."""
+
+    detector: str = "learned"  # "learned" | "grid"
+    weights_path: str | None = None  # None: the weights shipped in g2sr_core/weights/
+    block_size: int = 8  # s
+    splats_per_block: int = 4  # T
+    flow_preset: str = "medium"  # OpenCV DIS preset
+    fb_threshold_px: float = 3.0  # forward-backward check
+    min_splat_opacity: float = 0.05  # near-transparent detections are not worth triangulating
+    three_view_mode: str = "joint"  # "joint": ref tracked into both views; "pairs": (0,1) + (1,2) concatenated
+    device: str = "cpu"
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+
+    def validate(self) -> None:
+        if self.detector not in ("learned", "grid"):
+            raise ValueError(f"detector must be 'learned' or 'grid', got {self.detector!r}")
+        if self.block_size < 2 or self.splats_per_block < 1:
+            raise ValueError(f"block_size must be >= 2 and splats_per_block >= 1, got {self.block_size}, {self.splats_per_block}")
+        if self.three_view_mode not in THREE_VIEW_MODES:
+            raise ValueError(f"three_view_mode must be one of {THREE_VIEW_MODES}, got {self.three_view_mode!r}")
+        if self.fb_threshold_px <= 0:
+            raise ValueError(f"fb_threshold_px must be > 0, got {self.fb_threshold_px}")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device {self.device!r} requested but CUDA is not available")
+
+
+@dataclass
+class Reconstruction:
+    surfels: Surfels  # valid surfels only, world frame
+    timings_ms: dict[str, float]  # per stage: detect, flow, track, triangulate, total
+    num_detected: int  # splats detected (all reference views)
+    num_tracked: int  # splats with enough valid tracks to triangulate
+    cameras: list[Camera]  # the cameras actually used (cropped to multiples of block_size)
+
+
+class _StageTimer:
+    def __init__(self, device: torch.device):
+        self.sync = device.type == "cuda"
+        self.ms: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        if self.sync:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        yield
+        if self.sync:
+            torch.cuda.synchronize()
+        self.ms[name] = self.ms.get(name, 0.0) + 1e3 * (time.perf_counter() - t0)
+
+
+class Reconstructor:
+    """Holds the detector and flow estimator; ``reconstruct`` runs one window."""
+
+    def __init__(self, config: ReconstructorConfig | None = None):
+        self.config = config or ReconstructorConfig()
+        self.config.validate()
+        self.device = torch.device(self.config.device)
+        self.detector = build_detector(
+            DetectorConfig(
+                kind=self.config.detector,
+                block_size=self.config.block_size,
+                splats_per_block=self.config.splats_per_block,
+                weights_path=self.config.weights_path,
+                device=self.config.device,
+            )
+        )
+        self.flow = build_flow(FlowConfig(dis_preset=self.config.flow_preset))
+
+    def _prepare(self, images: Sequence[np.ndarray | Tensor], cameras: Sequence[Camera]) -> tuple[list[Tensor], list[Camera]]:
+        if len(images) != len(cameras):
+            raise ValueError(f"got {len(images)} images but {len(cameras)} cameras")
+        if len(images) not in (2, 3):
+            raise ValueError(f"a window has 2 or 3 views, got {len(images)}")
+        out_imgs, out_cams = [], []
+        for i, (img, cam) in enumerate(zip(images, cameras)):
+            h, w = int(img.shape[0]), int(img.shape[1])
+            if (w, h) != (cam.width, cam.height):
+                raise ValueError(f"view {i}: image is {w}x{h} but its camera is {cam.width}x{cam.height}")
+            if not (torch.isfinite(cam.K).all() and torch.isfinite(cam.T_world_cam).all()):
+                raise ValueError(f"view {i}: camera has non-finite intrinsics or pose")
+            t = to_rgb_float(img, device=self.device)  # [3, H, W]
+            t, c = fit_to_multiple(t, cam.to(self.device), self.config.block_size)
+            out_imgs.append(t)
+            out_cams.append(c)
+        return out_imgs, out_cams
+
+    def _detect(self, image: Tensor) -> Splats2D:
+        splats = self.detector.detect(image[None])[0]
+        return splats.select(splats.opacities >= self.config.min_splat_opacity)
+
+    def _triangulate_tracks(self, cams: list[Camera], ref: Splats2D, tracks: list) -> Surfels:
+        n = len(ref)
+        eye = torch.eye(2, dtype=ref.covs.dtype, device=ref.covs.device).expand(n, 2, 2)
+        means2d = torch.stack([ref.means] + [t.splats.means for t in tracks])  # [K, N, 2]
+        covs2d = torch.stack([ref.covs] + [t.splats.covs for t in tracks])  # [K, N, 2, 2]
+        affines = torch.stack([eye] + [t.affines for t in tracks])  # [K, N, 2, 2]
+        valid = torch.stack([torch.ones(n, dtype=torch.bool, device=ref.means.device)] + [t.valid for t in tracks])  # [K, N]
+        return triangulate_surfels(cams, means2d, covs2d, affines, valid, ref.colors, ref.opacities, self.config.triangulation)
+
+    @torch.inference_mode()
+    def reconstruct(self, images: Sequence[np.ndarray | Tensor], cameras: Sequence[Camera]) -> Reconstruction:
+        """images: 2-3 x [H, W, 3] RGB (uint8 or float), view 0 = reference; cameras: matching posed cameras."""
+        timer = _StageTimer(self.device)
+        with timer("total"):
+            imgs, cams = self._prepare(images, cameras)
+            joint = len(imgs) == 2 or self.config.three_view_mode == "joint"
+            # (reference index, tracked view indices) per triangulation problem
+            problems = [(0, list(range(1, len(imgs))))] if joint else [(0, [1]), (1, [2])]
+            parts, n_det, n_trk = [], 0, 0
+            flows: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
+            for ref_i, others in problems:
+                with timer("detect"):
+                    ref = self._detect(imgs[ref_i])
+                n_det += len(ref)
+                with timer("flow"):
+                    for k in others:
+                        flows[(ref_i, k)] = flow_forward_backward(self.flow, imgs[ref_i], imgs[k])
+                with timer("track"):
+                    tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px) for k in others]
+                    n_trk += int(torch.stack([t.valid for t in tracks]).any(0).sum())
+                with timer("triangulate"):
+                    surfels = self._triangulate_tracks([cams[ref_i]] + [cams[k] for k in others], ref, tracks)
+                    parts.append(surfels.only_valid())
+            out = Surfels.cat(parts)
+        return Reconstruction(out, timer.ms, n_det, n_trk, cams)
