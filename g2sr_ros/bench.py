@@ -1,0 +1,157 @@
+"""g2sr-bench: throughput and memory of detect–track–triangulate on real frames, per stage.
+
+    g2sr-bench [--bag BAG] --views 2|3 --width 512 --height 384 --device cpu|cuda [--json OUT]
+
+Runs windows of a bag (the generated demo bag by default) after a warm-up and prints medians:
+RPS of the whole step, per-stage ms (detector, flow fwd+bwd, tracking, triangulation, rendering,
+TSDF), peak memory (CUDA: peak allocated; CPU: peak resident growth), weights size, splats per
+window — and, in the same run, the dense per-pixel flow-triangulation baseline.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
+from g2sr_core.detect import DetectorConfig, default_weights_path
+from g2sr_core.pipeline import Reconstructor, ReconstructorConfig
+from g2sr_core.profiling import PeakMemory
+from g2sr_core.render import render_surfels
+from g2sr_core.tsdf import TsdfConfig, TsdfMap
+from g2sr_ros.demo import DEMO_BAG, ensure_demo_bag
+from g2sr_ros.replay import FrameLoader, ReplayOptions, plan_windows
+
+
+def _median(xs: list[float]) -> float:
+    return float(np.median(xs)) if xs else float("nan")
+
+
+def machine_description(device: str) -> str:
+    if device.startswith("cuda"):
+        return torch.cuda.get_device_name(torch.device(device))
+    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
+
+
+def run_bench(bag: Path, views: int, width: int, height: int, device: str, windows: int, warmup: int, gap: int,
+              detector: str = "learned", three_view_mode: str = "joint") -> dict:
+    opts = ReplayOptions(bag=bag, out=Path("."), views=views, width=width, height=height, device=device, progress=False)
+    frames = FrameLoader(opts).load()
+    plan = plan_windows(len(frames), views, gap)
+    if not plan:
+        raise ValueError(f"{bag} has {len(frames)} usable frames: too few for {views} views at gap {gap}")
+    plan = [plan[i % len(plan)] for i in range(warmup + windows)]
+    cfg = ReconstructorConfig(detector=detector, device=device, three_view_mode=three_view_mode)
+    rec = Reconstructor(cfg)
+    dense = DenseFlowTriangulator(cfg.flow_preset, device=device)
+    tsdf = TsdfMap(TsdfConfig())
+    stages: dict[str, list[float]] = {}
+    peaks, counts, dense_ms, dense_render_ms = [], [], [], []
+
+    def add(name: str, ms: float) -> None:
+        stages.setdefault(name, []).append(ms)
+
+    for i, win in enumerate(plan):
+        ctx = [frames[j] for j in win.context]
+        imgs, cams = [f.rgb for f in ctx], [f.camera for f in ctx]
+        with PeakMemory(device) as pm:
+            out = rec.reconstruct(imgs, cams)
+        tgt = frames[win.targets[0]].camera.to(device)
+        t0 = time.perf_counter()
+        r = render_surfels(tgt, out.surfels)
+        depth = r.depth.cpu().numpy()
+        t1 = time.perf_counter()
+        tsdf.integrate(depth, frames[win.targets[0]].rgb, tgt.K.cpu().numpy().astype(np.float64),
+                       tgt.T_world_cam.cpu().numpy().astype(np.float64))
+        t2 = time.perf_counter()
+        d0 = time.perf_counter()
+        dp = dense.triangulate(imgs[0], imgs[1], cams[0].to(device), cams[1].to(device))
+        d1 = time.perf_counter()
+        render_points_depth(tgt, dp.points)
+        d2 = time.perf_counter()
+        if i < warmup:
+            continue
+        for k, v in out.timings_ms.items():
+            add(k, v)
+        add("render", 1e3 * (t1 - t0))
+        add("tsdf", 1e3 * (t2 - t1))
+        peaks.append(pm.peak_mb)
+        counts.append(len(out.surfels))
+        dense_ms.append(1e3 * (d1 - d0))
+        dense_render_ms.append(1e3 * (d2 - d1))
+    total = _median(stages["total"])
+    n_tri = _median([float(c) for c in counts])
+    wpath = default_weights_path(DetectorConfig(block_size=cfg.block_size, splats_per_block=cfg.splats_per_block))
+    return {
+        "machine": machine_description(device),
+        "device": device,
+        "views": views,
+        "three_view_mode": three_view_mode if views == 3 else None,
+        "size": f"{width}x{height}",
+        "detector": detector,
+        "windows": windows,
+        "rps": 1e3 / total,
+        "per_stage_ms": {k: _median(v) for k, v in stages.items()},
+        "peak_mem_mb": max(peaks),
+        "peak_mem_mb_median": _median(peaks),
+        "weights_mb": wpath.stat().st_size / 2**20 if detector == "learned" and wpath.exists() else 0.0,
+        "splats_per_window": n_tri,
+        "triangulated_surfels_per_s": n_tri / (_median(stages["triangulate"]) / 1e3),
+        "dense_baseline": {"rps": 1e3 / _median(dense_ms), "total_ms": _median(dense_ms), "render_ms": _median(dense_render_ms)},
+        "g2sr_over_dense_rps": _median(dense_ms) / total,
+    }
+
+
+def print_report(r: dict, out=sys.stdout) -> None:
+    print(f"g2sr-bench  {r['views']}-view {r['size']}  device {r['device']} ({r['machine']})  detector {r['detector']}", file=out)
+    print(f"{'stage':<24}{'median ms':>12}", file=out)
+    for k, v in r["per_stage_ms"].items():
+        print(f"{k:<24}{v:>12.2f}", file=out)
+    rows = [
+        ("RPS (detect-track-triangulate)", f"{r['rps']:.2f}"),
+        ("peak memory [MB] (max / median)", f"{r['peak_mem_mb']:.1f} / {r['peak_mem_mb_median']:.1f}"),
+        ("weights [MB]", f"{r['weights_mb']:.2f}"),
+        ("surfels per window", f"{r['splats_per_window']:.0f}"),
+        ("triangulated surfels / s", f"{r['triangulated_surfels_per_s']:.0f}"),
+        ("rasterizer fps", f"{1e3 / r['per_stage_ms']['render']:.1f}"),
+        ("dense baseline RPS", f"{r['dense_baseline']['rps']:.2f}"),
+        ("g2sr / dense RPS ratio", f"{r['g2sr_over_dense_rps']:.2f}"),
+    ]
+    for k, v in rows:
+        print(f"{k:<34}{v:>12}", file=out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="g2sr-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bag", type=Path, default=None, help=f"bag to read (default: the demo bag, generated at {DEMO_BAG})")
+    p.add_argument("--views", type=int, choices=(2, 3), default=2)
+    p.add_argument("--width", type=int, default=512)
+    p.add_argument("--height", type=int, default=384)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--windows", type=int, default=20, help="timed windows (after warm-up)")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--context-gap", type=int, default=4)
+    p.add_argument("--detector", choices=("learned", "grid"), default="learned")
+    p.add_argument("--three-view-mode", choices=("joint", "pairs"), default=ReconstructorConfig.three_view_mode)
+    p.add_argument("--json", type=Path, default=None, help="write the results here")
+    a = p.parse_args(argv)
+    if a.device.startswith("cuda") and not torch.cuda.is_available():
+        print("g2sr-bench: CUDA requested but not available", file=sys.stderr)
+        return 1
+    bag = a.bag or ensure_demo_bag()
+    r = run_bench(bag, a.views, a.width, a.height, a.device, a.windows, a.warmup, a.context_gap, a.detector, a.three_view_mode)
+    print_report(r)
+    if a.json:
+        a.json.write_text(json.dumps(r, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,401 @@
+"""g2sr-replay: run a recorded bag through the reconstruction, score it, write results.
+
+    g2sr-replay BAG --out DIR [--views 2|3] [--context-gap N] [--width W --height H] ...
+
+Reads rosbag2 (MCAP or sqlite3) or a plain .mcap, pairs each image with camera_info and an
+interpolated pose, reconstructs windows of context frames, renders depth at the target frames in
+between, and writes metrics.json, splats.ply, mesh.ply and an MCAP bag of the output topics.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
+from g2sr_core.image import resize_and_crop
+from g2sr_core.metrics import DepthMetrics, depth_metrics, mean_metrics
+from g2sr_core.pipeline import Reconstructor, ReconstructorConfig
+from g2sr_core.ply import write_splat_ply
+from g2sr_core.profiling import PeakMemory
+from g2sr_core.render import RenderConfig, render_surfels
+from g2sr_core.tsdf import TsdfConfig, TsdfMap
+from g2sr_core.types import Camera, Surfels
+from g2sr_ros.bagio import BagReader, BagWriter
+from g2sr_ros.keyframes import KeyframePolicy
+from g2sr_ros.pose_buffer import PoseBuffer
+from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
+from msg_adapters.errors import MessageDecodeError
+from msg_adapters.image import color_to_image_msg, decode_color, decode_depth, depth_to_image_msg
+from msg_adapters.markers import mesh_blocks_to_marker_array
+from msg_adapters.pointcloud import surfels_to_pointcloud2
+from msg_adapters.pose import matrix_to_pose_stamped, pose_to_matrix
+from msg_adapters.time import stamp_to_ns
+
+WORLD_FRAME = "map"
+OPTICAL_FRAME = "camera_color_optical_frame"
+
+
+@dataclass
+class ReplayOptions:
+    bag: Path
+    out: Path
+    image_topic: str = "/camera/color/image_raw"
+    camera_info_topic: str = "/camera/color/camera_info"
+    pose_topic: str = "/camera/pose"
+    gt_depth_topic: str = "/camera/depth/image_raw"
+    views: int = 2
+    context_gap: int | None = None
+    window_stride: int = 1
+    width: int | None = None
+    height: int | None = None
+    device: str = "cpu"
+    max_windows: int | None = None
+    method: str = "g2sr"  # "g2sr" | "dense"
+    map_every: int | None = None  # add every n-th window to the map/mesh/output bag (default: the context gap)
+    pose_tolerance_s: float = 0.1
+    depth_tolerance_s: float = 0.02
+    write_bag: bool = True
+    progress: bool = True
+    reconstructor: ReconstructorConfig = field(default_factory=ReconstructorConfig)
+    tsdf: TsdfConfig = field(default_factory=TsdfConfig)
+
+
+@dataclass
+class Frame:
+    stamp_ns: int
+    rgb: np.ndarray  # [H, W, 3] uint8
+    camera: Camera
+    gt_depth: np.ndarray | None  # [H, W] float32 metres, NaN invalid
+
+
+@dataclass
+class Window:
+    context: list[int]  # frame indices, reference first
+    targets: list[int]  # frames midway between consecutive context frames
+
+
+def plan_windows(num_frames: int, views: int, gap: int, stride: int = 1) -> list[Window]:
+    """Context frames i, i+gap (, i+2gap) for i = 0, stride, ...; targets midway between them."""
+    if gap < 2:
+        raise ValueError(f"context gap must be >= 2 so a target frame lies between context frames, got {gap}")
+    span = (views - 1) * gap
+    return [
+        Window([i + j * gap for j in range(views)], [i + j * gap + gap // 2 for j in range(views - 1)])
+        for i in range(0, num_frames - span, stride)
+    ]
+
+
+def keyframe_windows(frames: Sequence[Frame], views: int, policy: KeyframePolicy) -> list[Window]:
+    """Windows of consecutive keyframes chosen by the node's motion policy; targets midway by index."""
+    keys = [i for i, f in enumerate(frames) if policy.consider(f.camera.T_world_cam.cpu().numpy().astype(np.float64), f.stamp_ns)]
+    wins = []
+    for j in range(len(keys) - views + 1):
+        ctx = keys[j : j + views]
+        targets = [(a + b) // 2 for a, b in zip(ctx[:-1], ctx[1:])]
+        if all(t not in ctx for t in targets):
+            wins.append(Window(ctx, targets))
+    return wins
+
+
+class FrameLoader:
+    """One pass over the bag: images paired with camera_info, interpolated pose and GT depth."""
+
+    def __init__(self, opts: ReplayOptions):
+        self.opts = opts
+        self.drops: Counter[str] = Counter()
+
+    def _check_topics(self, topics: dict[str, str]) -> bool:
+        o = self.opts
+        missing = [t for t in (o.image_topic, o.camera_info_topic, o.pose_topic) if t not in topics]
+        if missing:
+            listing = "\n  ".join(f"{t} [{ty}]" for t, ty in sorted(topics.items())) or "(none)"
+            raise ValueError(f"topic(s) {', '.join(missing)} not in {o.bag}; the bag has:\n  {listing}")
+        return o.gt_depth_topic in topics
+
+    def load(self) -> list[Frame]:
+        o = self.opts
+        with BagReader(o.bag) as bag:
+            has_gt = self._check_topics(bag.topics())
+            wanted = [o.image_topic, o.camera_info_topic, o.pose_topic] + ([o.gt_depth_topic] if has_gt else [])
+            poses = PoseBuffer(max_age_s=math.inf)
+            infos: list[tuple[int, np.ndarray, int, int]] = []
+            images: list[tuple[int, object]] = []
+            depths: dict[int, object] = {}
+            for topic, _type, _t, msg in bag.messages(wanted):
+                try:
+                    stamp = stamp_to_ns(msg.header.stamp)
+                    if topic == o.pose_topic:
+                        poses.add(stamp, pose_to_matrix(msg))
+                    elif topic == o.camera_info_topic:
+                        infos.append((stamp, *intrinsics_from_camera_info(msg)))
+                    elif topic == o.image_topic:
+                        images.append((stamp, msg))
+                    else:
+                        depths[stamp] = msg
+                except (MessageDecodeError, AttributeError, ValueError):
+                    self.drops[f"bad_{topic.strip('/').replace('/', '_')}"] += 1
+            self.drops["bag_decode_errors"] += bag.decode_errors
+        if not infos:
+            raise ValueError(f"no valid camera_info on {o.camera_info_topic}")
+        info_stamps = np.array([s for s, *_ in infos])
+        depth_stamps = np.array(sorted(depths)) if depths else np.zeros(0, dtype=np.int64)
+        frames = []
+        for stamp, msg in sorted(images, key=lambda x: x[0]):
+            T = poses.interpolate(stamp, tolerance_s=o.pose_tolerance_s)
+            if T is None:
+                self.drops["no_pose"] += 1
+                continue
+            _, K, w, h = infos[int(np.abs(info_stamps - stamp).argmin())]
+            try:
+                rgb = decode_color(msg)
+            except MessageDecodeError:
+                self.drops["bad_image"] += 1
+                continue
+            if rgb.shape[:2] != (h, w):
+                self.drops["image_size_mismatch"] += 1
+                continue
+            cam = Camera(torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(T, dtype=torch.float32), w, h)
+            gt = None
+            if depth_stamps.size:
+                j = int(np.abs(depth_stamps - stamp).argmin())
+                if abs(int(depth_stamps[j]) - stamp) <= o.depth_tolerance_s * 1e9:
+                    try:
+                        gt = decode_depth(depths[int(depth_stamps[j])])
+                    except MessageDecodeError:
+                        self.drops["bad_gt_depth"] += 1
+            if o.width and o.height:
+                gt = None if gt is None else resize_and_crop(gt, cam, o.width, o.height, nearest=True)[0]
+                rgb, cam = resize_and_crop(rgb, cam, o.width, o.height)
+            frames.append(Frame(stamp, rgb, cam, gt))
+        return frames
+
+
+def _median(xs: list[float]) -> float:
+    return float(np.median(xs)) if xs else math.nan
+
+
+class Replay:
+    def __init__(self, opts: ReplayOptions):
+        if opts.views not in (2, 3):
+            raise ValueError(f"--views must be 2 or 3, got {opts.views}")
+        if opts.method not in ("g2sr", "dense"):
+            raise ValueError(f"--method must be 'g2sr' or 'dense', got {opts.method!r}")
+        self.opts = opts
+        self.render_cfg = RenderConfig()
+        self.reconstructor = Reconstructor(opts.reconstructor) if opts.method == "g2sr" else None
+        self.dense = (
+            DenseFlowTriangulator(opts.reconstructor.flow_preset, device=opts.device) if opts.method == "dense" else None
+        )
+        self.metrics: list[DepthMetrics] = []
+        self.stage_ms: dict[str, list[float]] = {}
+        self.peak_mb: list[float] = []
+        self.splat_counts: list[int] = []
+        self.map_parts: list[Surfels] = []
+        self.failures: Counter[str] = Counter()
+
+    def _reconstruct(self, frames: list[Frame]) -> tuple[object, dict[str, float]]:
+        imgs, cams = [f.rgb for f in frames], [f.camera for f in frames]
+        if self.reconstructor is not None:
+            rec = self.reconstructor.reconstruct(imgs, cams)
+            return rec.surfels, rec.timings_ms
+        parts, timings = [], Counter()
+        t0 = time.perf_counter()
+        for a, b in zip(range(len(frames) - 1), range(1, len(frames))):
+            dp = self.dense.triangulate(imgs[a], imgs[b], cams[a].to(self.opts.device), cams[b].to(self.opts.device))
+            parts.append(dp.points)
+            timings.update(dp.timings_ms)
+        timings["total"] = 1e3 * (time.perf_counter() - t0)
+        return torch.cat(parts), dict(timings)
+
+    def _render(self, result, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        cam = cam.to(self.opts.device)
+        if isinstance(result, Surfels):
+            r = render_surfels(cam, result, self.render_cfg)
+            return r.depth.cpu().numpy(), r.opacity.cpu().numpy()
+        depth, opacity = render_points_depth(cam, result)
+        return depth.cpu().numpy(), opacity.cpu().numpy()
+
+    def run_window(self, frames: list[Frame], win: Window) -> tuple[object, float]:
+        ctx = [frames[i] for i in win.context]
+        with PeakMemory(self.opts.device) as pm:
+            result, timings = self._reconstruct(ctx)
+        self.peak_mb.append(pm.peak_mb)
+        for k, v in timings.items():
+            self.stage_ms.setdefault(k, []).append(v)
+        self.splat_counts.append(len(result))
+        t0 = time.perf_counter()
+        for ti in win.targets:
+            tgt = frames[ti]
+            depth, opacity = self._render(result, tgt.camera)
+            if tgt.gt_depth is not None:
+                self.metrics.append(depth_metrics(depth, opacity, tgt.gt_depth))
+        self.stage_ms.setdefault("render", []).append(1e3 * (time.perf_counter() - t0) / max(1, len(win.targets)))
+        return result, timings["total"]
+
+    def summary(self, frames_loaded: int, windows_planned: int, drops: Counter) -> dict:
+        m = mean_metrics(self.metrics)
+        total = self.stage_ms.get("total", [])
+        return {
+            "bag": str(self.opts.bag),
+            "method": self.opts.method if self.opts.method == "dense" else f"g2sr-{self.opts.reconstructor.detector}",
+            "views": self.opts.views,
+            "three_view_mode": self.opts.reconstructor.three_view_mode if self.opts.views == 3 else None,
+            "context_gap": self.opts.context_gap,
+            "device": self.opts.device,
+            "frames": frames_loaded,
+            "windows": len(total),
+            "windows_planned": windows_planned,
+            "windows_scored": len(self.metrics),
+            **m,
+            "rps": 1e3 / _median(total) if total else math.nan,
+            "peak_mem_mb": max(self.peak_mb) if self.peak_mb else math.nan,
+            "per_stage_ms": {k: _median(v) for k, v in self.stage_ms.items()},
+            "splats_per_window": _median([float(c) for c in self.splat_counts]),
+            "dropped": {**drops, **{f"window_{k}": v for k, v in self.failures.items()}},
+        }
+
+
+def print_table(summary: dict, out=sys.stdout) -> None:
+    rows = [
+        ("method", summary["method"]),
+        ("windows (scored targets)", f"{summary['windows']} ({summary['windows_scored']})"),
+        ("AbsDiff [m]", f"{summary['abs_diff_m']:.4f}"),
+        ("AbsRel [%]", f"{100 * summary['abs_rel']:.2f}"),
+        ("delta<1.25 [%]", f"{100 * summary['delta_125']:.2f}"),
+        ("coverage [%]", f"{100 * summary['coverage']:.2f}"),
+        ("RPS", f"{summary['rps']:.2f}"),
+        ("peak mem [MB]", f"{summary['peak_mem_mb']:.1f}"),
+        ("splats / window", f"{summary['splats_per_window']:.0f}"),
+        ("per stage [ms]", ", ".join(f"{k} {v:.1f}" for k, v in summary["per_stage_ms"].items())),
+        ("dropped", ", ".join(f"{k} {v}" for k, v in summary["dropped"].items() if v) or "none"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    print("-" * 64, file=out)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}", file=out)
+    print("-" * 64, file=out)
+
+
+def run_replay(opts: ReplayOptions) -> dict:
+    out = opts.out
+    out.mkdir(parents=True, exist_ok=True)
+    loader = FrameLoader(opts)
+    frames = loader.load()
+    if opts.context_gap is not None:
+        windows = plan_windows(len(frames), opts.views, opts.context_gap, opts.window_stride)
+    else:
+        windows = keyframe_windows(frames, opts.views, KeyframePolicy())
+    if opts.max_windows is not None:
+        windows = windows[: opts.max_windows]
+    map_every = opts.map_every or opts.context_gap or 1
+    replay = Replay(opts)
+    tsdf = TsdfMap(opts.tsdf)
+    bag_path = out / "output"
+    writer = BagWriter(bag_path, overwrite=True) if opts.write_bag else None
+    summary: dict = {}
+    try:
+        for wi, win in enumerate(tqdm(windows, desc="windows", unit="win", disable=not opts.progress)):
+            try:
+                result, _ = replay.run_window(frames, win)
+            except (ValueError, RuntimeError) as exc:
+                replay.failures[type(exc).__name__] += 1
+                tqdm.write(f"window {wi} failed: {exc}")
+                continue
+            if wi % map_every or not isinstance(result, Surfels):
+                continue
+            ref = frames[win.context[0]]
+            depth, _ = replay._render(result, ref.camera)
+            replay.map_parts.append(result.to("cpu"))
+            K, T = ref.camera.K.cpu().numpy().astype(np.float64), ref.camera.T_world_cam.cpu().numpy().astype(np.float64)
+            tsdf.integrate(depth.astype(np.float32), ref.rgb, K, T)
+            if writer is not None:
+                w, h = ref.camera.width, ref.camera.height
+                writer.write("/g2sr/splats", surfels_to_pointcloud2(result.to("cpu"), ref.stamp_ns, WORLD_FRAME), ref.stamp_ns)
+                writer.write("/g2sr/depth", depth_to_image_msg(depth.astype(np.float32), ref.stamp_ns, OPTICAL_FRAME), ref.stamp_ns)
+                writer.write("/g2sr/depth/camera_info", camera_info_msg(K, w, h, ref.stamp_ns, OPTICAL_FRAME), ref.stamp_ns)
+                writer.write("/g2sr/image", color_to_image_msg(ref.rgb, ref.stamp_ns, OPTICAL_FRAME), ref.stamp_ns)
+                writer.write("/g2sr/pose", matrix_to_pose_stamped(T, ref.stamp_ns, WORLD_FRAME), ref.stamp_ns)
+    except KeyboardInterrupt:
+        tqdm.write("interrupted: writing what was reconstructed so far")
+    finally:
+        summary = replay.summary(len(frames), len(windows), loader.drops)
+        if replay.map_parts:
+            write_splat_ply(out / "splats.ply", Surfels.cat(replay.map_parts))
+            mesh = tsdf.extract_mesh()
+            import open3d as o3d
+
+            o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
+            if writer is not None and frames:
+                blocks = tsdf.mesh_blocks()
+                stamp = frames[-1].stamp_ns
+                writer.write("/g2sr/mesh", mesh_blocks_to_marker_array(blocks, [], stamp, WORLD_FRAME), stamp)
+        if writer is not None:
+            writer.close()
+        (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="g2sr-replay", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("bag", type=Path, help="rosbag2 directory (MCAP or sqlite3) or a .mcap file")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--image-topic", default="/camera/color/image_raw")
+    p.add_argument("--camera-info-topic", default="/camera/color/camera_info")
+    p.add_argument("--pose-topic", default="/camera/pose")
+    p.add_argument("--gt-depth-topic", default="/camera/depth/image_raw")
+    p.add_argument("--views", type=int, choices=(2, 3), default=2)
+    p.add_argument("--context-gap", type=int, default=None, help="frames between context views (default: keyframe policy)")
+    p.add_argument("--window-stride", type=int, default=1, help="first frames of consecutive windows differ by this")
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--device", default="cpu", help="cpu | cuda")
+    p.add_argument("--max-windows", type=int, default=None)
+    p.add_argument("--method", choices=("g2sr", "dense"), default="g2sr", help="dense: per-pixel DIS-flow triangulation baseline")
+    p.add_argument("--detector", choices=("learned", "grid"), default="learned")
+    p.add_argument("--weights", default=None, help="detector weights (default: shipped)")
+    p.add_argument("--three-view-mode", choices=("joint", "pairs"), default=ReconstructorConfig.three_view_mode)
+    p.add_argument("--flow-preset", default=ReconstructorConfig.flow_preset)
+    p.add_argument("--map-every", type=int, default=None, help="add every n-th window to splats.ply/mesh.ply (default: context gap)")
+    p.add_argument("--voxel-size", type=float, default=TsdfConfig.voxel_size)
+    p.add_argument("--no-output-bag", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    if (a.width is None) != (a.height is None):
+        print("g2sr-replay: --width and --height go together", file=sys.stderr)
+        return 2
+    opts = ReplayOptions(
+        bag=a.bag, out=a.out, image_topic=a.image_topic, camera_info_topic=a.camera_info_topic, pose_topic=a.pose_topic,
+        gt_depth_topic=a.gt_depth_topic, views=a.views, context_gap=a.context_gap, window_stride=a.window_stride,
+        width=a.width, height=a.height, device=a.device, max_windows=a.max_windows, method=a.method,
+        map_every=a.map_every, write_bag=not a.no_output_bag, progress=not a.quiet,
+        reconstructor=ReconstructorConfig(detector=a.detector, weights_path=a.weights, three_view_mode=a.three_view_mode,
+                                          flow_preset=a.flow_preset, device=a.device),
+        tsdf=TsdfConfig(voxel_size=a.voxel_size, sdf_trunc=4 * a.voxel_size),
+    )
+    try:
+        summary = run_replay(opts)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"g2sr-replay: {exc}", file=sys.stderr)
+        return 1
+    print_table(summary)
+    print(f"wrote {opts.out / 'metrics.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
