@@ -1,0 +1,153 @@
+"""Read and write ROS 2 bags with rosbags (Jazzy typestore), no ROS installation needed to read.
+
+Reads rosbag2 directories (MCAP or sqlite3 storage) and lone ``.mcap``/``.db3`` files; writes rosbag2
+directories with MCAP storage from rclpy message objects.
+"""
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+log = logging.getLogger(__name__)
+
+_TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def msgtype_of(msg) -> str:
+    """rclpy message object -> its ROS type name, e.g. ``sensor_msgs/msg/Image``."""
+    cls = type(msg)
+    parts = cls.__module__.split(".")
+    if len(parts) < 2 or parts[1] not in ("msg", "srv", "action"):
+        raise ValueError(f"{cls.__module__}.{cls.__name__} is not a generated ROS message class")
+    return f"{parts[0]}/{parts[1]}/{cls.__name__}"
+
+
+class BagReader:
+    """Context manager over a bag: ``with BagReader(path) as bag: for topic, typ, t_ns, msg in bag.messages(): ...``."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.exists():
+            raise FileNotFoundError(f"bag {self.path} does not exist")
+        self.decode_errors = 0
+        self.read_error: str | None = None  # set when the storage itself failed mid-iteration
+        try:
+            self._reader = AnyReader([self.path], default_typestore=_TYPESTORE)
+            self._reader.open()
+        except FileNotFoundError:
+            raise
+        except Exception as err:  # rosbags raises several error types for a damaged bag
+            raise ValueError(f"cannot open bag {self.path}: {err}") from err
+
+    def __enter__(self) -> "BagReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._reader.stack is not None:
+            self._reader.close()
+
+    def topics(self) -> dict[str, str]:
+        """topic -> msgtype (``sensor_msgs/msg/Image``)."""
+        return {c.topic: c.msgtype for c in self._reader.connections}
+
+    def message_count(self) -> int:
+        return sum(c.msgcount for c in self._reader.connections)
+
+    def _connections(self, topics: Iterable[str] | None):
+        if topics is None:
+            return self._reader.connections
+        wanted = set(topics)
+        return [c for c in self._reader.connections if c.topic in wanted]
+
+    def raw_messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, int, bytes]]:
+        """(topic, msgtype, log_time_ns, CDR bytes) in log-time order."""
+        conns = self._connections(topics)
+        if not conns:
+            return
+        try:
+            for conn, t_ns, data in self._reader.messages(connections=conns):
+                yield conn.topic, conn.msgtype, int(t_ns), bytes(data)
+        except Exception as err:  # a damaged chunk: stop here instead of killing the consumer
+            self.read_error = f"{self.path}: storage read failed after some messages: {err}"
+            log.warning(self.read_error)
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, int, object]]:
+        """(topic, msgtype, log_time_ns, rosbags message); undecodable messages are skipped and counted in ``decode_errors``."""
+        for topic, msgtype, t_ns, data in self.raw_messages(topics):
+            try:
+                msg = self._reader.deserialize(data, msgtype)
+            except Exception as err:  # truncated/garbled CDR
+                self.decode_errors += 1
+                log.warning("%s: cannot deserialize a %s on %s at %d ns: %s", self.path, msgtype, topic, t_ns, err)
+                continue
+            yield topic, msgtype, t_ns, msg
+
+
+class BagWriter:
+    """Context manager writing a rosbag2 directory with MCAP storage from rclpy messages."""
+
+    def __init__(self, path: str | Path, overwrite: bool = False):
+        self.path = Path(path)
+        if self.path.exists() or self.path.is_symlink():
+            if not overwrite:
+                raise FileExistsError(f"{self.path} exists; pass overwrite=True to replace it")
+            self._remove_old_bag()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self._writer.open()
+        self._connections: dict[str, object] = {}
+        self.counts: dict[str, int] = {}
+
+    def _remove_old_bag(self) -> None:
+        # Only ever delete what looks like a bag: a lone bag file or a rosbag2 directory.
+        p = self.path
+        if p.is_dir() and not p.is_symlink():
+            if not (p / "metadata.yaml").is_file():
+                raise FileExistsError(f"{p} is a directory but not a rosbag2 bag (no metadata.yaml); refusing to delete it")
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+    def __enter__(self) -> "BagWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def _connection(self, topic: str, msgtype: str):
+        conn = self._connections.get(topic)
+        if conn is None:
+            if msgtype not in _TYPESTORE.fielddefs:
+                raise ValueError(f"message type {msgtype} is not in the Jazzy typestore; cannot record it")
+            conn = self._writer.add_connection(topic, msgtype, typestore=_TYPESTORE)
+            self._connections[topic] = conn
+        elif conn.msgtype != msgtype:
+            raise ValueError(f"topic {topic} already carries {conn.msgtype}, cannot write a {msgtype}")
+        return conn
+
+    def write_raw(self, topic: str, msgtype: str, data: bytes, stamp_ns: int) -> None:
+        """Write CDR bytes as they are (e.g. copied from another bag)."""
+        if self._writer is None:
+            raise ValueError(f"BagWriter {self.path} is closed")
+        self._writer.write(self._connection(topic, msgtype), int(stamp_ns), bytes(data))
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def write(self, topic: str, msg, stamp_ns: int) -> None:
+        """Serialise an rclpy message and write it with log time ``stamp_ns``."""
+        from rclpy.serialization import serialize_message  # rclpy only where messages are built
+
+        self.write_raw(topic, msgtype_of(msg), serialize_message(msg), stamp_ns)

@@ -1,0 +1,52 @@
+"""sensor_msgs/CameraInfo <-> (K, width, height).
+
+We assume rectified input: a non-zero distortion vector is accepted and ignored (the pipeline uses
+the pinhole K only), so feed images from image_proc's rectify node when the camera distorts.
+"""
+from __future__ import annotations
+
+import numpy as np
+from sensor_msgs.msg import CameraInfo
+
+from msg_adapters.errors import MessageDecodeError
+from msg_adapters.time import make_header
+
+
+def _field(msg, *names):
+    for name in names:  # ROS 2 spells it k/d/p, ROS 1 (and some converters) K/D/P
+        if hasattr(msg, name):
+            return getattr(msg, name)
+    raise MessageDecodeError(f"CameraInfo: no field {'/'.join(names)}")
+
+
+def intrinsics_from_camera_info(msg) -> tuple[np.ndarray, int, int]:
+    """CameraInfo -> (K [3, 3] float64, width, height)."""
+    width, height = int(msg.width), int(msg.height)
+    if width <= 0 or height <= 0:
+        raise MessageDecodeError(f"CameraInfo: image size {width}x{height} is empty")
+    k = np.asarray(_field(msg, "k", "K"), dtype=np.float64).reshape(-1)
+    if k.size != 9:
+        raise MessageDecodeError(f"CameraInfo.k has {k.size} values, expected 9")
+    K = k.reshape(3, 3)
+    if not np.all(np.isfinite(K)):
+        raise MessageDecodeError(f"CameraInfo.k is not finite: {k.tolist()}")
+    if not np.any(K):
+        raise MessageDecodeError("CameraInfo.k is all zeros (uncalibrated camera)")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise MessageDecodeError(f"CameraInfo.k has non-positive focal lengths fx={K[0, 0]}, fy={K[1, 1]}")
+    if abs(K[2, 2] - 1.0) > 1e-6 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
+        raise MessageDecodeError(f"CameraInfo.k is not an upper-triangular pinhole matrix with k[8] = 1: {k.tolist()}")
+    return K.copy(), width, height
+
+
+def camera_info_msg(K: np.ndarray, width: int, height: int, stamp_ns: int, frame_id: str) -> CameraInfo:
+    """Rectified pinhole CameraInfo: plumb_bob with zero D, R = I, P = [K | 0]."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"camera_info_msg: K must be a finite 3x3 matrix, got shape {K.shape}")
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    return CameraInfo(
+        header=make_header(stamp_ns, frame_id), width=int(width), height=int(height),
+        distortion_model="plumb_bob", d=[0.0] * 5, k=K.reshape(-1), r=np.eye(3).reshape(-1), p=P.reshape(-1),
+    )

@@ -1,0 +1,211 @@
+"""sensor_msgs/Image and CompressedImage <-> numpy (REP 117/118 depth, OpenCV for compression).
+
+Duck-typed: works on rclpy messages and on rosbags-deserialized messages alike. A message is treated
+as a CompressedImage when it has a ``format`` attribute.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from sensor_msgs.msg import CompressedImage, Image
+
+from msg_adapters._buffer import as_bytes
+from msg_adapters.errors import MessageDecodeError
+from msg_adapters.time import make_header as _header
+
+# encoding -> (channels, numpy dtype, channel order of the colour data or None for grey)
+_RAW_LAYOUTS: dict[str, tuple[int, str, str | None]] = {
+    "rgb8": (3, "u1", "rgb"),
+    "bgr8": (3, "u1", "bgr"),
+    "rgba8": (4, "u1", "rgb"),
+    "bgra8": (4, "u1", "bgr"),
+    "mono8": (1, "u1", None),
+    "8UC1": (1, "u1", None),
+    "mono16": (1, "u2", None),
+    "16UC1": (1, "u2", None),
+    "8UC3": (3, "u1", "bgr"),  # OpenCV's (and cv_bridge's) default order for untyped 3-channel images
+    "8UC4": (4, "u1", "bgr"),
+    "32FC1": (1, "f4", None),
+}
+_COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "8UC1", "mono16", "8UC3", "8UC4")
+_DEPTH_ENCODINGS = ("16UC1", "mono16", "32FC1")
+_MM = 1e-3
+
+
+def _is_compressed(msg) -> bool:
+    return hasattr(msg, "format")
+
+
+def _raw_array(msg, allowed: tuple[str, ...]) -> tuple[np.ndarray, str]:
+    """Raw Image -> ([H, W, C] array in native byte order, encoding); honours step and is_bigendian."""
+    encoding = str(msg.encoding)
+    if encoding not in allowed:
+        raise MessageDecodeError(f"Image.encoding {encoding!r} not supported here (expected one of {', '.join(allowed)})")
+    channels, kind, _ = _RAW_LAYOUTS[encoding]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    if height <= 0 or width <= 0:
+        raise MessageDecodeError(f"Image size {width}x{height} is empty")
+    itemsize = np.dtype(kind).itemsize
+    row_bytes = width * channels * itemsize
+    if step < row_bytes:
+        raise MessageDecodeError(f"Image.step {step} < width*channels*bytes = {row_bytes} for {encoding} {width}x{height}")
+    buf = as_bytes(msg.data, "Image.data")
+    if buf.size != step * height:
+        raise MessageDecodeError(
+            f"Image.data has {buf.size} bytes, expected step*height = {step}*{height} = {step * height} ({encoding} {width}x{height})"
+        )
+    rows = buf.reshape(height, step)[:, :row_bytes]  # drop the per-row padding
+    order = ">" if (bool(msg.is_bigendian) and itemsize > 1) else "<"
+    arr = np.ascontiguousarray(rows).view(np.dtype(order + kind)).reshape(height, width, channels)
+    return arr.astype(np.dtype(kind).newbyteorder("="), copy=False), encoding
+
+
+def _imdecode(msg) -> np.ndarray:
+    buf = as_bytes(msg.data, "CompressedImage.data")
+    if buf.size == 0:
+        raise MessageDecodeError(f"CompressedImage.data is empty (format {msg.format!r})")
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise MessageDecodeError(f"CompressedImage with format {msg.format!r}: OpenCV could not decode {buf.size} bytes")
+    return img
+
+
+def decode_color(msg) -> np.ndarray:
+    """Image or CompressedImage -> [H, W, 3] uint8 RGB."""
+    if _is_compressed(msg):
+        if "compresseddepth" in str(msg.format).lower():
+            raise MessageDecodeError(f"CompressedImage format {msg.format!r} is a depth image, not colour")
+        img = _imdecode(msg)
+        if img.dtype == np.uint16:
+            img = (img >> 8).astype(np.uint8)
+        elif img.dtype != np.uint8:
+            raise MessageDecodeError(f"CompressedImage {msg.format!r} decoded to unsupported dtype {img.dtype}")
+        if img.ndim == 2:
+            return np.repeat(img[:, :, None], 3, axis=2)
+        code = cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB  # imdecode returns BGR(A)
+        return cv2.cvtColor(img, code)
+    arr, encoding = _raw_array(msg, _COLOR_ENCODINGS)
+    if arr.dtype == np.uint16:
+        arr = (arr >> 8).astype(np.uint8)
+    order = _RAW_LAYOUTS[encoding][2]
+    if order is None:
+        return np.repeat(arr, 3, axis=2)
+    rgb = arr[:, :, :3]
+    if order == "bgr":
+        rgb = rgb[:, :, ::-1]
+    return np.ascontiguousarray(rgb)
+
+
+def _mm_to_m(mm: np.ndarray) -> np.ndarray:
+    depth = mm.astype(np.float32) * np.float32(_MM)
+    depth[mm == 0] = np.nan
+    return depth
+
+
+def _clean_metres(depth: np.ndarray) -> np.ndarray:
+    depth = depth.astype(np.float32, copy=True)
+    depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    return depth
+
+
+def _decode_compressed_depth(msg) -> np.ndarray:
+    """image_transport "compressedDepth": a 12-byte header (int32 format, float quantA, quantB) + PNG."""
+    fmt = str(msg.format)
+    buf = as_bytes(msg.data, "CompressedImage.data")
+    if buf.size <= 12:
+        raise MessageDecodeError(f"compressedDepth payload of {buf.size} bytes is too short for its 12-byte header")
+    quant_a, quant_b = np.frombuffer(buf[4:12].tobytes(), dtype="<f4")
+    img = cv2.imdecode(buf[12:], cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise MessageDecodeError(f"compressedDepth ({fmt!r}): OpenCV could not decode the PNG payload")
+    if img.ndim != 2 or img.dtype != np.uint16:
+        raise MessageDecodeError(f"compressedDepth ({fmt!r}) decoded to {img.dtype} {img.shape}, expected a uint16 image")
+    if fmt.lstrip().startswith("32FC1"):
+        # inverse-depth quantisation of the image_transport plugin: depth = A / (q - B), q = 0 invalid
+        q = img.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.float32(quant_a) / (q - np.float32(quant_b))
+        depth[img == 0] = np.nan
+        return _clean_metres(depth)
+    return _mm_to_m(img)
+
+
+def decode_depth(msg) -> np.ndarray:
+    """Depth Image (16UC1/mono16 mm, 0 invalid; 32FC1 m, 0/NaN/inf invalid) or compressed depth -> [H, W] float32 m, NaN invalid."""
+    if _is_compressed(msg):
+        if "compresseddepth" in str(msg.format).lower():
+            return _decode_compressed_depth(msg)
+        img = _imdecode(msg)  # plain 16-bit PNG of millimetres
+        if img.ndim != 2 or img.dtype != np.uint16:
+            raise MessageDecodeError(f"CompressedImage {msg.format!r} decoded to {img.dtype} {img.shape}: not a 16-bit depth image")
+        return _mm_to_m(img)
+    arr, encoding = _raw_array(msg, _DEPTH_ENCODINGS)
+    if encoding == "32FC1":
+        return _clean_metres(arr[:, :, 0])
+    return _mm_to_m(arr[:, :, 0])
+
+
+def _check_image(arr: np.ndarray, name: str, ndim: int, dtype) -> None:
+    if not isinstance(arr, np.ndarray) or arr.ndim != ndim or (ndim == 3 and arr.shape[2] != 3) or arr.dtype != dtype:
+        shape = "[H, W, 3]" if ndim == 3 else "[H, W]"
+        got = f"{arr.dtype} {arr.shape}" if isinstance(arr, np.ndarray) else type(arr).__name__
+        raise ValueError(f"{name}: expected a {shape} {np.dtype(dtype)} array, got {got}")
+
+
+def color_to_image_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str, encoding: str = "rgb8") -> Image:
+    """[H, W, 3] uint8 RGB -> raw Image in ``rgb8``, ``bgr8`` or ``mono8`` (no row padding)."""
+    _check_image(rgb, "rgb", 3, np.uint8)
+    if encoding == "rgb8":
+        out = rgb
+    elif encoding == "bgr8":
+        out = rgb[:, :, ::-1]
+    elif encoding == "mono8":
+        out = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+    else:
+        raise ValueError(f"color_to_image_msg: encoding {encoding!r} not supported (rgb8, bgr8, mono8)")
+    out = np.ascontiguousarray(out)
+    h, w = rgb.shape[:2]
+    return Image(
+        header=_header(stamp_ns, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
+        step=out.strides[0], data=out.tobytes(),
+    )
+
+
+def color_to_compressed_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str, fmt: str = "jpeg", quality: int = 90) -> CompressedImage:
+    """[H, W, 3] uint8 RGB -> CompressedImage; ``format`` follows image_transport ("rgb8; jpeg compressed bgr8")."""
+    _check_image(rgb, "rgb", 3, np.uint8)
+    bgr = np.ascontiguousarray(rgb[:, :, ::-1])
+    if fmt == "jpeg":
+        if not 1 <= int(quality) <= 100:
+            raise ValueError(f"color_to_compressed_msg: JPEG quality {quality} outside 1..100")
+        ok, enc = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    elif fmt == "png":
+        ok, enc = cv2.imencode(".png", bgr)
+    else:
+        raise ValueError(f"color_to_compressed_msg: format {fmt!r} not supported (jpeg, png)")
+    if not ok:
+        raise ValueError(f"color_to_compressed_msg: OpenCV failed to encode {fmt}")
+    return CompressedImage(header=_header(stamp_ns, frame_id), format=f"rgb8; {fmt} compressed bgr8", data=enc.tobytes())
+
+
+def depth_to_image_msg(depth_m: np.ndarray, stamp_ns: int, frame_id: str, encoding: str = "32FC1") -> Image:
+    """[H, W] float metres (NaN invalid) -> Image: ``32FC1`` metres, or ``16UC1`` millimetres with 0 invalid.
+
+    For 16UC1, non-finite, non-positive and out-of-range (> 65.535 m) depths become 0 (invalid).
+    """
+    if not isinstance(depth_m, np.ndarray) or depth_m.ndim != 2 or not np.issubdtype(depth_m.dtype, np.floating):
+        got = f"{depth_m.dtype} {depth_m.shape}" if isinstance(depth_m, np.ndarray) else type(depth_m).__name__
+        raise ValueError(f"depth_m: expected a [H, W] float array in metres, got {got}")
+    if encoding == "32FC1":
+        out = np.ascontiguousarray(depth_m, dtype="<f4")
+    elif encoding == "16UC1":
+        mm = np.round(depth_m.astype(np.float64) / _MM)
+        ok = np.isfinite(mm) & (mm > 0) & (mm <= 65535)
+        out = np.where(ok, mm, 0).astype("<u2")
+    else:
+        raise ValueError(f"depth_to_image_msg: encoding {encoding!r} not supported (32FC1, 16UC1)")
+    h, w = depth_m.shape
+    return Image(
+        header=_header(stamp_ns, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
+        step=out.strides[0], data=out.tobytes(),
+    )

@@ -1,0 +1,63 @@
+"""TSDF mesh blocks -> visualization_msgs/MarkerArray (one TRIANGLE_LIST per block)."""
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import Point
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
+
+from msg_adapters.time import make_header
+
+# Marker ids pack the block key (x: 11 bits, y: 11 bits, z: 10 bits, two's complement) into int32,
+# so an id is stable across updates and unique within this range.
+_ID_BITS = (11, 11, 10)
+
+
+def block_marker_id(key: tuple[int, int, int]) -> int:
+    """Block key -> int32 marker id; keys outside x,y in [-1024, 1023], z in [-512, 511] -> ValueError."""
+    packed = 0
+    for value, bits in zip(key, _ID_BITS):
+        value = int(value)
+        lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+        if not lo <= value <= hi:
+            raise ValueError(f"mesh block key {tuple(key)} outside the marker-id range (x, y in [-1024, 1023], z in [-512, 511])")
+        packed = (packed << bits) | (value & ((1 << bits) - 1))
+    return packed - (1 << 32) if packed >= (1 << 31) else packed
+
+
+def _block_marker(key, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, header, ns: str) -> Marker:
+    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    colors = np.asarray(colors, dtype=np.float64).reshape(-1, 3)
+    if colors.shape[0] != vertices.shape[0]:
+        raise ValueError(f"mesh block {key}: {colors.shape[0]} colours for {vertices.shape[0]} vertices")
+    if triangles.size and (triangles.min() < 0 or triangles.max() >= vertices.shape[0]):
+        raise ValueError(f"mesh block {key}: triangle index outside 0..{vertices.shape[0] - 1}")
+    corners = vertices[triangles.reshape(-1)]  # [3F, 3]: TRIANGLE_LIST wants the corners unrolled
+    rgb = np.clip(colors[triangles.reshape(-1)], 0.0, 1.0)  # [3F, 3]
+    m = Marker(header=header, ns=ns, id=block_marker_id(key), type=Marker.TRIANGLE_LIST, action=Marker.ADD,
+               lifetime=Duration(sec=0, nanosec=0), frame_locked=False)
+    m.pose.orientation.w = 1.0
+    m.scale.x = m.scale.y = m.scale.z = 1.0
+    m.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
+    m.points = [Point(x=x, y=y, z=z) for x, y, z in corners.tolist()]
+    m.colors = [ColorRGBA(r=r, g=g, b=b, a=1.0) for r, g, b in rgb.tolist()]
+    return m
+
+
+def mesh_blocks_to_marker_array(
+    blocks: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    removed: Iterable[tuple[int, int, int]],
+    stamp_ns: int,
+    frame_id: str,
+    ns: str = "g2sr_mesh",
+) -> MarkerArray:
+    """Changed blocks (key -> (vertices [V, 3], triangles [F, 3], vertex colours [V, 3] in 0..1)) -> ADD markers; removed keys -> DELETE."""
+    header = make_header(stamp_ns, frame_id)
+    markers = [_block_marker(key, *mesh, header, ns) for key, mesh in blocks.items()]
+    for key in removed:
+        markers.append(Marker(header=header, ns=ns, id=block_marker_id(key), action=Marker.DELETE))
+    return MarkerArray(markers=markers)
