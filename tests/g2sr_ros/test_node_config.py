@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+
+from g2sr_ros.node_config import NodeConfig
+
+
+def test_defaults_are_valid_and_round_trip_through_parameters():
+    c = NodeConfig()
+    assert c.errors() == []
+    params = c.as_parameters()
+    assert params["T_pose_camera"] == [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    assert NodeConfig.from_mapping(params) == c
+
+
+def test_from_mapping_coerces_ints_for_doubles_but_not_strings():
+    c = NodeConfig.from_mapping({"keyframe_min_translation_m": 1, "window_size": 3, "T_pose_camera": [1, 2, 3, 0, 0, 0, 1]})
+    assert c.keyframe_min_translation_m == 1.0 and isinstance(c.keyframe_min_translation_m, float)
+    assert c.window_size == 3 and c.T_pose_camera == (1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0)
+    with pytest.raises(ValueError, match="window_size.*integer"):
+        NodeConfig.from_mapping({"window_size": 2.5})
+    with pytest.raises(ValueError, match="sync_slop_s.*double"):
+        NodeConfig.from_mapping({"sync_slop_s": "fast"})
+    with pytest.raises(ValueError, match="publish_depth.*bool"):
+        NodeConfig.from_mapping({"publish_depth": 1})
+    with pytest.raises(ValueError, match="unknown parameter 'nope'"):
+        NodeConfig.from_mapping({"nope": 1})
+
+
+@pytest.mark.parametrize(
+    "changes,match",
+    [
+        ({"window_size": 4}, "window_size must be 2 or 3"),
+        ({"image_transport": "theora"}, "image_transport must be one of"),
+        ({"pose_type": "tf"}, "pose_type must be one of"),
+        ({"sync_slop_s": -0.1}, "sync_slop_s must be >= 0"),
+        ({"keyframe_min_translation_m": 0.0, "keyframe_min_rotation_deg": 0.0}, "cannot both be 0"),
+        ({"max_map_splats": 0}, "max_map_splats must be >= 1"),
+        ({"tsdf_sdf_trunc_m": 0.01}, "tsdf_sdf_trunc_m"),
+        ({"T_pose_camera": [0, 0, 0, 0, 0, 0, 2]}, "unit norm"),
+        ({"T_pose_camera": [0, 0, 0, 1]}, "7 finite numbers"),
+        ({"device": "tpu"}, "device must be"),
+        ({"sync_timeout_s": float("nan")}, "sync_timeout_s must be > 0"),
+    ],
+)
+def test_bad_values_are_refused_with_a_reason(changes, match):
+    with pytest.raises(ValueError, match=match):
+        NodeConfig.from_mapping(changes)
+
+
+def test_T_pose_camera_matrix():
+    s = np.sqrt(0.5)
+    c = NodeConfig.from_mapping({"T_pose_camera": [0.1, 0.2, 0.3, 0.0, 0.0, s, s]})  # 90 deg about z
+    T = c.T_pose_camera_matrix()
+    np.testing.assert_allclose(T[:3, 3], [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(T[:3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
+
+
+def test_maps_onto_core_configs():
+    c = NodeConfig.from_mapping({"detector": "grid", "block_size": 16, "weights_path": "", "tsdf_clear_radius_m": 0.0})
+    rc = c.reconstructor_config()
+    assert (rc.detector, rc.block_size, rc.weights_path, rc.fb_threshold_px) == ("grid", 16, None, 3.0)
+    rc.validate()
+    tc = c.tsdf_config()
+    assert tc.clear_radius_m is None and tc.voxel_size == c.tsdf_voxel_size_m
