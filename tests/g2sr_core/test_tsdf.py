@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+
+from g2sr_core.tsdf import TsdfConfig, TsdfMap
+
+H, W = 96, 128
+K = np.array([[110.0, 0, 63.5], [0, 110.0, 47.5], [0, 0, 1]])
+N = np.array([0.3, 0.0, -1.0]) / np.linalg.norm([0.3, 0.0, -1.0])  # slanted plane n·X = d0
+
+
+def cam_at(x, y=0.0, z=0.0):
+    T = np.eye(4)
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def plane_depth(T, d0):
+    """Exact depth [H, W] of the plane n·X = d0 seen from camera T (optical frame, no rotation)."""
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)  # z = 1
+    world = rays @ T[:3, :3].T
+    t = (d0 - N @ T[:3, 3]) / (world @ N)
+    return np.where(t > 0, t, np.nan).astype(np.float32)
+
+
+def plane_distance(pts, d0):
+    return np.abs(pts @ N - d0)
+
+
+def test_mesh_lies_on_the_fused_surface():
+    d0 = -2.0  # plane about 2 m ahead
+    m = TsdfMap(TsdfConfig(voxel_size=0.02, sdf_trunc=0.08))
+    rgb = np.full((H, W, 3), 200, np.uint8)
+    for x in (-0.1, 0.0, 0.1):
+        T = cam_at(x)
+        depth = plane_depth(T, d0)
+        depth[:10] = np.nan  # holes are simply not integrated
+        m.integrate(depth, rgb, K, T)
+    mesh = m.extract_mesh()
+    v = np.asarray(mesh.vertices)
+    assert len(mesh.triangles) > 1000
+    assert plane_distance(v, d0).max() < 0.02  # within one voxel
+    np.testing.assert_allclose(np.asarray(mesh.vertex_colors), 200 / 255, atol=1e-3)
+
+
+def test_mesh_blocks_partition_the_mesh_and_respect_the_cap():
+    m = TsdfMap(TsdfConfig())
+    T = cam_at(0.0)
+    m.integrate(plane_depth(T, -2.0), np.full((H, W, 3), 50, np.uint8), K, T)
+    full = len(m.extract_mesh().triangles)
+    blocks = m.mesh_blocks(block_size_m=0.5)
+    assert len(blocks) > 4
+    assert sum(len(t) for _, t, _ in blocks.values()) == full
+    for key, (verts, tris, cols) in blocks.items():
+        assert verts.shape == cols.shape and tris.dtype == np.int32 and tris.max() < len(verts)
+        centroids = verts[tris].mean(axis=1)
+        assert (np.floor(centroids / 0.5).astype(int) == np.array(key)).all()
+    capped = m.mesh_blocks(block_size_m=0.5, max_triangles=full // 5)
+    n_capped = sum(len(t) for _, t, _ in capped.values())
+    assert 0 < n_capped <= full // 5
+    v = np.concatenate([b[0] for b in capped.values()])
+    assert plane_distance(v, -2.0).max() < 0.1  # coarser, still the same surface
+
+
+def test_clearing_drops_geometry_far_from_the_camera():
+    m = TsdfMap(TsdfConfig(clear_radius_m=3.0))
+    rgb = np.full((H, W, 3), 128, np.uint8)
+    T0 = cam_at(0.0)
+    m.integrate(plane_depth(T0, -2.0), rgb, K, T0)
+    near0 = np.asarray(m.extract_mesh().vertices)
+    assert len(near0) > 0
+    T1 = cam_at(0.0, y=10.0)  # 10 m away: the first patch is outside the radius
+    m.integrate(plane_depth(T1, -2.0), rgb, K, T1)
+    v = np.asarray(m.extract_mesh().vertices)
+    assert len(v) > 0
+    assert np.linalg.norm(v - T1[:3, 3], axis=1).max() < 3.0 + 0.16 * np.sqrt(3)  # radius + one block diagonal
+    # freed blocks are re-used clean: integrating the first view again reproduces its surface only
+    m.integrate(plane_depth(T0, -2.0), rgb, K, T0)
+    v = np.asarray(m.extract_mesh().vertices)
+    assert plane_distance(v, -2.0).max() < 0.02 and np.linalg.norm(v - T0[:3, 3], axis=1).max() < 3.3
+
+
+def test_reset_and_bad_input():
+    m = TsdfMap(TsdfConfig())
+    T = cam_at(0.0)
+    m.integrate(plane_depth(T, -2.0), np.zeros((H, W, 3), np.uint8), K, T)
+    assert m.num_blocks > 0
+    m.reset()
+    assert m.num_blocks == 0 and len(m.extract_mesh().triangles) == 0 and m.mesh_blocks() == {}
+    with pytest.raises(ValueError, match="rgb must be"):
+        m.integrate(np.ones((H, W), np.float32), np.zeros((H, W + 1, 3), np.uint8), K, T)
+    with pytest.raises(ValueError, match="finite"):
+        m.integrate(np.ones((H, W), np.float32), np.zeros((H, W, 3), np.uint8), K, np.full((4, 4), np.nan))
+    m.integrate(np.full((H, W), np.nan, np.float32), np.zeros((H, W, 3), np.uint8), K, T)  # all holes: nothing fused
+    assert m.num_blocks == 0
+    with pytest.raises(ValueError, match="sdf_trunc"):
+        TsdfMap(TsdfConfig(voxel_size=0.05, sdf_trunc=0.01))
