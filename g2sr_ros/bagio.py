@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 log = logging.getLogger(__name__)
@@ -93,9 +93,13 @@ class BagReader:
 
 
 class BagWriter:
-    """Context manager writing a rosbag2 directory with MCAP storage from rclpy messages."""
+    """Context manager writing a rosbag2 directory with MCAP storage from rclpy messages.
 
-    def __init__(self, path: str | Path, overwrite: bool = False):
+    ``compress`` zstd-compresses MCAP chunks (the MCAP library's own default; ros2 bag, Foxglove and
+    rosbags all read it).
+    """
+
+    def __init__(self, path: str | Path, overwrite: bool = False, compress: bool = True):
         self.path = Path(path)
         if self.path.exists() or self.path.is_symlink():
             if not overwrite:
@@ -103,6 +107,8 @@ class BagWriter:
             self._remove_old_bag()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compress:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._writer.open()
         self._connections: dict[str, object] = {}
         self.counts: dict[str, int] = {}

@@ -1,0 +1,111 @@
+"""The demo bag: a synthetic posed RGB-D sequence written as the four topics every G2SR tool reads.
+
+``python -m g2sr_ros.demo_bag OUT [--frames 40] [--width 512] [--height 384] [--seed 0] [--overwrite]``
+
+Deterministic (the generator is seeded; stamps come from the frames). Colour is raw ``rgb8`` and
+depth raw ``16UC1`` millimetres; the bag stays small because MCAP chunks are zstd-compressed.
+``write_frames_to_bag`` is the one writer shared with ``g2sr-make-bag``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+
+from g2sr_ros.bagio import BagWriter
+from msg_adapters.camera_info import camera_info_msg
+from msg_adapters.image import color_to_compressed_msg, color_to_image_msg, depth_to_image_msg
+from msg_adapters.pose import matrix_to_pose_stamped
+
+COLOR_TOPIC = "/camera/color/image_raw"
+CAMERA_INFO_TOPIC = "/camera/color/camera_info"
+POSE_TOPIC = "/camera/pose"
+DEPTH_TOPIC = "/camera/depth/image_raw"
+CAMERA_FRAME = "camera_color_optical_frame"
+WORLD_FRAME = "map"
+DEMO_FPS = 10.0
+
+
+@dataclass
+class BagFrame:
+    """One posed RGB-D frame; the writer duck-types (g2sr_core.synthetic.SyntheticFrame fits too)."""
+
+    rgb: np.ndarray  # [H, W, 3] uint8
+    depth: Optional[np.ndarray]  # [H, W] float32 metres, NaN = none; None = no depth image
+    K: np.ndarray  # [3, 3]
+    T_world_cam: np.ndarray  # [4, 4] camera-to-world of the optical frame
+    stamp_ns: int
+
+
+def write_frames_to_bag(
+    frames: Iterable[BagFrame],
+    out: str | Path,
+    compressed: bool = False,
+    overwrite: bool = False,
+    image_topic: str = COLOR_TOPIC,
+    jpeg_quality: int = 90,
+) -> Counter:
+    """Write colour (rgb8, or JPEG CompressedImage), camera_info, PoseStamped in ``map`` and 16UC1 depth per frame.
+
+    Log time = header stamp = ``frame.stamp_ns``. Returns messages written per topic.
+    """
+    with BagWriter(out, overwrite=overwrite) as bag:
+        for f in frames:
+            t = int(f.stamp_ns)
+            rgb = np.asarray(f.rgb)
+            h, w = rgb.shape[:2]
+            color = (color_to_compressed_msg(rgb, t, CAMERA_FRAME, "jpeg", jpeg_quality) if compressed
+                     else color_to_image_msg(rgb, t, CAMERA_FRAME))
+            bag.write(image_topic, color, t)
+            bag.write(CAMERA_INFO_TOPIC, camera_info_msg(np.asarray(f.K, dtype=np.float64), w, h, t, CAMERA_FRAME), t)
+            bag.write(POSE_TOPIC, matrix_to_pose_stamped(np.asarray(f.T_world_cam, dtype=np.float64), t, WORLD_FRAME), t)
+            if f.depth is not None:
+                bag.write(DEPTH_TOPIC, depth_to_image_msg(np.asarray(f.depth, dtype=np.float32), t, CAMERA_FRAME, "16UC1"), t)
+        return Counter(bag.counts)
+
+
+def _tensor_free(frame) -> BagFrame:
+    # The synthetic generator may hand out torch tensors; the writer wants numpy.
+    conv = lambda x: None if x is None else (x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x))  # noqa: E731
+    return BagFrame(conv(frame.rgb), conv(frame.depth), conv(frame.K), conv(frame.T_world_cam), int(frame.stamp_ns))
+
+
+def write_demo_bag(
+    out: str | Path, frames: int = 40, width: int = 512, height: int = 384, seed: int = 0, overwrite: bool = False
+) -> Path:
+    """Generate the synthetic sequence and write it to ``out``. Returns the bag path."""
+    from g2sr_core.synthetic import make_sequence  # heavy (torch rendering): only when a demo bag is made
+
+    if frames < 1 or width < 8 or height < 8:
+        raise ValueError(f"demo bag needs frames >= 1 and an image of at least 8x8, got {frames} frames {width}x{height}")
+    seq = make_sequence(num_frames=frames, width=width, height=height, fps=DEMO_FPS, seed=seed)
+    write_frames_to_bag((_tensor_free(f) for f in seq), out, compressed=False, overwrite=overwrite)
+    return Path(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m g2sr_ros.demo_bag", description=__doc__.splitlines()[0])
+    p.add_argument("out", type=Path, help="output rosbag2 directory")
+    p.add_argument("--frames", type=int, default=40)
+    p.add_argument("--width", type=int, default=512)
+    p.add_argument("--height", type=int, default=384)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
+    a = p.parse_args(argv)
+    try:
+        path = write_demo_bag(a.out, a.frames, a.width, a.height, a.seed, a.overwrite)
+    except (FileExistsError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    print(f"wrote {path} ({a.frames} frames, {size / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

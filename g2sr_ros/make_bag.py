@@ -1,0 +1,242 @@
+"""g2sr-make-bag: convert a posed RGB-D folder into a rosbag2 (MCAP) bag of the G2SR input topics.
+
+Layouts:
+- ``g2sr`` (DESIGN.md): color/NNNNNN.jpg|png, depth/NNNNNN.png (uint16), intrinsics.txt (3x3),
+  poses.txt (one row-major 4x4 camera-to-world per line, line i = frame i), meta.json (depth_scale,
+  depth_invalid, fps; all optional).
+- ``tum`` (TUM RGB-D): rgb.txt, depth.txt, groundtruth.txt ("t tx ty tz qx qy qz qw"), each image
+  associated with the nearest depth and pose by timestamp; depth scale 5000; intrinsics from
+  --intrinsics or the Freiburg calibration named by the folder (fr1/fr2/fr3), else TUM's ROS default.
+
+Output topics: /camera/color/image_raw (rgb8 Image, or JPEG CompressedImage with --compressed),
+/camera/color/camera_info, /camera/pose (PoseStamped in ``map``), /camera/depth/image_raw (16UC1 mm).
+Stamps are t0 + i/fps over the frames kept by --stride/--max-frames (fps defaults to the source rate
+divided by the stride, so motion keeps its real speed). Frames with a missing/unreadable colour
+image or a missing/non-finite pose are skipped and counted; depth is resized (nearest) to the colour
+size when the two differ.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Optional, Sequence
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from g2sr_ros.demo_bag import COLOR_TOPIC, BagFrame, write_frames_to_bag
+from msg_adapters.pose import quat_xyzw_to_rotmat
+
+DEFAULT_T0_S = 1_700_000_000.0  # a fixed epoch keeps the output deterministic
+TUM_DEPTH_SCALE = 5000.0
+TUM_MAX_DT_S = 0.02  # association window (TUM's associate.py default)
+# TUM RGB-D colour calibrations (fx, fy, cx, cy); "ros" is the default TUM documents for unknown sets.
+TUM_INTRINSICS = {
+    "freiburg1": (517.3, 516.5, 318.6, 255.3),
+    "freiburg2": (520.9, 521.0, 325.1, 249.7),
+    "freiburg3": (535.4, 539.2, 320.1, 247.6),
+    "ros": (525.0, 525.0, 319.5, 239.5),
+}
+
+
+@dataclass
+class FrameSpec:
+    """Where one frame's data lives before it is loaded."""
+
+    color: Path
+    depth: Optional[Path]
+    T_world_cam: Optional[np.ndarray]  # [4, 4]; None = no pose
+
+
+@dataclass
+class Source:
+    frames: list[FrameSpec]
+    K: np.ndarray  # [3, 3]
+    depth_scale: float  # raw units per metre
+    depth_invalid: tuple[int, ...]
+    fps: float
+
+
+def _K_from_values(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def detect_layout(folder: Path) -> str:
+    if (folder / "rgb.txt").is_file() and (folder / "groundtruth.txt").is_file():
+        return "tum"
+    if (folder / "color").is_dir() and (folder / "poses.txt").is_file():
+        return "g2sr"
+    raise ValueError(f"{folder}: neither a g2sr folder (color/, poses.txt) nor a TUM RGB-D folder (rgb.txt, groundtruth.txt)")
+
+
+def _first_existing(*paths: Path) -> Optional[Path]:
+    return next((p for p in paths if p.is_file()), None)
+
+
+def load_g2sr(folder: Path) -> Source:
+    meta_path = folder / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    K = np.loadtxt(folder / "intrinsics.txt", dtype=np.float64).reshape(-1)
+    if K.size != 9:
+        raise ValueError(f"{folder / 'intrinsics.txt'}: expected a 3x3 matrix, got {K.size} numbers")
+    invalid = meta.get("depth_invalid", [0])
+    invalid = tuple(int(v) for v in (invalid if isinstance(invalid, list) else [invalid]))
+    frames = []
+    for i, line in enumerate((folder / "poses.txt").read_text().splitlines()):
+        try:
+            vals = np.array([float(v) for v in line.split()], dtype=np.float64)
+        except ValueError:
+            vals = np.zeros(0)
+        T = vals.reshape(4, 4) if vals.size == 16 else None
+        stem = f"{i:06d}"
+        color = _first_existing(folder / "color" / f"{stem}.jpg", folder / "color" / f"{stem}.png") or folder / "color" / f"{stem}.jpg"
+        frames.append(FrameSpec(color, _first_existing(folder / "depth" / f"{stem}.png"), T))
+    return Source(frames, K.reshape(3, 3), float(meta.get("depth_scale", 1000.0)), invalid, float(meta.get("fps", 30.0)))
+
+
+def _read_list(path: Path) -> tuple[np.ndarray, list[list[str]]]:
+    """TUM list file -> (timestamps [N], remaining columns per line); '#' lines are comments."""
+    stamps, rest = [], []
+    for line in path.read_text().splitlines():
+        tok = line.split()
+        if not tok or tok[0].startswith("#"):
+            continue
+        stamps.append(float(tok[0]))
+        rest.append(tok[1:])
+    return np.asarray(stamps, dtype=np.float64), rest
+
+
+def _nearest(stamps: np.ndarray, t: float) -> Optional[int]:
+    if stamps.size == 0:
+        return None
+    j = int(np.abs(stamps - t).argmin())
+    return j if abs(stamps[j] - t) <= TUM_MAX_DT_S else None
+
+
+def tum_intrinsics(folder: Path, override: Optional[tuple[float, float, float, float]]) -> np.ndarray:
+    if override is not None:
+        return _K_from_values(*override)
+    m = re.search(r"freiburg([123])", folder.resolve().name)
+    return _K_from_values(*TUM_INTRINSICS[f"freiburg{m.group(1)}" if m else "ros"])
+
+
+def load_tum(folder: Path, intrinsics: Optional[tuple[float, float, float, float]]) -> Source:
+    rgb_t, rgb_rest = _read_list(folder / "rgb.txt")
+    depth_t, depth_rest = _read_list(folder / "depth.txt") if (folder / "depth.txt").is_file() else (np.zeros(0), [])
+    gt_t, gt_rest = _read_list(folder / "groundtruth.txt")
+    frames = []
+    for t, rest in zip(rgb_t, rgb_rest):
+        jd, jp = _nearest(depth_t, t), _nearest(gt_t, t)
+        T = None
+        if jp is not None and len(gt_rest[jp]) == 7:
+            v = np.array([float(x) for x in gt_rest[jp]])
+            T = np.eye(4)
+            q = v[3:]
+            T[:3, :3] = quat_xyzw_to_rotmat(q / np.linalg.norm(q)) if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0 else np.nan
+            T[:3, 3] = v[:3]
+        depth = folder / depth_rest[jd][0] if jd is not None else None
+        frames.append(FrameSpec(folder / rest[0], depth, T))
+    return Source(frames, tum_intrinsics(folder, intrinsics), TUM_DEPTH_SCALE, (0,), 30.0)
+
+
+def _pose_ok(T: Optional[np.ndarray]) -> bool:
+    if T is None or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return bool(np.abs(R.T @ R - np.eye(3)).max() < 1e-3 and np.linalg.det(R) > 0 and np.allclose(T[3], [0, 0, 0, 1]))
+
+
+def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, problems: Counter) -> Iterator[BagFrame]:
+    """Load frames lazily, counting in ``problems`` the frames skipped (and those kept without depth) by reason."""
+    for i, spec in enumerate(specs):
+        if not _pose_ok(spec.T_world_cam):
+            problems["skipped: missing or non-finite pose"] += 1
+            continue
+        bgr = cv2.imread(str(spec.color), cv2.IMREAD_COLOR) if spec.color.is_file() else None
+        if bgr is None:
+            problems["skipped: missing or unreadable image"] += 1
+            continue
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        depth = None
+        raw = cv2.imread(str(spec.depth), cv2.IMREAD_UNCHANGED) if spec.depth is not None else None
+        if raw is not None and raw.ndim == 2 and raw.dtype == np.uint16:
+            if raw.shape != rgb.shape[:2]:
+                raw = cv2.resize(raw, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
+            depth = raw.astype(np.float32) / np.float32(src.depth_scale)
+            depth[np.isin(raw, src.depth_invalid)] = np.nan
+        else:
+            problems["kept without depth"] += 1
+        yield BagFrame(rgb, depth, src.K, spec.T_world_cam, t0_ns + int(round(i * 1e9 / fps)))
+
+
+def _intrinsics_arg(text: str) -> tuple[float, float, float, float]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
+        raise argparse.ArgumentTypeError(f"--intrinsics wants fx,fy,cx,cy with positive focal lengths, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="g2sr-make-bag", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("folder", type=Path, help="posed RGB-D folder")
+    p.add_argument("out", type=Path, help="output rosbag2 directory")
+    p.add_argument("--compressed", action="store_true", help="colour as JPEG sensor_msgs/CompressedImage")
+    p.add_argument("--image-topic", default=COLOR_TOPIC, help=f"colour topic (default {COLOR_TOPIC})")
+    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--max-frames", type=_positive_int, default=None, help="keep at most N frames (after --stride)")
+    p.add_argument("--stride", type=_positive_int, default=1, help="keep every K-th source frame")
+    p.add_argument("--fps", type=float, default=None, help="output frame rate (default: source fps / stride)")
+    p.add_argument("--t0", type=float, default=DEFAULT_T0_S, help="stamp of the first frame, seconds since the epoch")
+    p.add_argument("--layout", choices=("auto", "g2sr", "tum"), default="auto")
+    p.add_argument("--intrinsics", type=_intrinsics_arg, default=None, help="TUM only: fx,fy,cx,cy")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        if not a.folder.is_dir():
+            raise FileNotFoundError(f"{a.folder}: no such folder")
+        layout = detect_layout(a.folder) if a.layout == "auto" else a.layout
+        src = load_tum(a.folder, a.intrinsics) if layout == "tum" else load_g2sr(a.folder)
+        specs = src.frames[:: a.stride][: a.max_frames]
+        fps = a.fps if a.fps is not None else src.fps / a.stride
+        if not fps > 0:
+            raise ValueError(f"--fps must be positive, got {fps}")
+        problems: Counter = Counter()
+        frames = tqdm(load_frames(src, specs, fps, int(round(a.t0 * 1e9)), problems), total=len(specs), unit="frame",
+                      desc="g2sr-make-bag", disable=None)
+        counts = write_frames_to_bag(frames, a.out, compressed=a.compressed, overwrite=a.overwrite,
+                                     image_topic=a.image_topic, jpeg_quality=a.jpeg_quality)
+    except (FileNotFoundError, FileExistsError, ValueError, OSError) as err:
+        print(f"g2sr-make-bag: error: {err}", file=sys.stderr)
+        return 2
+    written = counts.get(a.image_topic, 0)
+    print(f"{layout} layout, {len(specs)} frames selected, {written} written to {a.out}")
+    for topic, n in sorted(counts.items()):
+        print(f"  {topic}: {n}")
+    for reason, n in sorted(problems.items()):
+        print(f"  {reason}: {n}")
+    return 0 if written else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""g2sr-play: publish a bag's messages with rclpy in scaled real time (a small ``ros2 bag play``).
+
+``g2sr-play BAG [--rate R] [--loop] [--topics T ...] [--remap FROM:=TO ...] [--start-delay S] [--qos reliable|sensor]``
+
+Works on anything BagReader opens (rosbag2 MCAP/sqlite3 directories, lone .mcap files). Messages are
+deserialised into rclpy classes resolved from their type names and published at log-time deltas / rate.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Callable, Iterable, Optional, Sequence
+
+from g2sr_ros.bagio import BagReader
+
+log = logging.getLogger("g2sr-play")
+
+
+def resolve_msg_class(msgtype: str) -> type:
+    """"sensor_msgs/msg/Image" -> sensor_msgs.msg.Image; ValueError when it cannot be imported."""
+    parts = msgtype.split("/")
+    if len(parts) != 3:
+        raise ValueError(f"bad message type name {msgtype!r} (expected pkg/msg/Name)")
+    pkg, kind, name = parts
+    try:
+        cls = getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    except (ImportError, AttributeError) as err:
+        raise ValueError(f"message type {msgtype} is not available in this Python environment") from err
+    return cls
+
+
+def parse_remaps(items: Iterable[str]) -> dict[str, str]:
+    remaps = {}
+    for item in items:
+        src, sep, dst = item.partition(":=")
+        if not sep or not src or not dst:
+            raise ValueError(f"bad remap {item!r}: expected FROM:=TO")
+        remaps[src] = dst
+    return remaps
+
+
+def _qos(name: str):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+    if name == "sensor":
+        return qos_profile_sensor_data
+    if name == "reliable":
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    raise ValueError(f"unknown QoS {name!r} (reliable, sensor)")
+
+
+def play_bag(
+    node,
+    bag: str | Path,
+    rate: float = 1.0,
+    loop: bool = False,
+    topics: Optional[Sequence[str]] = None,
+    remap: Optional[dict[str, str]] = None,
+    start_delay: float = 0.0,
+    qos: str = "reliable",
+    should_stop: Callable[[], bool] = lambda: False,
+    published: Optional[Counter] = None,
+) -> Counter:
+    """Publish ``bag`` on ``node``; counts messages per output topic into ``published`` (returned; it
+    stays valid when Ctrl-C interrupts). Stops early when ``should_stop()`` is true."""
+    from rclpy.serialization import deserialize_message
+
+    if not rate > 0:
+        raise ValueError(f"--rate must be positive, got {rate}")
+    remap = remap or {}
+    profile = _qos(qos)
+    published = Counter() if published is None else published
+    publishers: dict[str, tuple[object, type] | None] = {}
+    with BagReader(bag) as reader:
+        available = reader.topics()
+        if topics is not None and (missing := sorted(set(topics) - set(available))):
+            log.warning("topics not in %s: %s", bag, ", ".join(missing))
+        for topic, msgtype in available.items():
+            if topics is not None and topic not in topics:
+                continue
+            try:
+                cls = resolve_msg_class(msgtype)
+            except ValueError as err:
+                log.warning("skipping %s: %s", topic, err)
+                publishers[topic] = None
+                continue
+            publishers[topic] = (node.create_publisher(cls, remap.get(topic, topic), profile), cls)
+        wanted = [t for t, p in publishers.items() if p is not None]
+        if start_delay > 0:
+            time.sleep(start_delay)  # lets subscribers discover the new publishers
+        while wanted:
+            t_first = None
+            wall0 = time.monotonic()
+            for topic, _msgtype, t_ns, data in reader.raw_messages(wanted):
+                if should_stop():
+                    return published
+                t_first = t_ns if t_first is None else t_first
+                delay = wall0 + (t_ns - t_first) * 1e-9 / rate - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                pub, cls = publishers[topic]
+                pub.publish(deserialize_message(data, cls))
+                published[remap.get(topic, topic)] += 1
+            if not loop or t_first is None:
+                break
+    return published
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="g2sr-play", description=__doc__.splitlines()[0])
+    p.add_argument("bag", type=Path)
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
+    p.add_argument("--loop", action="store_true", help="start again at the end")
+    p.add_argument("--topics", nargs="+", default=None, help="only these topics")
+    p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
+    p.add_argument("--start-delay", type=float, default=0.5, help="seconds to wait before the first message")
+    p.add_argument("--qos", choices=("reliable", "sensor"), default="reliable")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import rclpy
+    from rclpy.context import Context
+
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    try:
+        remap = parse_remaps(a.remap)
+    except ValueError as err:
+        print(f"g2sr-play: error: {err}", file=sys.stderr)
+        return 2
+    context = Context()  # private context: embedding callers (tests, launch files) keep their own
+    rclpy.init(context=context)
+    node = rclpy.create_node("g2sr_play", context=context)
+    published: Counter = Counter()
+    interrupted = False
+    try:
+        play_bag(node, a.bag, a.rate, a.loop, a.topics, remap, a.start_delay, a.qos,
+                 should_stop=lambda: not context.ok(), published=published)
+    except KeyboardInterrupt:
+        interrupted = True
+    except (FileNotFoundError, ValueError) as err:
+        print(f"g2sr-play: error: {err}", file=sys.stderr)
+        return 2
+    finally:
+        node.destroy_node()
+        if context.ok():
+            rclpy.shutdown(context=context)
+    print("g2sr-play: " + ("interrupted; " if interrupted else "") + f"published {sum(published.values())} messages")
+    for topic, n in sorted(published.items()):
+        print(f"  {topic}: {n}")
+    return 130 if interrupted else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
