@@ -1,0 +1,43 @@
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
+from msg_adapters.errors import MessageDecodeError
+
+K = np.array([[500.0, 0.0, 319.5], [0.0, 505.0, 239.5], [0.0, 0.0, 1.0]])
+
+
+def test_round_trip_and_layout():
+    msg = camera_info_msg(K, 640, 480, 7, "cam")
+    assert msg.distortion_model == "plumb_bob" and list(msg.d) == [0.0] * 5
+    np.testing.assert_array_equal(np.asarray(msg.p).reshape(3, 4), np.hstack([K, np.zeros((3, 1))]))
+    K2, w, h = intrinsics_from_camera_info(msg)
+    assert (w, h) == (640, 480) and K2.dtype == np.float64
+    np.testing.assert_array_equal(K2, K)
+
+
+def test_distortion_is_accepted_and_ros1_spelling_works():
+    msg = camera_info_msg(K, 640, 480, 0, "cam")
+    msg.d = [0.1, -0.2, 0.0, 0.0, 0.01]
+    np.testing.assert_array_equal(intrinsics_from_camera_info(msg)[0], K)
+    ros1 = SimpleNamespace(width=4, height=3, K=list(K.reshape(-1)))
+    np.testing.assert_array_equal(intrinsics_from_camera_info(ros1)[0], K)
+
+
+@pytest.mark.parametrize(
+    "k, size, match",
+    [
+        (np.zeros(9), (640, 480), "all zeros"),
+        (np.r_[np.nan, K.reshape(-1)[1:]], (640, 480), "not finite"),
+        (np.r_[-500.0, K.reshape(-1)[1:]], (640, 480), "non-positive"),
+        (K.reshape(-1), (0, 480), "empty"),
+        (K.reshape(-1)[:6], (640, 480), "expected 9"),
+        (np.r_[K.reshape(-1)[:8], 2.0], (640, 480), "k\\[8\\] = 1"),
+    ],
+)
+def test_bad_camera_info(k, size, match):
+    msg = SimpleNamespace(width=size[0], height=size[1], k=k)
+    with pytest.raises(MessageDecodeError, match=match):
+        intrinsics_from_camera_info(msg)

@@ -1,0 +1,123 @@
+"""msg_adapters/image.py (named test_image_msg to stay distinct from tests/g2sr_core/test_image.py)."""
+import struct
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from msg_adapters.errors import MessageDecodeError
+from msg_adapters.image import (
+    color_to_compressed_msg, color_to_image_msg, decode_color, decode_depth, depth_to_image_msg,
+)
+
+RNG = np.random.default_rng(0)
+RGB = RNG.integers(0, 256, (6, 7, 3), dtype=np.uint8)
+
+
+def raw(encoding, arr, step=None, bigendian=False):
+    h, w = arr.shape[:2]
+    rows = arr.reshape(h, -1).view(np.uint8).reshape(h, -1)
+    step = rows.shape[1] if step is None else step
+    padded = np.zeros((h, step), np.uint8)
+    padded[:, : rows.shape[1]] = rows
+    return SimpleNamespace(height=h, width=w, encoding=encoding, is_bigendian=int(bigendian), step=step, data=padded.tobytes())
+
+
+@pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "rgba8", "bgra8", "8UC3"])
+def test_colour_encodings(encoding):
+    order = RGB if encoding == "rgb8" or encoding == "rgba8" else RGB[:, :, ::-1]
+    if encoding.endswith("a8"):
+        order = np.concatenate([order, np.full((6, 7, 1), 77, np.uint8)], axis=2)
+    assert np.array_equal(decode_color(raw(encoding, np.ascontiguousarray(order))), RGB)
+
+
+def test_mono_encodings():
+    g = RGB[:, :, 0].copy()
+    assert np.array_equal(decode_color(raw("mono8", g)), np.repeat(g[:, :, None], 3, 2))
+    g16 = g.astype(np.uint16) * 257
+    assert np.array_equal(decode_color(raw("mono16", g16)), np.repeat(g[:, :, None], 3, 2))
+    be = raw("mono16", g16.astype(">u2"), bigendian=True)
+    assert np.array_equal(decode_color(be), np.repeat(g[:, :, None], 3, 2))
+
+
+def test_step_padding_is_dropped():
+    msg = raw("rgb8", RGB, step=7 * 3 + 11)
+    assert np.array_equal(decode_color(msg), RGB)
+
+
+def test_bad_messages_raise_decode_error():
+    with pytest.raises(MessageDecodeError, match="yuv422"):
+        decode_color(raw("yuv422", RGB[:, :, :2].copy()))
+    short = raw("rgb8", RGB)
+    short.data = short.data[:-1]
+    with pytest.raises(MessageDecodeError, match="expected step\\*height"):
+        decode_color(short)
+    bad_step = raw("rgb8", RGB)
+    bad_step.step = 5
+    with pytest.raises(MessageDecodeError, match="step"):
+        decode_color(bad_step)
+    with pytest.raises(MessageDecodeError, match="not supported"):
+        decode_depth(raw("rgb8", RGB))
+    with pytest.raises(MessageDecodeError, match="could not decode"):
+        decode_color(SimpleNamespace(format="jpeg", data=b"not a jpeg at all"))
+
+
+def test_rclpy_image_builders_round_trip():
+    for enc in ("rgb8", "bgr8"):
+        msg = color_to_image_msg(RGB, 1_500_000_000, "cam", enc)
+        assert (msg.encoding, msg.width, msg.height, msg.step, msg.header.frame_id) == (enc, 7, 6, 21, "cam")
+        assert np.array_equal(decode_color(msg), RGB)
+    mono = decode_color(color_to_image_msg(RGB, 0, "cam", "mono8"))
+    assert np.array_equal(mono[:, :, 0], mono[:, :, 2])
+    with pytest.raises(ValueError, match="uint8"):
+        color_to_image_msg(RGB.astype(np.float32), 0, "cam")
+
+
+def test_compressed_round_trip():
+    png = color_to_compressed_msg(RGB, 0, "cam", "png")
+    assert "png" in png.format
+    assert np.array_equal(decode_color(png), RGB)  # lossless
+    smooth = np.dstack(list(np.meshgrid(np.linspace(0, 255, 64), np.linspace(0, 255, 48))) + [np.full((48, 64), 128.0)]).astype(np.uint8)
+    jpg = decode_color(color_to_compressed_msg(smooth, 0, "cam", "jpeg", 95))
+    assert np.abs(jpg.astype(int) - smooth).mean() < 2.0  # channel order preserved (RGB, not BGR)
+
+
+def test_depth_round_trip_and_invalid_values():
+    d = RNG.uniform(0.3, 8.0, (5, 4)).astype(np.float32)
+    d[0, 0], d[1, 1] = np.nan, 0.0
+    d32 = decode_depth(depth_to_image_msg(d, 0, "cam"))
+    assert np.isnan(d32[0, 0]) and np.isnan(d32[1, 1])
+    ok = np.isfinite(d) & (d > 0)
+    assert np.array_equal(d32[ok], d[ok])
+    m16 = depth_to_image_msg(np.where(ok, d, np.float32(70.0)), 0, "cam", "16UC1")  # > 65.535 m -> invalid
+    d16 = decode_depth(m16)
+    assert np.isnan(d16[~ok]).all()
+    assert np.abs(d16[ok] - d[ok]).max() <= 0.0005 + 1e-6
+    inf = raw("32FC1", np.array([[np.inf, -1.0, 2.0]], np.float32))
+    assert np.isnan(decode_depth(inf)[0, :2]).all() and decode_depth(inf)[0, 2] == 2.0
+    be = raw("32FC1", np.array([[1.25, 3.5]], ">f4"), bigendian=True)
+    assert np.array_equal(decode_depth(be), np.array([[1.25, 3.5]], np.float32))
+
+
+def test_compressed_depth_formats():
+    mm = np.array([[0, 1000, 2500], [65535, 12, 400]], np.uint16)
+    ok, png = cv2.imencode(".png", mm)
+    hdr = struct.pack("<iff", 0, 0.0, 0.0)
+    d = decode_depth(SimpleNamespace(format="16UC1; compressedDepth png", data=hdr + png.tobytes()))
+    expect = mm.astype(np.float32) * np.float32(1e-3)
+    expect[mm == 0] = np.nan
+    np.testing.assert_array_equal(d, expect)
+    # 32FC1 compressedDepth stores quantised inverse depth q = A / d + B
+    A, B = 100.0, -10.0
+    depth = np.array([[1.0, 2.0, 0.0]], np.float32)
+    q = np.where(depth > 0, A / np.where(depth > 0, depth, 1) + B, 0).astype(np.uint16)
+    ok, png = cv2.imencode(".png", q)
+    d = decode_depth(SimpleNamespace(format="32FC1; compressedDepth png", data=struct.pack("<iff", 0, A, B) + png.tobytes()))
+    np.testing.assert_allclose(d[0, :2], [1.0, 2.0], rtol=1e-6)
+    assert np.isnan(d[0, 2])
+    with pytest.raises(MessageDecodeError, match="depth image, not colour"):
+        decode_color(SimpleNamespace(format="16UC1; compressedDepth png", data=hdr + png.tobytes()))
+    ok, png16 = cv2.imencode(".png", mm)
+    plain = decode_depth(SimpleNamespace(format="png", data=png16.tobytes()))
+    np.testing.assert_array_equal(plain, expect)

@@ -1,0 +1,38 @@
+import numpy as np
+import pytest
+from visualization_msgs.msg import Marker
+
+from msg_adapters.markers import block_marker_id, mesh_blocks_to_marker_array
+
+
+def test_ids_are_unique_and_stable():
+    keys = [(x, y, z) for x in (-1024, -3, 0, 5, 1023) for y in (-1024, -1, 0, 7, 1023) for z in (-512, -1, 0, 2, 511)]
+    ids = [block_marker_id(k) for k in keys]
+    assert len(set(ids)) == len(keys)
+    assert all(-(2**31) <= i < 2**31 for i in ids)
+    assert block_marker_id((1, 2, 3)) == block_marker_id((1, 2, 3))
+    with pytest.raises(ValueError, match="marker-id range"):
+        block_marker_id((0, 0, 512))
+
+
+def test_marker_array_add_and_delete():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], float)
+    F = np.array([[0, 1, 2], [1, 3, 2]])
+    C = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1.5]])
+    arr = mesh_blocks_to_marker_array({(1, -2, 0): (V, F, C)}, [(4, 4, 4)], 9, "map")
+    add, delete = arr.markers
+    assert add.type == Marker.TRIANGLE_LIST and add.action == Marker.ADD and add.ns == "g2sr_mesh"
+    assert add.id == block_marker_id((1, -2, 0)) and add.header.frame_id == "map"
+    assert len(add.points) == 6 and len(add.colors) == 6 and add.pose.orientation.w == 1.0
+    corners = np.array([[p.x, p.y, p.z] for p in add.points])
+    np.testing.assert_array_equal(corners, V[F.reshape(-1)])
+    assert add.colors[4].r == 1.0 and add.colors[4].b == 1.0  # clipped to 1
+    assert delete.action == Marker.DELETE and delete.id == block_marker_id((4, 4, 4))
+
+
+def test_bad_block_meshes():
+    V = np.zeros((3, 3))
+    with pytest.raises(ValueError, match="triangle index"):
+        mesh_blocks_to_marker_array({(0, 0, 0): (V, np.array([[0, 1, 3]]), np.zeros((3, 3)))}, [], 0, "map")
+    with pytest.raises(ValueError, match="colours"):
+        mesh_blocks_to_marker_array({(0, 0, 0): (V, np.array([[0, 1, 2]]), np.zeros((2, 3)))}, [], 0, "map")
