@@ -40,9 +40,7 @@ class BagReader:
         try:
             self._reader = AnyReader([self.path], default_typestore=_TYPESTORE)
             self._reader.open()
-        except FileNotFoundError:
-            raise
-        except Exception as err:  # rosbags raises several error types for a damaged bag
+        except Exception as err:  # rosbags raises several error types (even FileNotFoundError for a dir without metadata.yaml)
             raise ValueError(f"cannot open bag {self.path}: {err}") from err
 
     def __enter__(self) -> "BagReader":

@@ -1,0 +1,222 @@
+"""BagReader/BagWriter over MCAP directories, sqlite3 bags and lone .mcap files; g2sr-play end to end."""
+import os
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+from sensor_msgs.msg import CameraInfo
+
+from g2sr_ros.bagio import BagReader, BagWriter, msgtype_of
+from g2sr_ros.play import main as play_main
+from g2sr_ros.play import parse_remaps, resolve_msg_class
+from msg_adapters import camera_info_msg, color_to_image_msg, decode_color, matrix_to_pose_stamped, pose_to_matrix, stamp_to_ns
+
+RGB = np.random.default_rng(0).integers(0, 256, (8, 6, 3), dtype=np.uint8)
+K = np.array([[50.0, 0, 3], [0, 50, 4], [0, 0, 1]])
+T0 = 1_700_000_000_000_000_000
+
+
+def sample_messages(n=3):
+    """[(topic, rclpy msg, t_ns)] in time order."""
+    out = []
+    for i in range(n):
+        t = T0 + i * 100_000_000
+        T = np.eye(4)
+        T[0, 3] = i
+        out += [("/camera/color/image_raw", color_to_image_msg(RGB, t, "cam"), t),
+                ("/camera/color/camera_info", camera_info_msg(K, 6, 8, t, "cam"), t + 1),
+                ("/camera/pose", matrix_to_pose_stamped(T, t, "map"), t + 2)]
+    return out
+
+
+def write_mcap_dir(path, msgs):
+    with BagWriter(path) as w:
+        for topic, msg, t in msgs:
+            w.write(topic, msg, t)
+        return dict(w.counts)
+
+
+def check_contents(path, msgs):
+    with BagReader(path) as r:
+        assert r.topics() == {"/camera/color/image_raw": "sensor_msgs/msg/Image",
+                              "/camera/color/camera_info": "sensor_msgs/msg/CameraInfo",
+                              "/camera/pose": "geometry_msgs/msg/PoseStamped"}
+        got = list(r.messages())
+        assert r.decode_errors == 0 and r.read_error is None
+    assert [(t, ns) for t, _, ns, _ in got] == [(t, ns) for t, _, ns in msgs]
+    for (_, _, _, m), (_, ref, _) in zip(got, msgs):
+        assert stamp_to_ns(m.header.stamp) == stamp_to_ns(ref.header.stamp)
+        if hasattr(ref, "encoding"):
+            assert np.array_equal(decode_color(m), RGB)
+        elif hasattr(ref, "pose"):
+            np.testing.assert_array_equal(pose_to_matrix(m), pose_to_matrix(ref))
+
+
+def test_mcap_directory_round_trip(tmp_path):
+    msgs = sample_messages()
+    counts = write_mcap_dir(tmp_path / "bag", msgs)
+    assert counts == {"/camera/color/image_raw": 3, "/camera/color/camera_info": 3, "/camera/pose": 3}
+    assert (tmp_path / "bag" / "metadata.yaml").is_file()
+    check_contents(tmp_path / "bag", msgs)
+    with BagReader(tmp_path / "bag") as r:
+        only = [t for t, *_ in r.messages(["/camera/pose"])]
+        raw = list(r.raw_messages(["/camera/color/camera_info"]))
+    assert only == ["/camera/pose"] * 3
+    assert isinstance(raw[0][3], bytes)  # CDR as rclpy wrote it (padding bytes may differ: compare decoded)
+    assert deserialize_message(raw[0][3], CameraInfo) == msgs[1][1]
+
+
+def test_lone_mcap_file(tmp_path):
+    msgs = sample_messages(2)
+    write_mcap_dir(tmp_path / "bag", msgs)
+    lone = tmp_path / "lone.mcap"
+    shutil.copy(next((tmp_path / "bag").glob("*.mcap")), lone)
+    check_contents(lone, msgs)
+
+
+def test_foreign_mcap_written_by_mcap_ros2(tmp_path):
+    from mcap_ros2.writer import Writer as McapWriter
+
+    msgdef, _ = get_typestore(Stores.ROS2_JAZZY).generate_msgdef("geometry_msgs/msg/PoseStamped", ros_version=2)
+    path = tmp_path / "foreign.mcap"
+    with path.open("wb") as fh:
+        w = McapWriter(fh)
+        schema = w.register_msgdef("geometry_msgs/msg/PoseStamped", msgdef)
+        pose = {"header": {"stamp": {"sec": 5, "nanosec": 7}, "frame_id": "map"},
+                "pose": {"position": {"x": 1.0, "y": 2.0, "z": 3.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}}
+        w.write_message("/camera/pose", schema, pose, log_time=123, publish_time=123)
+        w.finish()
+    with BagReader(path) as r:
+        assert r.topics() == {"/camera/pose": "geometry_msgs/msg/PoseStamped"}
+        (topic, typ, t, m), = list(r.messages())
+    assert t == 123 and stamp_to_ns(m.header.stamp) == 5_000_000_007
+    np.testing.assert_array_equal(pose_to_matrix(m)[:3, 3], [1.0, 2.0, 3.0])
+
+
+def test_sqlite3_bag(tmp_path):
+    msgs = sample_messages(2)
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    path = tmp_path / "sqlite_bag"
+    with Writer(path, version=8, storage_plugin=StoragePlugin.SQLITE3) as w:
+        conns = {}
+        for topic, msg, t in msgs:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype_of(msg), typestore=ts)
+            w.write(conns[topic], t, serialize_message(msg))
+    assert list(path.glob("*.db3"))
+    check_contents(path, msgs)
+
+
+def test_missing_and_corrupt_bags(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope"):
+        BagReader(tmp_path / "nope")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(os.urandom(2000))
+    with pytest.raises(ValueError, match="junk.mcap"):
+        BagReader(junk)
+    bad_dir = tmp_path / "bad_dir"
+    bad_dir.mkdir()
+    (bad_dir / "metadata.yaml").write_text("rosbag2_bagfile_information: [unterminated\n")
+    with pytest.raises(ValueError, match="bad_dir"):
+        BagReader(bad_dir)
+    empty_dir = tmp_path / "empty_dir"
+    empty_dir.mkdir()
+    with pytest.raises(ValueError, match="empty_dir"):
+        BagReader(empty_dir)
+
+
+def test_truncated_message_is_counted_not_raised(tmp_path):
+    msgs = sample_messages(1)
+    path = tmp_path / "bag"
+    with BagWriter(path) as w:
+        for topic, msg, t in msgs:
+            w.write(topic, msg, t)
+        data = serialize_message(matrix_to_pose_stamped(np.eye(4), T0, "map"))
+        w.write_raw("/camera/pose", "geometry_msgs/msg/PoseStamped", data[:20], T0 + 10)
+        w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), T0 + 20, "map"), T0 + 20)
+    with BagReader(path) as r:
+        got = [(t, ns) for t, _, ns, _ in r.messages()]
+        assert r.decode_errors == 1
+    assert got == [(t, ns) for t, _, ns in msgs] + [("/camera/pose", T0 + 20)]
+
+
+def test_writer_never_destroys_user_data(tmp_path):
+    write_mcap_dir(tmp_path / "bag", sample_messages(1))
+    with pytest.raises(FileExistsError):
+        BagWriter(tmp_path / "bag")
+    BagWriter(tmp_path / "bag", overwrite=True).close()  # a bag may be replaced when asked
+    with BagReader(tmp_path / "bag") as r:
+        assert r.message_count() == 0
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "thesis.tex").write_text("do not delete")
+    with pytest.raises(FileExistsError, match="not a rosbag2 bag"):
+        BagWriter(precious, overwrite=True)
+    assert (precious / "thesis.tex").is_file()
+    with pytest.raises(ValueError, match="already carries"):
+        with BagWriter(tmp_path / "b2") as w:
+            w.write("/x", matrix_to_pose_stamped(np.eye(4), 0, "map"), 0)
+            w.write("/x", camera_info_msg(K, 6, 8, 0, "cam"), 1)
+
+
+def test_play_helpers():
+    from sensor_msgs.msg import Image
+
+    assert resolve_msg_class("sensor_msgs/msg/Image") is Image
+    with pytest.raises(ValueError, match="not available"):
+        resolve_msg_class("no_such_pkg/msg/Thing")
+    with pytest.raises(ValueError, match="pkg/msg/Name"):
+        resolve_msg_class("Image")
+    assert parse_remaps(["/a:=/b"]) == {"/a": "/b"}
+    with pytest.raises(ValueError, match="FROM:=TO"):
+        parse_remaps(["/a=/b"])
+
+
+def test_play_publishes_to_a_subscriber(tmp_path, monkeypatch, capsys):
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import Image
+
+    msgs = sample_messages(4)
+    write_mcap_dir(tmp_path / "bag", msgs)
+    domain = 100 + os.getpid() % 100  # a domain of our own: parallel test runs do not cross-talk
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node("play_test_sub", context=ctx)
+    images, poses = [], []
+    node.create_subscription(Image, "/remapped/image", images.append, 10)
+    node.create_subscription(PoseStamped, "/camera/pose", poses.append, 10)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    try:
+        t0 = time.monotonic()
+        rc = play_main([str(tmp_path / "bag"), "--rate", "2", "--start-delay", "1.5",
+                        "--topics", "/camera/color/image_raw", "/camera/pose",
+                        "--remap", "/camera/color/image_raw:=/remapped/image"])
+        elapsed = time.monotonic() - t0
+        deadline = time.monotonic() + 5
+        while (len(images) < 4 or len(poses) < 4) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        spinner.join(timeout=5)
+    assert rc == 0
+    assert len(images) == 4 and len(poses) == 4
+    assert np.array_equal(decode_color(images[2]), RGB)
+    assert [stamp_to_ns(p.header.stamp) for p in poses] == [T0 + i * 100_000_000 for i in range(4)]
+    assert elapsed >= 1.5 + 0.3 / 2 - 0.05  # 0.3 s of log time at rate 2
+    out = capsys.readouterr().out
+    assert "/remapped/image: 4" in out and "/camera/pose: 4" in out and "camera_info" not in out
