@@ -1,0 +1,214 @@
+"""g2sr-make-bag on tiny generated folders (both layouts) and the demo-bag writer."""
+import importlib.util
+import json
+import sys
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from g2sr_core.geometry import so3_exp
+from g2sr_ros.bagio import BagReader
+from g2sr_ros.demo_bag import BagFrame, main as demo_main, write_demo_bag, write_frames_to_bag
+from g2sr_ros.make_bag import DEFAULT_T0_S, TUM_INTRINSICS, main
+from msg_adapters import decode_color, decode_depth, intrinsics_from_camera_info, pose_to_matrix, stamp_to_ns
+from msg_adapters.pose import rotmat_to_quat_xyzw
+
+W, H = 32, 24
+K = np.array([[30.0, 0, 15.5], [0, 31.0, 11.5], [0, 0, 1]])
+TOPICS = ["/camera/color/image_raw", "/camera/color/camera_info", "/camera/pose", "/camera/depth/image_raw"]
+
+
+def image(i):
+    yy, xx = np.mgrid[0:H, 0:W]
+    return np.dstack([(xx * 8 + i) % 256, (yy * 10) % 256, np.full((H, W), 40 * i % 256)]).astype(np.uint8)
+
+
+def pose(i):
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(torch.tensor([0.1 * i, 0.2, -0.05 * i], dtype=torch.float64)).numpy()
+    T[:3, 3] = [0.1 * i, -0.2, 0.3]
+    return T
+
+
+def depth_mm(i):
+    d = (1000 + 50 * i + np.arange(W)[None, :] * 10 + np.zeros((H, 1))).astype(np.uint16)
+    d[0, 0], d[1, 1] = 0, 65535
+    return d
+
+
+def read_bag(path):
+    out = {t: [] for t in TOPICS}
+    with BagReader(path) as r:
+        for topic, _, t_ns, msg in r.messages():
+            out[topic].append((t_ns, msg))
+    return out
+
+
+@pytest.fixture
+def g2sr_folder(tmp_path):
+    root = tmp_path / "seq"
+    (root / "color").mkdir(parents=True)
+    (root / "depth").mkdir()
+    np.savetxt(root / "intrinsics.txt", K)
+    lines = []
+    for i in range(6):
+        T = pose(i)
+        if i == 2:
+            T[0, 0] = np.nan  # non-finite pose -> skipped
+        lines.append(" ".join(f"{v:.12f}" for v in T.reshape(-1)))
+        if i != 4:  # frame 4: missing colour image -> skipped
+            cv2.imwrite(str(root / "color" / f"{i:06d}.png"), cv2.cvtColor(image(i), cv2.COLOR_RGB2BGR))
+        if i != 5:  # frame 5: no depth -> kept without depth
+            cv2.imwrite(str(root / "depth" / f"{i:06d}.png"), depth_mm(i)[::2, ::2])  # half-resolution depth
+    (root / "poses.txt").write_text("\n".join(lines) + "\n")
+    (root / "meta.json").write_text(json.dumps({"depth_scale": 1000.0, "depth_invalid": [0, 65535], "fps": 20.0}))
+    return root
+
+
+def test_g2sr_layout(g2sr_folder, tmp_path, capsys):
+    out = tmp_path / "bag"
+    assert main([str(g2sr_folder), str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "g2sr layout, 6 frames selected, 4 written" in text
+    assert "skipped: missing or non-finite pose: 1" in text and "skipped: missing or unreadable image: 1" in text
+    assert "kept without depth: 1" in text
+    bag = read_bag(out)
+    kept = [0, 1, 3, 5]
+    t0 = int(DEFAULT_T0_S * 1e9)
+    stamps = [stamp_to_ns(m.header.stamp) for _, m in bag["/camera/color/image_raw"]]
+    assert stamps == [t0 + int(round(i * 1e9 / 20.0)) for i in kept]  # t0 + i/fps, gaps where frames were dropped
+    assert [t for t, _ in bag["/camera/color/image_raw"]] == stamps  # log time = header stamp
+    for (_, img), (_, info), (_, ps), i in zip(bag["/camera/color/image_raw"], bag["/camera/color/camera_info"], bag["/camera/pose"], kept):
+        assert img.encoding == "rgb8" and img.header.frame_id == "camera_color_optical_frame"
+        assert np.array_equal(decode_color(img), image(i))
+        Ki, w, h = intrinsics_from_camera_info(info)
+        np.testing.assert_allclose(Ki, K)
+        assert (w, h) == (W, H)
+        assert ps.header.frame_id == "map"
+        np.testing.assert_allclose(pose_to_matrix(ps), pose(i), atol=1e-9)
+    assert len(bag["/camera/depth/image_raw"]) == 3
+    d = decode_depth(bag["/camera/depth/image_raw"][1][1])
+    assert d.shape == (H, W)  # resized (nearest) to the colour size
+    assert np.isnan(d[0, 0])  # raw 0 is invalid
+    ref = depth_mm(1)[::2, ::2].repeat(2, 0).repeat(2, 1) / 1000.0
+    assert np.abs(d[2:, 2:] - ref[2:, 2:]).max() < 1e-6
+    assert main([str(g2sr_folder), str(out)]) == 2  # existing output, no --overwrite
+    assert "exists" in capsys.readouterr().err
+
+
+def test_invalid_depth_value_and_options(g2sr_folder, tmp_path, capsys):
+    out = tmp_path / "bag"
+    rc = main([str(g2sr_folder), str(out), "--compressed", "--stride", "3", "--max-frames", "1", "--fps", "2",
+               "--image-topic", "/cam/image/compressed", "--t0", "10"])
+    assert rc == 0
+    with BagReader(out) as r:
+        topics = r.topics()
+        msgs = list(r.messages())
+    assert topics["/cam/image/compressed"] == "sensor_msgs/msg/CompressedImage"
+    assert sum(t == "/cam/image/compressed" for t, *_ in msgs) == 1
+    img = next(m for t, _, _, m in msgs if t == "/cam/image/compressed")
+    assert stamp_to_ns(img.header.stamp) == 10_000_000_000
+    assert np.abs(decode_color(img).astype(int) - image(0)).mean() < 6
+    depth = decode_depth(next(m for t, _, _, m in msgs if t == "/camera/depth/image_raw"))
+    raw = depth_mm(0)[::2, ::2].repeat(2, 0).repeat(2, 1)
+    assert np.isnan(depth[raw == 65535]).all()  # meta.json depth_invalid
+    assert main([str(tmp_path / "nowhere"), str(tmp_path / "x")]) == 2
+
+
+@pytest.fixture
+def tum_folder(tmp_path):
+    root = tmp_path / "rgbd_dataset_freiburg2_desk"
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    rgb_lines, depth_lines, gt_lines = ["# color images"], ["# depth maps"], ["# timestamp tx ty tz qx qy qz qw"]
+    for i in range(4):
+        t = 100.0 + i / 30.0
+        cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), cv2.cvtColor(image(i), cv2.COLOR_RGB2BGR))
+        rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
+        cv2.imwrite(str(root / "depth" / f"{t + 0.004:.6f}.png"), (depth_mm(i).astype(np.uint32) * 5 % 65535).astype(np.uint16))
+        depth_lines.append(f"{t + 0.004:.6f} depth/{t + 0.004:.6f}.png")
+        if i != 3:  # frame 3 has no ground truth within 20 ms -> skipped
+            T = pose(i)
+            q = rotmat_to_quat_xyzw(T[:3, :3])
+            gt_lines.append(f"{t + 0.003:.4f} " + " ".join(f"{v:.9f}" for v in [*T[:3, 3], *q]))
+    gt_lines.append(f"{100.0 + 3 / 30 + 0.5:.4f} 0 0 0 0 0 0 1")
+    (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    (root / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
+    return root
+
+
+def test_tum_layout(tum_folder, tmp_path, capsys):
+    out = tmp_path / "tum_bag"
+    assert main([str(tum_folder), str(out), "--layout", "tum"]) == 0
+    text = capsys.readouterr().out
+    assert "tum layout, 4 frames selected, 3 written" in text and "skipped: missing or non-finite pose: 1" in text
+    bag = read_bag(out)
+    fx, fy, cx, cy = TUM_INTRINSICS["freiburg2"]
+    Ki, w, h = intrinsics_from_camera_info(bag["/camera/color/camera_info"][0][1])
+    np.testing.assert_allclose(Ki, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    for (_, ps), i in zip(bag["/camera/pose"], range(3)):
+        np.testing.assert_allclose(pose_to_matrix(ps), pose(i), atol=1e-6)
+    d = decode_depth(bag["/camera/depth/image_raw"][1][1])
+    raw = (depth_mm(1).astype(np.uint32) * 5 % 65535).astype(np.uint16)
+    ok = raw > 0
+    np.testing.assert_allclose(d[ok], raw[ok] / 5000.0, atol=5e-4)  # TUM depth scale 5000, stored as mm
+    assert main([str(tum_folder), str(tmp_path / "b2"), "--intrinsics", "100,101,15,11"]) == 0
+    Ki, _, _ = intrinsics_from_camera_info(read_bag(tmp_path / "b2")["/camera/color/camera_info"][0][1])
+    np.testing.assert_allclose(Ki, [[100, 0, 15], [0, 101, 11], [0, 0, 1]])
+    with pytest.raises(SystemExit):
+        main([str(tum_folder), str(tmp_path / "b3"), "--intrinsics", "1,2,3"])
+
+
+def stand_in_frames(n=3):
+    return [BagFrame(image(i), depth_mm(i).astype(np.float32) / 1000, K, pose(i), 5_000_000_000 + i * 100_000_000) for i in range(n)]
+
+
+def test_write_frames_to_bag(tmp_path):
+    frames = stand_in_frames()
+    frames[1].depth = None
+    counts = write_frames_to_bag(frames, tmp_path / "b")
+    assert counts == {TOPICS[0]: 3, TOPICS[1]: 3, TOPICS[2]: 3, TOPICS[3]: 2}
+    bag = read_bag(tmp_path / "b")
+    assert [t for t, _ in bag[TOPICS[0]]] == [f.stamp_ns for f in frames]
+    dep = bag[TOPICS[3]][0][1]
+    assert dep.encoding == "16UC1"
+    np.testing.assert_allclose(decode_depth(dep)[2:, 2:], frames[0].depth[2:, 2:], atol=1e-6)
+    write_frames_to_bag(frames, tmp_path / "c", compressed=True)
+    assert read_bag(tmp_path / "c")[TOPICS[0]][0][1].format.startswith("rgb8; jpeg")
+
+
+def test_write_demo_bag_through_the_generator_api(tmp_path, monkeypatch):
+    calls = []
+
+    def make_sequence(num_frames=60, width=512, height=384, fps=10.0, seed=0):
+        calls.append((num_frames, width, height, fps, seed))
+        return [types.SimpleNamespace(rgb=torch.from_numpy(f.rgb), depth=torch.from_numpy(f.depth), K=torch.from_numpy(f.K),
+                                      T_world_cam=torch.from_numpy(f.T_world_cam), stamp_ns=f.stamp_ns)
+                for f in stand_in_frames(num_frames)]
+
+    fake = types.ModuleType("g2sr_core.synthetic")
+    fake.make_sequence = make_sequence
+    monkeypatch.setitem(sys.modules, "g2sr_core.synthetic", fake)
+    assert demo_main([str(tmp_path / "demo"), "--frames", "2", "--width", "32", "--height", "24", "--seed", "3"]) == 0
+    assert calls == [(2, 32, 24, 10.0, 3)]
+    assert len(read_bag(tmp_path / "demo")[TOPICS[0]]) == 2
+    assert demo_main([str(tmp_path / "demo"), "--frames", "2"]) == 2  # exists
+    with pytest.raises(ValueError, match="frames"):
+        write_demo_bag(tmp_path / "x", frames=0)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("g2sr_core.synthetic") is None, reason="g2sr_core.synthetic not available yet")
+def test_real_demo_bag_is_deterministic(tmp_path):
+    a, b = write_demo_bag(tmp_path / "a", frames=2, width=64, height=48), write_demo_bag(tmp_path / "b", frames=2, width=64, height=48)
+    ba, bb = read_bag(a), read_bag(b)
+    for topic in TOPICS:
+        assert len(ba[topic]) == 2
+    for (ta, ma), (tb, mb) in zip(ba[TOPICS[0]], bb[TOPICS[0]]):
+        assert ta == tb and np.array_equal(decode_color(ma), decode_color(mb))
+    d = decode_depth(ba[TOPICS[3]][0][1])
+    assert d.shape == (48, 64) and np.isfinite(d).mean() > 0.5
