@@ -60,6 +60,7 @@ class NodeConfig:
     publish_depth: bool = True
     max_map_splats: int = 500_000
     map_drop_policy: str = "oldest"
+    map_period_s: float = 2.0
     mesh_enabled: bool = True
     mesh_period_s: float = 2.0
     mesh_block_size_m: float = 1.0
@@ -98,7 +99,7 @@ class NodeConfig:
         if self.window_size not in (2, 3):
             e.append(f"window_size must be 2 or 3, got {self.window_size}")
         positive("sync_timeout_s", "sync_warn_after_s", "pose_history_s", "pose_max_gap_s", "pose_wait_s", "fb_threshold_px",
-                 "mesh_period_s", "mesh_block_size_m", "tsdf_voxel_size_m", "tsdf_sdf_trunc_m", "tsdf_max_depth_m",
+                 "map_period_s", "mesh_period_s", "mesh_block_size_m", "tsdf_voxel_size_m", "tsdf_sdf_trunc_m", "tsdf_max_depth_m",
                  "diagnostics_period_s")
         positive("sync_slop_s", "pose_tolerance_s", "keyframe_min_translation_m", "keyframe_min_rotation_deg",
                  "tsdf_clear_radius_m", allow_zero=True)

@@ -1,0 +1,515 @@
+"""The ``g2sr`` mapping node: posed camera stream in, splats / depth / mesh out.
+
+Thin ROS layer (nvblox_ros style): subscription callbacks only pair, look up poses, decide keyframes,
+decode keyframes and enqueue windows; one worker thread reconstructs, renders, fuses and publishes.
+The maths lives in ``g2sr_core``; message conversion in ``msg_adapters``; the logic in the small
+modules next to this one (sync, pose_buffer, keyframes, map_store, node_config).
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, fields
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data,
+                       qos_profile_system_default)
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_srvs.srv import SetBool, Trigger
+from visualization_msgs.msg import MarkerArray
+
+from g2sr_core.types import Camera, Surfels
+from g2sr_ros.keyframes import Keyframe, KeyframeWindow
+from g2sr_ros.map_store import MapStore
+from g2sr_ros.node_config import READ_ONLY, RECONSTRUCTOR_FIELDS, TSDF_FIELDS, NodeConfig
+from g2sr_ros.pose_buffer import PoseBuffer
+from g2sr_ros.sync import ApproxTimeSync, Pair
+from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
+from msg_adapters.errors import MessageDecodeError
+from msg_adapters.image import decode_color, depth_to_image_msg
+from msg_adapters.markers import mesh_blocks_to_marker_array
+from msg_adapters.pointcloud import surfels_to_pointcloud2
+from msg_adapters.pose import pose_to_matrix
+from msg_adapters.time import stamp_to_ns
+
+HOUSEKEEPING_PERIOD_S = 0.1
+LATENCY_HISTORY = 200  # windows kept for the latency percentiles
+
+
+class ReconstructorLike(Protocol):
+    def reconstruct(self, images: Sequence[np.ndarray], cameras: Sequence[Camera]) -> Any: ...
+
+
+def build_reconstructor(config: NodeConfig) -> ReconstructorLike:
+    from g2sr_core.pipeline import Reconstructor  # heavy (torch models): only when a node is built
+
+    return Reconstructor(config.reconstructor_config())
+
+
+@dataclass(frozen=True)
+class _Info:
+    K: np.ndarray  # [3, 3]
+    width: int
+    height: int
+
+
+@dataclass
+class _Job:
+    window: list[Keyframe]
+    enqueued_s: float  # monotonic time the window's newest keyframe was enqueued
+
+
+_DESCRIPTIONS = {  # one line each; config/g2sr.yaml documents them in full
+    "image_transport": "raw (sensor_msgs/Image) or compressed (sensor_msgs/CompressedImage) on 'image'",
+    "pose_type": "pose (geometry_msgs/PoseStamped) or odometry (nav_msgs/Odometry) on 'pose'",
+    "T_pose_camera": "camera optical frame in the pose's child frame: x y z qx qy qz qw",
+    "input_qos": "sensor_data | reliable | system_default",
+    "window_size": "keyframes per reconstruction window: 2 or 3",
+}
+
+
+def _qos_in(config: NodeConfig) -> QoSProfile:
+    base = {"sensor_data": qos_profile_sensor_data, "system_default": qos_profile_system_default}.get(config.input_qos)
+    if base is None:
+        return QoSProfile(depth=config.input_qos_depth, reliability=ReliabilityPolicy.RELIABLE)
+    qos = QoSProfile(depth=config.input_qos_depth)
+    qos.reliability, qos.durability, qos.history = base.reliability, base.durability, base.history
+    return qos
+
+
+_QOS_OUT = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+_QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class G2srNode(Node):
+    """``reconstructor_factory`` builds the reconstruction step from the config (tests pass a double)."""
+
+    def __init__(self, *, reconstructor_factory: Callable[[NodeConfig], ReconstructorLike] = build_reconstructor, **node_kwargs) -> None:
+        super().__init__("g2sr", **node_kwargs)
+        for f in fields(NodeConfig):
+            default = NodeConfig().as_parameters()[f.name]
+            self.declare_parameter(
+                f.name, default, ParameterDescriptor(description=_DESCRIPTIONS.get(f.name, f.name), dynamic_typing=True)
+            )
+        values = {f.name: self.get_parameter(f.name).value for f in fields(NodeConfig)}
+        self.config = NodeConfig.from_mapping(values)  # ValueError with every reason: main() exits non-zero
+        self._factory = reconstructor_factory
+        self._reconstructor = reconstructor_factory(self.config)
+
+        self._lock = threading.Lock()  # front end: sync, poses, keyframes, counters
+        self._map_lock = threading.Lock()  # map store and TSDF (worker vs services)
+        self._cond = threading.Condition()
+        self.counts: Counter[str] = Counter()
+        self.drops: Counter[str] = Counter()
+        self._latencies_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
+        self._last_processing_ms = float("nan")
+        self._last_window_splats = 0
+        self._paused = False
+        self._last_image_stamp: int | None = None
+        self._pending: list[tuple[Pair, float]] = []  # paired frames waiting for a pose
+        self._queue: deque[_Job] = deque()
+        self._published_blocks: set[tuple[int, int, int]] = set()
+        self._mesh_dirty = self._map_dirty = False
+        self._last_mesh_s = self._last_map_s = 0.0
+        self._build_state(self.config)
+
+        cfg = self.config
+        qos_in = _qos_in(cfg)
+        image_type = CompressedImage if cfg.image_transport == "compressed" else Image
+        pose_type = Odometry if cfg.pose_type == "odometry" else PoseStamped
+        self._sub_image = self.create_subscription(image_type, "image", self._on_image, qos_in)
+        self._sub_info = self.create_subscription(CameraInfo, "camera_info", self._on_info, qos_in)
+        self._sub_pose = self.create_subscription(pose_type, "pose", self._on_pose, qos_in)
+        self.pub_splats = self.create_publisher(PointCloud2, "~/splats", _QOS_OUT)
+        self.pub_map = self.create_publisher(PointCloud2, "~/map_splats", _QOS_LATCHED)
+        self.pub_depth = self.create_publisher(Image, "~/depth", _QOS_OUT)
+        self.pub_depth_info = self.create_publisher(CameraInfo, "~/depth/camera_info", _QOS_OUT)
+        self.pub_mesh = self.create_publisher(MarkerArray, "~/mesh", _QOS_LATCHED)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        services = MutuallyExclusiveCallbackGroup()  # saving must not wait behind a burst of images
+        self.create_service(Trigger, "~/save", self._on_save, callback_group=services)
+        self.create_service(Trigger, "~/reset", self._on_reset, callback_group=services)
+        self.create_service(SetBool, "~/pause", self._on_pause, callback_group=services)
+        self.create_timer(HOUSEKEEPING_PERIOD_S, self._housekeeping)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._start_s = time.monotonic()  # after the slow imports: the 5-s stall warning counts from here
+        self._last_synced_s: float | None = None
+        self._last_warn_s = self._last_diag_s = self._start_s
+        self._rate_snapshot = (self._start_s, 0, 0)
+        self._stop = False
+        self._worker = threading.Thread(target=self._worker_loop, name="g2sr-worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"g2sr ready: image '{self._sub_image.topic_name}' ({cfg.image_transport}), camera_info "
+            f"'{self._sub_info.topic_name}', pose '{self._sub_pose.topic_name}' ({cfg.pose_type}), "
+            f"window {cfg.window_size}, detector {cfg.detector} on {cfg.device}"
+        )
+
+    # ------------------------------------------------------------------ state and parameters
+    def _build_state(self, cfg: NodeConfig) -> None:
+        from g2sr_core.tsdf import TsdfMap
+
+        self._sync: ApproxTimeSync[Any, _Info] = ApproxTimeSync(cfg.sync_slop_s, cfg.sync_timeout_s)
+        self._poses = PoseBuffer(cfg.pose_history_s, cfg.pose_tolerance_s, cfg.pose_max_gap_s)
+        self._keyframes = KeyframeWindow(cfg.keyframe_min_translation_m, cfg.keyframe_min_rotation_deg, cfg.window_size)
+        self._T_pose_cam = cfg.T_pose_camera_matrix()
+        self._map = MapStore(cfg.max_map_splats, cfg.map_drop_policy)
+        self._tsdf = TsdfMap(cfg.tsdf_config())
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        known = {f.name for f in fields(NodeConfig)}
+        changes = {p.name: p.value for p in params if p.name in known}
+        for name in changes:
+            if name in READ_ONLY and changes[name] != self.config.as_parameters()[name]:
+                return SetParametersResult(successful=False, reason=f"{name} is read-only at runtime: restart the node to change it")
+        try:
+            new = NodeConfig.from_mapping(changes, base=self.config)
+            rebuilt = self._factory(new) if RECONSTRUCTOR_FIELDS & changes.keys() else None
+        except (ValueError, FileNotFoundError, RuntimeError) as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        self._apply_config(new, rebuilt, changes.keys())
+        return SetParametersResult(successful=True)
+
+    def _apply_config(self, new: NodeConfig, reconstructor: ReconstructorLike | None, changed) -> None:
+        from g2sr_core.tsdf import TsdfMap
+
+        with self._lock:
+            self.config = new
+            self._sync.slop_ns, self._sync.timeout_s = int(new.sync_slop_s * 1e9), new.sync_timeout_s
+            self._poses = PoseBuffer(new.pose_history_s, new.pose_tolerance_s, new.pose_max_gap_s) if {
+                "pose_history_s", "pose_tolerance_s", "pose_max_gap_s"} & set(changed) else self._poses
+            self._T_pose_cam = new.T_pose_camera_matrix()
+            if {"keyframe_min_translation_m", "keyframe_min_rotation_deg", "window_size"} & set(changed):
+                self._keyframes = KeyframeWindow(new.keyframe_min_translation_m, new.keyframe_min_rotation_deg, new.window_size)
+        with self._map_lock:
+            if reconstructor is not None:
+                self._reconstructor = reconstructor
+            self._map.max_splats, self._map.drop_policy = new.max_map_splats, new.map_drop_policy
+            if TSDF_FIELDS & set(changed):
+                self._tsdf = TsdfMap(new.tsdf_config())  # a new voxel grid: the old mesh is gone
+                self._mesh_dirty = True
+        self.get_logger().info(f"parameters updated: {', '.join(sorted(changed))}")
+
+    # ------------------------------------------------------------------ input callbacks
+    def _on_image(self, msg) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.counts["image"] += 1
+            if self._paused:
+                self.counts["paused_frames"] += 1
+                return
+            try:
+                stamp = stamp_to_ns(msg.header.stamp)
+            except MessageDecodeError:
+                self.drops["bad_stamp"] += 1
+                return
+            if self._last_image_stamp is not None and stamp < self._last_image_stamp - self._poses.history_ns:
+                # time jumped far back (a bag restarted, sim time reset): start the stream over
+                self.get_logger().warning("image stamps jumped back: restarting synchronisation and keyframes")
+                self.counts["time_jumps"] += 1
+                self._sync.clear()
+                self._pending.clear()
+                self._poses.clear()
+                self._keyframes.reset()
+            self._last_image_stamp = stamp
+            self._pending.extend((p, now) for p in self._sync.add_image(stamp, msg, now))
+            self._process_pending(now)
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.counts["camera_info"] += 1
+            try:
+                K, w, h = intrinsics_from_camera_info(msg)
+                stamp = stamp_to_ns(msg.header.stamp)
+            except MessageDecodeError as err:
+                self.drops["camera_info_invalid"] += 1
+                self.get_logger().warning(f"camera_info dropped: {err}", throttle_duration_sec=5.0)
+                return
+            self._pending.extend((p, now) for p in self._sync.add_info(stamp, _Info(K, w, h), now))
+            self._process_pending(now)
+
+    def _on_pose(self, msg) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.counts["pose"] += 1
+            try:
+                T_world_pose = pose_to_matrix(msg)
+                stamp = stamp_to_ns(msg.header.stamp)
+            except MessageDecodeError as err:
+                self.drops["pose_invalid"] += 1
+                self.get_logger().warning(f"pose dropped: {err}", throttle_duration_sec=5.0)
+                return
+            status = self._poses.add(stamp, T_world_pose @ self._T_pose_cam)
+            if status in ("nan", "not_rigid"):
+                self.drops["pose_invalid"] += 1
+                return
+            if status == "time_jump":
+                self.counts["time_jumps"] += 1
+            self._process_pending(now)
+
+    def _process_pending(self, now: float) -> None:
+        """Frames that got image + camera_info: interpolate their pose, or wait, or drop (lock held)."""
+        keep: list[tuple[Pair, float]] = []
+        for pair, received in sorted(self._pending, key=lambda e: e[0].stamp_ns):
+            look = self._poses.lookup(pair.stamp_ns)
+            if look.status == "ok":
+                self._on_synced_frame(pair, look.T_world_cam)
+            elif look.status == "wait" and now - received <= self.config.pose_wait_s:
+                keep.append((pair, received))
+            else:
+                self.drops["pose_timeout" if look.status == "wait" else f"pose_{look.status}"] += 1
+        self._pending = keep[-self._sync.max_queue:]
+        self.drops["pose_timeout"] += len(keep) - len(self._pending)
+
+    def _on_synced_frame(self, pair: Pair, T_world_cam: np.ndarray) -> None:
+        self.counts["synced"] += 1
+        self._last_synced_s = time.monotonic()
+        decision = self._keyframes.decide(pair.stamp_ns, T_world_cam)
+        if decision != "keyframe":
+            if decision == "stamp_backwards":
+                self.drops["stamp_backwards"] += 1
+            else:
+                self.counts["no_motion"] += 1
+            return
+        info: _Info = pair.info
+        try:
+            rgb = decode_color(pair.image)
+        except MessageDecodeError as err:
+            self.drops["image_decode"] += 1
+            self.get_logger().warning(f"image dropped: {err}", throttle_duration_sec=5.0)
+            return
+        if rgb.shape[:2] != (info.height, info.width):
+            self.drops["size_mismatch"] += 1
+            self.get_logger().warning(
+                f"image dropped: it is {rgb.shape[1]}x{rgb.shape[0]} but its camera_info says {info.width}x{info.height}",
+                throttle_duration_sec=5.0,
+            )
+            return
+        self.counts["keyframes"] += 1
+        window = self._keyframes.add(Keyframe(pair.stamp_ns, rgb, info.K, T_world_cam, pair.image.header.frame_id))
+        if window is not None:
+            self._enqueue(_Job(window, time.monotonic()))
+
+    def _enqueue(self, job: _Job) -> None:
+        with self._cond:
+            self._queue.append(job)
+            while len(self._queue) > self.config.queue_size:
+                self._queue.popleft()  # under overload the freshest window matters most
+                self.drops["queue_overflow"] += 1
+            self._cond.notify()
+
+    # ------------------------------------------------------------------ worker
+    def _worker_loop(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._stop or bool(self._queue), timeout=HOUSEKEEPING_PERIOD_S)
+                if self._stop:
+                    return
+                job = self._queue.popleft() if self._queue else None
+            try:
+                if job is not None:
+                    self._run_window(job)
+                self._publish_maps_if_due()
+            except Exception as err:  # noqa: BLE001 - the worker must outlive any bad window
+                self.drops["reconstruction_error"] += 1
+                self.get_logger().error(f"window failed: {type(err).__name__}: {err}", throttle_duration_sec=5.0)
+
+    def _run_window(self, job: _Job) -> None:
+        from g2sr_core.render import render_surfels
+
+        t0 = time.monotonic()
+        window = job.window
+        cams = [Camera(torch.as_tensor(k.K, dtype=torch.float32), torch.as_tensor(k.T_world_cam, dtype=torch.float32),
+                       k.rgb.shape[1], k.rgb.shape[0]) for k in window]
+        try:
+            recon = self._reconstructor.reconstruct([k.rgb for k in window], cams)
+        except ValueError as err:
+            self.drops["reconstruction_error"] += 1
+            self.get_logger().warning(f"window dropped: {err}", throttle_duration_sec=5.0)
+            return
+        surfels: Surfels = recon.surfels.only_valid().to("cpu")
+        ref, cfg = window[0], self.config
+        self.pub_splats.publish(surfels_to_pointcloud2(surfels, ref.stamp_ns, cfg.world_frame))
+        depth = render_surfels(cams[0], surfels).depth.cpu().numpy().astype(np.float32)  # [H, W] NaN where empty
+        if cfg.publish_depth:
+            h, w = depth.shape
+            self.pub_depth.publish(depth_to_image_msg(depth, ref.stamp_ns, ref.frame_id, "32FC1"))
+            self.pub_depth_info.publish(camera_info_msg(ref.K, w, h, ref.stamp_ns, ref.frame_id))
+        with self._map_lock:
+            self._map.add(surfels, cams[-1].center)
+            self._map_dirty = True
+            if cfg.mesh_enabled:
+                self._tsdf.integrate(depth, ref.rgb, ref.K, ref.T_world_cam)
+                self._mesh_dirty = True
+        done = time.monotonic()
+        with self._lock:
+            self.counts["windows"] += 1
+            self._last_processing_ms = 1e3 * (done - t0)
+            self._latencies_ms.append(1e3 * (done - job.enqueued_s))
+            self._last_window_splats = len(surfels)
+
+    def _publish_maps_if_due(self, force: bool = False) -> None:
+        now, cfg = time.monotonic(), self.config
+        stamp = self.get_clock().now().nanoseconds
+        with self._map_lock:
+            if self._map_dirty and (force or now - self._last_map_s >= cfg.map_period_s):
+                self.pub_map.publish(surfels_to_pointcloud2(self._map.surfels(), stamp, cfg.world_frame))
+                self._map_dirty, self._last_map_s = False, now
+            if self._mesh_dirty and (force or now - self._last_mesh_s >= cfg.mesh_period_s):
+                blocks = self._tsdf.mesh_blocks(cfg.mesh_block_size_m, cfg.max_triangles) if cfg.mesh_enabled else {}
+                removed = self._published_blocks - blocks.keys()
+                self.pub_mesh.publish(mesh_blocks_to_marker_array(blocks, removed, stamp, cfg.world_frame))
+                self._published_blocks = set(blocks)
+                self._mesh_dirty, self._last_mesh_s = False, now
+
+    # ------------------------------------------------------------------ services
+    def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        import open3d as o3d
+
+        from g2sr_core.ply import write_splat_ply
+
+        out = Path(self.config.output_dir).expanduser()
+        tag = datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            with self._map_lock:
+                surfels = self._map.surfels()
+                mesh = self._tsdf.extract_mesh()
+            splat_path = write_splat_ply(out / f"g2sr_splats_{tag}.ply", surfels)
+            mesh_path = out / f"g2sr_mesh_{tag}.ply"
+            if not o3d.io.write_triangle_mesh(str(mesh_path), mesh):
+                raise OSError(f"Open3D could not write {mesh_path}")
+        except OSError as err:
+            response.success, response.message = False, f"save failed: {err}"
+            return response
+        response.success = True
+        response.message = f"{splat_path} ({len(surfels)} splats); {mesh_path} ({len(mesh.triangles)} triangles)"
+        self.get_logger().info(f"saved {response.message}")
+        return response
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        with self._cond:
+            self.drops["reset_discarded"] += len(self._queue)
+            self._queue.clear()
+        with self._lock:
+            self._sync.clear()
+            self._pending.clear()
+            self._keyframes.reset()
+        with self._map_lock:
+            self._map.reset()
+            self._tsdf.reset()
+            self._map_dirty = self._mesh_dirty = True
+        self._publish_maps_if_due(force=True)  # subscribers see the empty map and the mesh DELETEs now
+        response.success, response.message = True, "map, mesh and keyframes cleared"
+        return response
+
+    def _on_pause(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        with self._lock:
+            self._paused = bool(request.data)
+            if self._paused:
+                self._pending.clear()
+                self._sync.clear()
+        response.success, response.message = True, "paused" if request.data else "resumed"
+        return response
+
+    # ------------------------------------------------------------------ housekeeping and diagnostics
+    def _housekeeping(self) -> None:
+        now = time.monotonic()
+        cfg = self.config
+        with self._lock:
+            self._sync.expire(now)
+            self._process_pending(now)
+            since = now - (self._last_synced_s if self._last_synced_s is not None else self._start_s)
+            stalled = since >= cfg.sync_warn_after_s and not self._paused
+            if stalled and now - self._last_warn_s >= cfg.sync_warn_after_s:
+                self._last_warn_s = now
+                self.get_logger().warning(
+                    f"no synchronized frame for {since:.1f} s: received {self.counts['image']} on "
+                    f"'{self._sub_image.topic_name}', {self.counts['camera_info']} on '{self._sub_info.topic_name}', "
+                    f"{self.counts['pose']} on '{self._sub_pose.topic_name}'; drops {dict(self._all_drops())}"
+                )
+        if now - self._last_diag_s >= cfg.diagnostics_period_s:
+            self._last_diag_s = now
+            self.pub_diag.publish(self._diagnostics(now, stalled))
+
+    def _all_drops(self) -> Counter[str]:
+        return self.drops + self._sync.drops
+
+    def _diagnostics(self, now: float, stalled: bool) -> DiagnosticArray:
+        with self._lock:
+            t_prev, img_prev, win_prev = self._rate_snapshot
+            dt = max(now - t_prev, 1e-9)
+            self._rate_snapshot = (now, self.counts["image"], self.counts["windows"])
+            lat = np.array(self._latencies_ms) if self._latencies_ms else np.array([np.nan])
+            drops = self._all_drops()
+            values = {
+                "images_received": self.counts["image"], "camera_infos_received": self.counts["camera_info"],
+                "poses_received": self.counts["pose"], "frames_synced": self.counts["synced"],
+                "frames_no_motion": self.counts["no_motion"], "keyframes": self.counts["keyframes"],
+                "windows_reconstructed": self.counts["windows"],
+                "image_rate_hz": f"{(self.counts['image'] - img_prev) / dt:.2f}",
+                "window_rate_hz": f"{(self.counts['windows'] - win_prev) / dt:.2f}",
+                "queue_depth": len(self._queue), "queue_size": self.config.queue_size,
+                "latency_ms_last": f"{lat[-1]:.1f}", "latency_ms_p50": f"{np.percentile(lat, 50):.1f}",
+                "latency_ms_p95": f"{np.percentile(lat, 95):.1f}", "processing_ms_last": f"{self._last_processing_ms:.1f}",
+                "window_splats": self._last_window_splats, "map_splats": len(self._map),
+                "map_splats_dropped": self._map.dropped_total, "paused": self._paused,
+                "drops_total": sum(drops.values()),
+                **{f"drop_{reason}": n for reason, n in sorted(drops.items())},
+            }
+        level = DiagnosticStatus.WARN if stalled else DiagnosticStatus.OK
+        message = "no synchronized frames" if stalled else ("paused" if values["paused"] else "mapping")
+        status = DiagnosticStatus(level=level, name="g2sr: mapping", message=message, hardware_id=self.get_name(),
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        return msg
+
+    def destroy_node(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._worker.is_alive():
+            self._worker.join(timeout=30.0)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    try:
+        node = G2srNode()
+    except (ValueError, FileNotFoundError) as err:  # bad parameters, missing detector weights
+        print(f"g2sr: invalid configuration: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

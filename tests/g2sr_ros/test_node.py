@@ -1,0 +1,330 @@
+"""The g2sr node in-process over real DDS: a synthetic posed stream in, splats / depth / mesh out."""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+os.environ["ROS_DOMAIN_ID"] = str(101 + os.getpid() % 100)  # no cross-talk with other test runs
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+import rclpy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from rcl_interfaces.srv import SetParameters  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
+from std_srvs.srv import SetBool, Trigger  # noqa: E402
+from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
+
+from g2sr_core.ply import read_splat_ply  # noqa: E402
+from g2sr_ros.node import G2srNode, build_reconstructor  # noqa: E402
+from msg_adapters.camera_info import camera_info_msg  # noqa: E402
+from msg_adapters.image import color_to_image_msg  # noqa: E402
+from msg_adapters.pointcloud import SPLAT_FIELDS, pointcloud2_to_array  # noqa: E402
+from msg_adapters.pose import matrix_to_pose_stamped  # noqa: E402
+from msg_adapters.time import stamp_to_ns  # noqa: E402
+
+W, H, FPS = 128, 96, 10.0
+FAST = {  # small, cheap reconstruction: the grid detector with coarse blocks
+    "detector": "grid", "block_size": 16, "splats_per_block": 1, "input_qos": "reliable",
+    "keyframe_min_translation_m": 0.1, "keyframe_min_rotation_deg": 30.0, "mesh_period_s": 0.2, "map_period_s": 0.2,
+}
+
+
+@dataclass
+class Frame:
+    rgb: np.ndarray  # [H, W, 3] uint8
+    depth: np.ndarray  # [H, W] metres
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    stamp_ns: int
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[Frame]:
+    from g2sr_core.synthetic import make_sequence
+
+    return [Frame(np.asarray(f.rgb), np.asarray(f.depth), np.asarray(f.K, dtype=np.float64),
+                  np.asarray(f.T_world_cam, dtype=np.float64), int(f.stamp_ns))
+            for f in make_sequence(num_frames=8, width=W, height=H, fps=FPS, seed=3)]
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    context = Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.shutdown(context=context)
+
+
+class Rig:
+    """The node under test plus a peer node that feeds it and records what it publishes."""
+
+    def __init__(self, ctx: Context, params: dict, factory=build_reconstructor):
+        overrides = [Parameter(k, value=v) for k, v in {**FAST, **params}.items()]
+        self.node = G2srNode(context=ctx, parameter_overrides=overrides, reconstructor_factory=factory)
+        self.peer = Node("g2sr_test_peer", context=ctx)
+        q = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.pub_image = self.peer.create_publisher(Image, "image", q)
+        self.pub_info = self.peer.create_publisher(CameraInfo, "camera_info", q)
+        self.pub_pose = self.peer.create_publisher(PoseStamped, "pose", q)
+        self.got: dict[str, list] = {k: [] for k in ("splats", "depth", "depth_info", "mesh", "map", "diag")}
+        self._lock = threading.Lock()
+        for key, typ, topic, qos in (("splats", PointCloud2, "/g2sr/splats", q), ("depth", Image, "/g2sr/depth", q),
+                                     ("depth_info", CameraInfo, "/g2sr/depth/camera_info", q),
+                                     ("mesh", MarkerArray, "/g2sr/mesh", latched), ("map", PointCloud2, "/g2sr/map_splats", latched),
+                                     ("diag", DiagnosticArray, "/diagnostics", q)):
+            self.peer.create_subscription(typ, topic, lambda m, k=key: self._record(k, m), qos)
+        self.executor = MultiThreadedExecutor(num_threads=3, context=ctx)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.peer)
+        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spin.start()
+        self.wait(lambda: all(p.get_subscription_count() > 0 for p in (self.pub_image, self.pub_info, self.pub_pose)), 10)
+
+    def _record(self, key, msg):
+        with self._lock:
+            self.got[key].append(msg)
+
+    def wait(self, cond, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if cond():
+                return True
+            time.sleep(0.05)
+        return cond()
+
+    def send(self, f: Frame, image: Image | None = None, info: CameraInfo | None = None, pose: PoseStamped | None = None,
+             frame_id: str = "cam_optical"):
+        self.pub_pose.publish(pose or matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
+        self.pub_info.publish(info or camera_info_msg(f.K, W, H, f.stamp_ns, frame_id))
+        self.pub_image.publish(image or color_to_image_msg(f.rgb, f.stamp_ns, frame_id))
+
+    def call(self, srv_type, name: str, request, timeout: float = 30.0):
+        client = self.peer.create_client(srv_type, name)
+        assert client.wait_for_service(timeout_sec=10.0), name
+        future = client.call_async(request)
+        assert self.wait(future.done, timeout), f"{name} did not answer"
+        return future.result()
+
+    def diag(self, cond=lambda d: True) -> dict[str, str]:
+        """The latest /diagnostics values once they satisfy ``cond`` (they are published once a second)."""
+        last = lambda: {kv.key: kv.value for kv in self.got["diag"][-1].status[0].values} if self.got["diag"] else None  # noqa: E731
+        assert self.wait(lambda: last() is not None and cond(last()), 5.0), last()
+        return last()
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.peer.destroy_node()
+        self._spin.join(timeout=5.0)
+
+
+@pytest.fixture
+def rig_factory(ctx):
+    rigs = []
+
+    def make(params: dict | None = None, factory=build_reconstructor) -> Rig:
+        rigs.append(Rig(ctx, params or {}, factory))
+        return rigs[-1]
+
+    yield make
+    for r in rigs:
+        r.close()
+
+
+def keyframe_subset(frames: list[Frame], step: float) -> list[Frame]:
+    """Frames the node will take as keyframes (moved >= step since the previous one)."""
+    out = [frames[0]]
+    for f in frames[1:]:
+        if np.linalg.norm(f.T_world_cam[:3, 3] - out[-1].T_world_cam[:3, 3]) >= step:
+            out.append(f)
+    return out
+
+
+def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
+    rig = rig_factory({"output_dir": str(tmp_path)})
+    for f in frames:
+        rig.send(f)
+        time.sleep(0.02)
+    kfs = keyframe_subset(frames, FAST["keyframe_min_translation_m"])
+    n_windows = len(kfs) - 1
+    assert n_windows >= 2, "the synthetic camera must move enough for two windows"
+    assert rig.wait(lambda: len(rig.got["splats"]) >= 1 and len(rig.got["depth"]) >= 1, 60.0)
+
+    # splats: world frame, reference keyframe stamp, 3DGS field order plus rgb, positions on the surface
+    cloud = rig.got["splats"][0]
+    ref = next(f for f in kfs if f.stamp_ns == stamp_to_ns(cloud.header.stamp))
+    assert ref is kfs[0]
+    assert cloud.header.frame_id == "map"
+    assert [f.name for f in cloud.fields] == SPLAT_FIELDS
+    pts = pointcloud2_to_array(cloud)
+    assert len(pts) > 20
+    X = np.stack([pts["x"], pts["y"], pts["z"]], -1).astype(np.float64)
+    Xc = X @ ref.T_world_cam[:3, :3] + (-ref.T_world_cam[:3, :3].T @ ref.T_world_cam[:3, 3])  # world -> camera
+    uv = Xc[:, :2] / Xc[:, 2:] * ref.K[[0, 1], [0, 1]] + ref.K[:2, 2]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1) & (Xc[:, 2] > 0)
+    assert inside.mean() > 0.95
+    gt = ref.depth[np.round(uv[inside, 1]).astype(int), np.round(uv[inside, 0]).astype(int)]
+    err = np.abs(Xc[inside, 2] - gt) / gt
+    assert np.median(err) < 0.03 and np.mean(err < 0.1) > 0.9
+
+    # depth: 32FC1 at the reference keyframe's optical frame and stamp, metres, NaN where empty
+    depth_msg = rig.got["depth"][0]
+    assert depth_msg.encoding == "32FC1" and depth_msg.header.frame_id == "cam_optical"
+    assert stamp_to_ns(depth_msg.header.stamp) == ref.stamp_ns and (depth_msg.width, depth_msg.height) == (W, H)
+    depth = np.frombuffer(bytes(depth_msg.data), dtype="<f4").reshape(H, W)
+    ok = np.isfinite(depth)
+    assert 0.2 < ok.mean() and np.median(np.abs(depth[ok] - ref.depth[ok]) / ref.depth[ok]) < 0.05
+    assert rig.wait(lambda: len(rig.got["depth_info"]) >= 1, 5.0)
+    info = rig.got["depth_info"][0]
+    assert info.header.frame_id == "cam_optical" and stamp_to_ns(info.header.stamp) == ref.stamp_ns
+    np.testing.assert_allclose(np.asarray(info.k).reshape(3, 3), ref.K)
+
+    # every window arrives; the mesh and the map follow
+    assert rig.wait(lambda: len(rig.got["splats"]) >= n_windows, 90.0)
+    assert [stamp_to_ns(c.header.stamp) for c in rig.got["splats"]] == [f.stamp_ns for f in kfs[:-1]]
+    assert rig.wait(lambda: bool(rig.got["mesh"]) and bool(rig.got["map"]), 20.0)
+    markers = rig.got["mesh"][-1].markers
+    assert markers and all(m.type == Marker.TRIANGLE_LIST and m.header.frame_id == "map" for m in markers)
+    assert all(len(m.points) % 3 == 0 and len(m.points) == len(m.colors) for m in markers)
+    corners = np.array([[p.x, p.y, p.z] for m in markers for p in m.points[:300]])
+    cc = corners @ ref.T_world_cam[:3, :3] + (-ref.T_world_cam[:3, :3].T @ ref.T_world_cam[:3, 3])
+    uvm = cc[:, :2] / cc[:, 2:] * ref.K[[0, 1], [0, 1]] + ref.K[:2, 2]
+    vis = (uvm[:, 0] >= 0) & (uvm[:, 0] <= W - 1) & (uvm[:, 1] >= 0) & (uvm[:, 1] <= H - 1)
+    gtm = ref.depth[np.round(uvm[vis, 1]).astype(int), np.round(uvm[vis, 0]).astype(int)]
+    assert vis.sum() > 10 and np.median(np.abs(cc[vis, 2] - gtm)) < 0.1
+    assert rig.wait(lambda: len(pointcloud2_to_array(rig.got["map"][-1])) >= len(pts), 10.0)
+
+    d = rig.diag(lambda d: int(d["windows_reconstructed"]) == n_windows)
+    assert int(d["windows_reconstructed"]) == n_windows and int(d["keyframes"]) == len(kfs)
+    assert float(d["latency_ms_p50"]) > 0 and d["drops_total"] == "0"
+
+    # services: save writes both PLYs and names them; pause stops intake; reset empties the map
+    res = rig.call(Trigger, "/g2sr/save", Trigger.Request())
+    assert res.success, res.message
+    splat_ply = next(p for p in tmp_path.glob("g2sr_splats_*.ply"))
+    mesh_ply = next(p for p in tmp_path.glob("g2sr_mesh_*.ply"))
+    assert str(splat_ply) in res.message and str(mesh_ply) in res.message
+    assert len(read_splat_ply(splat_ply)) == len(rig.node._map) > 0 and mesh_ply.stat().st_size > 1000
+
+    assert rig.call(SetBool, "/g2sr/pause", SetBool.Request(data=True)).success
+    before = rig.node.counts["synced"]
+    rig.send(frames[-1])
+    assert rig.wait(lambda: rig.node.counts["paused_frames"] >= 1, 5.0) and rig.node.counts["synced"] == before
+    assert rig.call(SetBool, "/g2sr/pause", SetBool.Request(data=False)).message == "resumed"
+
+    n_mesh = len(rig.got["mesh"])
+    assert rig.call(Trigger, "/g2sr/reset", Trigger.Request()).success
+    assert len(rig.node._map) == 0
+    assert rig.wait(lambda: len(rig.got["mesh"]) > n_mesh, 5.0)
+    assert all(m.action == Marker.DELETE for m in rig.got["mesh"][-1].markers)
+    assert rig.wait(lambda: len(pointcloud2_to_array(rig.got["map"][-1])) == 0, 5.0)
+
+
+def test_parameters_validated_at_runtime(rig_factory, frames):
+    rig = rig_factory()
+    client = rig.peer.create_client(SetParameters, "/g2sr/set_parameters")
+    assert client.wait_for_service(timeout_sec=10.0)
+
+    def set_params(**kv):
+        req = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in kv.items()])
+        fut = client.call_async(req)
+        assert rig.wait(fut.done, 20.0)
+        return fut.result().results[0]
+
+    bad = set_params(window_size=7)
+    assert not bad.successful and "window_size must be 2 or 3" in bad.reason
+    bad = set_params(sync_slop_s="wide")
+    assert not bad.successful and "double" in bad.reason
+    bad = set_params(image_transport="compressed")
+    assert not bad.successful and "read-only" in bad.reason
+    assert rig.node.get_parameter("window_size").value == 2
+    ok = set_params(keyframe_min_translation_m=0.2)
+    assert ok.successful and rig.node.config.keyframe_min_translation_m == 0.2
+
+
+def test_bad_start_up_parameter_is_a_clear_error(ctx):
+    with pytest.raises(ValueError, match="window_size must be 2 or 3"):
+        G2srNode(context=ctx, parameter_overrides=[Parameter("window_size", value=9)], reconstructor_factory=lambda c: None)
+
+
+def test_bad_input_is_counted_and_the_node_survives(rig_factory, frames):
+    rig = rig_factory({"sync_timeout_s": 0.3, "pose_wait_s": 0.3})
+    f0, f1 = frames[0], frames[-1]
+    # wrong encoding
+    bad_enc = color_to_image_msg(f0.rgb, f0.stamp_ns, "cam_optical")
+    bad_enc.encoding = "yuv422_yuy2"
+    rig.send(f0, image=bad_enc)
+    assert rig.wait(lambda: rig.node.drops["image_decode"] == 1, 5.0)
+    # image of the wrong size for its camera_info
+    rig.send(f0, info=camera_info_msg(f0.K, W * 2, H, f0.stamp_ns, "cam_optical"))
+    assert rig.wait(lambda: rig.node.drops["size_mismatch"] == 1, 5.0)
+    # missing camera_info: the image times out unpaired
+    rig.pub_pose.publish(matrix_to_pose_stamped(f0.T_world_cam, f0.stamp_ns + 1000, "map"))
+    rig.pub_image.publish(color_to_image_msg(f0.rgb, f0.stamp_ns + 1000, "cam_optical"))
+    assert rig.wait(lambda: rig.node._sync.drops["image_unpaired"] >= 1, 5.0)
+    # NaN and non-unit quaternions
+    nan_pose = matrix_to_pose_stamped(f0.T_world_cam, f0.stamp_ns, "map")
+    nan_pose.pose.orientation.x = float("nan")
+    rig.pub_pose.publish(nan_pose)
+    long_pose = matrix_to_pose_stamped(f0.T_world_cam, f0.stamp_ns, "map")
+    long_pose.pose.orientation.w = 3.0
+    rig.pub_pose.publish(long_pose)
+    assert rig.wait(lambda: rig.node.drops["pose_invalid"] == 2, 5.0)
+    # no motion at all: a keyframe, then the same pose again and again, never a window
+    for k in range(5):
+        g = Frame(f0.rgb, f0.depth, f0.K, f0.T_world_cam, f0.stamp_ns + (k + 1) * 100_000_000)
+        rig.send(g)
+    assert rig.wait(lambda: rig.node.counts["no_motion"] >= 4, 5.0)
+    assert rig.node.counts["windows"] == 0 and not rig.node._queue
+    # stamps going backwards (a little: out of order, not a restart)
+    g = Frame(f1.rgb, f1.depth, f1.K, f1.T_world_cam, f0.stamp_ns + 50_000_000)
+    rig.pub_pose.publish(matrix_to_pose_stamped(f1.T_world_cam, g.stamp_ns - 1, "map"))
+    rig.send(g)
+    assert rig.wait(lambda: rig.node.drops["stamp_backwards"] >= 1, 5.0)
+    d = rig.diag(lambda d: d.get("drop_stamp_backwards") == "1")
+    assert int(d["drops_total"]) >= 6 and d["drop_pose_invalid"] == "2"
+    assert rig.node._worker.is_alive()
+
+
+class SlowReconstructor:
+    """A worker slower than the stream (the real pipeline's surfels are not the point here)."""
+
+    def __init__(self, config):
+        self.calls = 0
+
+    def reconstruct(self, images, cameras):
+        from g2sr_core.types import Surfels
+
+        self.calls += 1
+        time.sleep(0.5)
+        return type("R", (), {"surfels": Surfels.empty(), "timings_ms": {}})()
+
+
+def test_flood_faster_than_the_worker_is_bounded_and_counted(rig_factory, frames):
+    rig = rig_factory({"queue_size": 1, "keyframe_min_translation_m": 0.001, "input_qos": "sensor_data", "mesh_enabled": False},
+                      factory=SlowReconstructor)
+    base = frames[0]
+    n = 30
+    for k in range(n):
+        T = base.T_world_cam.copy()
+        T[0, 3] += 0.01 * k
+        rig.send(Frame(base.rgb, base.depth, base.K, T, base.stamp_ns + k * 10_000_000))
+        time.sleep(0.005)
+    assert rig.wait(lambda: rig.node.counts["keyframes"] >= n // 2, 10.0)
+    windows = rig.node.counts["keyframes"] - 1
+    # every window either ran or was dropped, and counted
+    assert rig.wait(lambda: rig.node.counts["windows"] + rig.node.drops["queue_overflow"] == windows, 20.0)
+    assert rig.node.drops["queue_overflow"] > 0 and rig.node.counts["windows"] >= 1
+    assert rig.node._worker.is_alive()
