@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from g2sr_ros.demo_bag import COLOR_TOPIC, BagFrame, write_frames_to_bag
-from msg_adapters.pose import quat_xyzw_to_rotmat
+from msg_adapters.pose import ROTATION_TOL, quat_xyzw_to_rotmat
 
 DEFAULT_T0_S = 1_700_000_000.0  # a fixed epoch keeps the output deterministic
 TUM_DEPTH_SCALE = 5000.0
@@ -149,14 +149,14 @@ def _pose_ok(T: Optional[np.ndarray]) -> bool:
     if T is None or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
-    return bool(np.abs(R.T @ R - np.eye(3)).max() < 1e-3 and np.linalg.det(R) > 0 and np.allclose(T[3], [0, 0, 0, 1]))
+    return bool(np.abs(R.T @ R - np.eye(3)).max() <= ROTATION_TOL and np.linalg.det(R) > 0 and np.allclose(T[3], [0, 0, 0, 1]))
 
 
 def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, problems: Counter) -> Iterator[BagFrame]:
     """Load frames lazily, counting in ``problems`` the frames skipped (and those kept without depth) by reason."""
     for i, spec in enumerate(specs):
         if not _pose_ok(spec.T_world_cam):
-            problems["skipped: missing or non-finite pose"] += 1
+            problems["skipped: missing, non-finite or non-rotation pose"] += 1
             continue
         bgr = cv2.imread(str(spec.color), cv2.IMREAD_COLOR) if spec.color.is_file() else None
         if bgr is None:

@@ -72,13 +72,19 @@ def pose_to_matrix(msg) -> np.ndarray:
     return T
 
 
+ROTATION_TOL = 1e-2  # |RᵀR - I| beyond this is not a rotation; below it R is re-orthonormalised
+
+
 def _check_matrix(T) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
+    """Finite 4x4 with a (nearly) proper rotation -> copy whose rotation is the nearest exact one (SVD)."""
+    T = np.array(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"expected a finite 4x4 pose matrix, got shape {T.shape}")
     R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+    if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOL or np.linalg.det(R) < 0:
         raise ValueError("pose matrix rotation block is not a proper rotation")
+    U, _, Vt = np.linalg.svd(R)  # datasets such as 7-Scenes store slightly non-orthonormal rotations
+    T[:3, :3] = U @ Vt
     return T
 
 

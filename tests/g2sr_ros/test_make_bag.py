@@ -74,7 +74,7 @@ def test_g2sr_layout(g2sr_folder, tmp_path, capsys):
     assert main([str(g2sr_folder), str(out)]) == 0
     text = capsys.readouterr().out
     assert "g2sr layout, 6 frames selected, 4 written" in text
-    assert "skipped: missing or non-finite pose: 1" in text and "skipped: missing or unreadable image: 1" in text
+    assert "skipped: missing, non-finite or non-rotation pose: 1" in text and "skipped: missing or unreadable image: 1" in text
     assert "kept without depth: 1" in text
     bag = read_bag(out)
     kept = [0, 1, 3, 5]
@@ -146,7 +146,7 @@ def test_tum_layout(tum_folder, tmp_path, capsys):
     out = tmp_path / "tum_bag"
     assert main([str(tum_folder), str(out), "--layout", "tum"]) == 0
     text = capsys.readouterr().out
-    assert "tum layout, 4 frames selected, 3 written" in text and "skipped: missing or non-finite pose: 1" in text
+    assert "tum layout, 4 frames selected, 3 written" in text and "skipped: missing, non-finite or non-rotation pose: 1" in text
     bag = read_bag(out)
     fx, fy, cx, cy = TUM_INTRINSICS["freiburg2"]
     Ki, w, h = intrinsics_from_camera_info(bag["/camera/color/camera_info"][0][1])

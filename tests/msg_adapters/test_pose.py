@@ -82,3 +82,11 @@ def test_builders_reject_bad_matrices():
         matrix_to_pose_stamped(np.diag([1.0, 1.0, -1.0, 1.0]), 0, "map")
     with pytest.raises(MessageDecodeError, match="no pose"):
         pose_to_matrix(SimpleNamespace(header=None))
+
+
+def test_slightly_non_orthonormal_rotation_is_projected():
+    T = random_pose(3)
+    noisy = T.copy()
+    noisy[:3, :3] *= 1.0002  # like 7-Scenes poses: |RᵀR - I| ~ 4e-4
+    back = pose_to_matrix(matrix_to_pose_stamped(noisy, 0, "map"))
+    np.testing.assert_allclose(back, T, atol=1e-9)
