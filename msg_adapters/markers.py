@@ -36,15 +36,18 @@ def _block_marker(key, vertices: np.ndarray, triangles: np.ndarray, colors: np.n
         raise ValueError(f"mesh block {key}: {colors.shape[0]} colours for {vertices.shape[0]} vertices")
     if triangles.size and (triangles.min() < 0 or triangles.max() >= vertices.shape[0]):
         raise ValueError(f"mesh block {key}: triangle index outside 0..{vertices.shape[0] - 1}")
-    corners = vertices[triangles.reshape(-1)]  # [3F, 3]: TRIANGLE_LIST wants the corners unrolled
-    rgb = np.clip(colors[triangles.reshape(-1)], 0.0, 1.0)  # [3F, 3]
+    # One message object per vertex, shared by every triangle corner that uses it: TRIANGLE_LIST wants
+    # the corners unrolled, but building 3F Python objects instead of V is the slow part.
+    pts = [Point(x=x, y=y, z=z) for x, y, z in vertices.tolist()]
+    cols = [ColorRGBA(r=r, g=g, b=b, a=1.0) for r, g, b in np.clip(colors, 0.0, 1.0).tolist()]
+    corners = triangles.reshape(-1).tolist()  # [3F]
     m = Marker(header=header, ns=ns, id=block_marker_id(key), type=Marker.TRIANGLE_LIST, action=Marker.ADD,
                lifetime=Duration(sec=0, nanosec=0), frame_locked=False)
     m.pose.orientation.w = 1.0
     m.scale.x = m.scale.y = m.scale.z = 1.0
     m.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
-    m.points = [Point(x=x, y=y, z=z) for x, y, z in corners.tolist()]
-    m.colors = [ColorRGBA(r=r, g=g, b=b, a=1.0) for r, g, b in rgb.tolist()]
+    m.points = [pts[i] for i in corners]
+    m.colors = [cols[i] for i in corners]
     return m
 
 
