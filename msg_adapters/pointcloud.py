@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
-from g2sr_core.ply import GS_FIELDS, gs_records_to_surfels, surfels_to_gs_records
+from g2sr_core.ply import GS_FIELDS, SH_C0, gs_records_to_surfels, surfels_to_gs_records
 from g2sr_core.types import Surfels
 from msg_adapters._buffer import as_bytes
 from msg_adapters.errors import MessageDecodeError
@@ -42,8 +42,8 @@ def surfels_to_pointcloud2(surfels: Surfels, stamp_ns: int, frame_id: str) -> Po
     points = np.empty(gs.shape[0], dtype=dtype)
     for name in GS_FIELDS:
         points[name] = gs[name]
-    colors = surfels.only_valid().colors.detach().cpu().double().numpy().reshape(-1, 3)
-    points["rgb"] = pack_rgb(colors)
+    dc = np.stack([gs[f"f_dc_{i}"] for i in range(3)], axis=-1).astype(np.float64)  # [N, 3]
+    points["rgb"] = pack_rgb(dc * SH_C0 + 0.5)
     fields = [PointField(name=name, offset=dtype.fields[name][1], datatype=PointField.FLOAT32, count=1) for name in SPLAT_FIELDS]
     n = points.shape[0]
     return PointCloud2(
