@@ -1,0 +1,325 @@
+"""Frontend 1: 2D Gaussian splat detection (DESIGN.md, "Frontend 1 — splat detection").
+
+Two detectors behind one protocol:
+- ``learned``: the network Φ (3 conv layers -> per-block features; a decoder that adds one token
+  per block per iteration and attends among the block's tokens; a head -> 10 numbers per token),
+  trained self-supervised by ``g2sr_core.train_detector``; weights ship in ``g2sr_core/weights``.
+- ``grid``: a regular grid of T isotropic splats per block coloured by the local mean; needs no
+  weights and is the fallback and the baseline.
+
+Splat layout in every output: index = (block_row * Wb + block_col) * T + t, centres inside their
+block, which is what ``g2sr_core.raster2d`` expects.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from g2sr_core.types import Splats2D
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+# Splat std-dev bounds in pixels. The upper bound keeps a splat's footprint mostly inside the
+# 3x3-block neighbourhood the rasterizer blends (truncation would otherwise be visible).
+SIGMA_MIN = 0.35
+SIGMA_MAX_PER_BLOCK = 0.5  # x block_size
+PARAMS_PER_SPLAT = 10
+
+
+@dataclass
+class DetectorConfig:
+    kind: str = "learned"  # "learned" | "grid" (classical, no weights)
+    block_size: int = 8  # s
+    splats_per_block: int = 4  # T
+    weights_path: str | None = None  # None -> the weights shipped in g2sr_core/weights/
+    device: str = "cpu"
+    half_on_cuda: bool = True
+
+
+class Detector(Protocol):
+    def detect(self, images: Tensor) -> list[Splats2D]:
+        """images [B, 3, H, W] float in [0, 1], H and W multiples of block_size."""
+        ...
+
+
+def default_weights_path(block_size: int, splats_per_block: int) -> Path:
+    return WEIGHTS_DIR / f"detector_s{block_size}_t{splats_per_block}.pt"
+
+
+def _check_images(images: Tensor, block_size: int) -> None:
+    if images.dim() != 4 or images.shape[1] != 3:
+        raise ValueError(f"images must be [B, 3, H, W], got {tuple(images.shape)}")
+    H, W = images.shape[-2:]
+    if H % block_size or W % block_size:
+        raise ValueError(f"image size {H}x{W} (HxW) is not a multiple of block_size {block_size}")
+
+
+def _conv_strides(block_size: int) -> list[int]:
+    """Three strides whose product is block_size (prime factors, largest merged first)."""
+    if block_size < 1:
+        raise ValueError(f"block_size must be >= 1, got {block_size}")
+    factors, n, p = [], block_size, 2
+    while n > 1:
+        while n % p == 0:
+            factors.append(p)
+            n //= p
+        p += 1
+    factors.sort()
+    while len(factors) > 3:  # merge the two smallest so the first layer takes the big stride
+        factors = sorted([factors[0] * factors[1]] + factors[2:])
+    strides = sorted(factors, reverse=True) + [1] * (3 - len(factors))
+    return strides
+
+
+def _grid_shape(splats_per_block: int) -> tuple[int, int]:
+    """Most square factorisation T = gx * gy (gx >= gy): the sub-block grid of the baseline."""
+    gy = max(d for d in range(1, math.isqrt(splats_per_block) + 1) if splats_per_block % d == 0)
+    return splats_per_block // gy, gy
+
+
+def _logit(p: Tensor | float) -> Tensor:
+    p = torch.as_tensor(p, dtype=torch.float32)
+    return torch.log(p) - torch.log1p(-p)
+
+
+class _CrossAttentionStep(nn.Module):
+    """The new token (query) attends to all of its block's tokens so far, then an MLP."""
+
+    def __init__(self, dim: int, heads: int, ffn: int):
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, ffn), nn.GELU(), nn.Linear(ffn, dim))
+
+    def forward(self, new: Tensor, tokens: Tensor) -> Tensor:  # new: [M, 1, dim], tokens: [M, t, dim]
+        kv = self.norm_kv(tokens)
+        x = new + self.attn(self.norm_q(new), kv, kv, need_weights=False)[0]
+        return x + self.mlp(self.norm2(x))
+
+
+class SplatDetectorNet(nn.Module):
+    """Φ: images [B, 3, H, W] -> raw splat parameters [B, H/s, W/s, T, 10] (see decode_splats).
+
+    Encoder: 3 strided convs (product of strides = s) -> [B, dim, H/s, W/s]. Decoder: T iterations;
+    iteration t makes one token per block from the block feature + an iteration embedding and
+    cross-attends it to the block's tokens 0..t (all blocks batched as [B*Hb*Wb, t, dim]).
+    Head: token -> 10 numbers, added to a per-iteration prior that places the splats on the
+    baseline sub-block grid; the colour channels also get the logit of the sub-cell mean colour
+    (a skip connection), so training starts at the grid baseline and learns the refinement.
+    """
+
+    def __init__(
+        self,
+        block_size: int = 8,
+        splats_per_block: int = 4,
+        dim: int = 64,
+        conv_channels: tuple[int, int] = (32, 64),
+        heads: int = 4,
+        ffn: int = 128,
+    ):
+        super().__init__()
+        self.block_size = block_size
+        self.splats_per_block = splats_per_block
+        self.arch = {"dim": dim, "conv_channels": list(conv_channels), "heads": heads, "ffn": ffn}
+        chans = [3, *conv_channels, dim]
+        layers: list[nn.Module] = []
+        for i, st in enumerate(_conv_strides(block_size)):
+            # Even stride: kernel 2*st keeps each output centred on its input cell (block centre).
+            k, p = (2 * st, st // 2) if st % 2 == 0 else (st + 2, 1)
+            layers.append(nn.Conv2d(chans[i], chans[i + 1], kernel_size=k, stride=st, padding=p))
+            if i < 2:
+                layers.append(nn.GELU())
+        self.encoder = nn.Sequential(*layers)
+        T = splats_per_block
+        self.iter_embed = nn.Parameter(torch.randn(T, dim) * 0.5)
+        self.make_token = nn.ModuleList(
+            nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim)) for _ in range(T)
+        )
+        self.steps = nn.ModuleList(_CrossAttentionStep(dim, heads, ffn) for _ in range(T))
+        self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, PARAMS_PER_SPLAT))
+        self.gx, self.gy = _grid_shape(T)
+        self.token_prior = nn.Parameter(self._grid_prior())  # [T, 10]
+        with torch.no_grad():  # start exactly at the prior
+            self.head[-1].weight.mul_(0.01)
+            self.head[-1].bias.zero_()
+
+    def _grid_prior(self) -> Tensor:
+        T, gx, gy, s = self.splats_per_block, self.gx, self.gy, float(self.block_size)
+        t = torch.arange(T)
+        prior = torch.zeros(T, PARAMS_PER_SPLAT)
+        prior[:, 0] = _logit((t % gx + 0.5) / gx)
+        prior[:, 1] = _logit((t // gx + 0.5) / gy)
+        sigma = 0.6 * s / max(gx, gy)
+        sig_max = SIGMA_MAX_PER_BLOCK * s
+        frac = min(max((sigma - SIGMA_MIN) / (sig_max - SIGMA_MIN), 0.05), 0.95)
+        prior[:, 2:4] = _logit(frac)
+        prior[:, 5] = 1.0  # cos θ = 1
+        prior[:, 9] = _logit(0.9)
+        return prior
+
+    def forward(self, images: Tensor) -> Tensor:
+        _check_images(images, self.block_size)
+        B = images.shape[0]
+        T, gx, gy = self.splats_per_block, self.gx, self.gy
+        feat = self.encoder(images * 2.0 - 1.0)  # [B, dim, Hb, Wb]
+        Hb, Wb = feat.shape[-2:]
+        feat = feat.permute(0, 2, 3, 1).reshape(B * Hb * Wb, 1, -1)  # [M, 1, dim], M = blocks
+        tokens = feat[:, :0]  # [M, 0, dim]
+        for t in range(T):
+            new = self.make_token[t](feat + self.iter_embed[t])  # [M, 1, dim]
+            tokens = torch.cat([tokens, new], dim=1)
+            tokens = torch.cat([tokens[:, :t], self.steps[t](new, tokens)], dim=1)  # [M, t+1, dim]
+        raw = self.head(tokens).reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT) + self.token_prior
+        # Colour skip: logit of each sub-cell's mean colour (area interpolation = box mean).
+        cells = F.interpolate(images, size=(Hb * gy, Wb * gx), mode="area").clamp(0.02, 0.98)
+        cells = cells.reshape(B, 3, Hb, gy, Wb, gx).permute(0, 2, 4, 3, 5, 1).reshape(B, Hb, Wb, T, 3)
+        skip = torch.zeros_like(raw)
+        skip[..., 6:9] = torch.log(cells) - torch.log1p(-cells)
+        return raw + skip
+
+
+def decode_splats(raw: Tensor, block_size: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """raw [B, Hb, Wb, T, 10] -> means [B, N, 2], covs [B, N, 2, 2], colors [B, N, 3], opacities [B, N].
+
+    N = Hb * Wb * T. Channels: centre offset (2, sigmoid, inside the block), s_u, s_v (2, sigmoid
+    into [SIGMA_MIN, SIGMA_MAX]), sin θ, cos θ (2, normalised), rgb (3, sigmoid), α (1, sigmoid).
+    """
+    B, Hb, Wb, T, P = raw.shape
+    if P != PARAMS_PER_SPLAT:
+        raise ValueError(f"raw splat parameters need {PARAMS_PER_SPLAT} channels, got {P}")
+    s = float(block_size)
+    raw = raw.float()
+    dev = raw.device
+    bv, bu = torch.meshgrid(torch.arange(Hb, device=dev), torch.arange(Wb, device=dev), indexing="ij")
+    origin = torch.stack([bu, bv], dim=-1).to(raw.dtype)[None, :, :, None, :] * s - 0.5  # [1, Hb, Wb, 1, 2]
+    # Block covers pixel centres origin+0.5 .. origin+s-0.5, i.e. the open interval (origin, origin+s).
+    means = origin + s * torch.sigmoid(raw[..., 0:2])
+    sig_max = SIGMA_MAX_PER_BLOCK * s
+    scales = SIGMA_MIN + (sig_max - SIGMA_MIN) * torch.sigmoid(raw[..., 2:4])  # [.., 2]
+    sc = F.normalize(raw[..., 4:6] + torch.tensor([0.0, 1e-6], device=dev), dim=-1)
+    sin, cos = sc[..., 0], sc[..., 1]
+    rot = torch.stack([cos, -sin, sin, cos], dim=-1).reshape(raw.shape[:-1] + (2, 2))
+    m = rot * scales[..., None, :]  # R diag(s)
+    covs = m @ m.transpose(-1, -2)
+    covs = 0.5 * (covs + covs.transpose(-1, -2))  # exact symmetry
+    colors = torch.sigmoid(raw[..., 6:9])
+    opacities = torch.sigmoid(raw[..., 9])
+    N = Hb * Wb * T
+    return means.reshape(B, N, 2), covs.reshape(B, N, 2, 2), colors.reshape(B, N, 3), opacities.reshape(B, N)
+
+
+def _split(means: Tensor, covs: Tensor, colors: Tensor, opacities: Tensor) -> list[Splats2D]:
+    return [Splats2D(means[b], covs[b], colors[b], opacities[b]) for b in range(means.shape[0])]
+
+
+class LearnedDetector:
+    """Φ with loaded weights; fp16 on CUDA when configured."""
+
+    def __init__(self, net: SplatDetectorNet, device: str = "cpu", half_on_cuda: bool = True):
+        self.device = torch.device(device)
+        self.half = half_on_cuda and self.device.type == "cuda"
+        net = net.to(self.device).eval()
+        self.net = net.half() if self.half else net
+        self.block_size = net.block_size
+        self.splats_per_block = net.splats_per_block
+
+    @torch.no_grad()
+    def detect(self, images: Tensor) -> list[Splats2D]:
+        _check_images(images, self.block_size)
+        x = images.to(self.device, torch.float16 if self.half else torch.float32)
+        raw = self.net(x)
+        return _split(*decode_splats(raw, self.block_size))
+
+
+class GridDetector:
+    """Classical baseline: T isotropic splats per block on a sub-block grid, mean colour, α = 0.9."""
+
+    def __init__(self, block_size: int = 8, splats_per_block: int = 4, device: str = "cpu",
+                 opacity: float = 0.9, sigma_per_spacing: float = 0.6):
+        if block_size < 1 or splats_per_block < 1:
+            raise ValueError(f"block_size and splats_per_block must be >= 1, got {block_size}, {splats_per_block}")
+        self.block_size = block_size
+        self.splats_per_block = splats_per_block
+        self.device = torch.device(device)
+        self.opacity = opacity
+        self.sigma_per_spacing = sigma_per_spacing
+        self.gx, self.gy = _grid_shape(splats_per_block)
+
+    @torch.no_grad()
+    def detect(self, images: Tensor) -> list[Splats2D]:
+        _check_images(images, self.block_size)
+        x = images.to(self.device, torch.float32)
+        B, _, H, W = x.shape
+        s, gx, gy = self.block_size, self.gx, self.gy
+        Hb, Wb = H // s, W // s
+        # Area interpolation = mean colour of each (possibly fractional) sub-cell.
+        cells = F.interpolate(x, size=(Hb * gy, Wb * gx), mode="area")  # [B, 3, Hb*gy, Wb*gx]
+        colors = cells.reshape(B, 3, Hb, gy, Wb, gx).permute(0, 2, 4, 3, 5, 1).reshape(B, -1, 3)
+        su, sv = s / gx, s / gy  # sub-cell spacing
+        cu = (torch.arange(Wb * gx, device=x.device, dtype=x.dtype) + 0.5) * su - 0.5
+        cv = (torch.arange(Hb * gy, device=x.device, dtype=x.dtype) + 0.5) * sv - 0.5
+        gv, gu = torch.meshgrid(cv, cu, indexing="ij")  # [Hb*gy, Wb*gx]
+        means = torch.stack([gu, gv], dim=-1).reshape(Hb, gy, Wb, gx, 2).permute(0, 2, 1, 3, 4).reshape(1, -1, 2)
+        N = means.shape[1]
+        var = torch.tensor([(self.sigma_per_spacing * su) ** 2, (self.sigma_per_spacing * sv) ** 2], device=x.device)
+        covs = torch.diag_embed(var).expand(B, N, 2, 2)
+        opac = torch.full((B, N), self.opacity, device=x.device)
+        return _split(means.expand(B, N, 2), covs, colors, opac)
+
+
+def save_detector_weights(net: SplatDetectorNet, path: str | Path, train_info: dict | None = None) -> None:
+    """Write {state_dict (fp16), config, arch, train_info}; fp16 keeps the file small."""
+    state = {k: v.detach().to("cpu", torch.float16 if v.is_floating_point() else v.dtype) for k, v in net.state_dict().items()}
+    blob = {
+        "state_dict": state,
+        "config": {"block_size": net.block_size, "splats_per_block": net.splats_per_block},
+        "arch": dict(net.arch),
+        "train_info": dict(train_info or {}),
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)  # atomic: a reader never sees a half-written checkpoint
+
+
+def load_detector_net(path: str | Path, block_size: int | None = None, splats_per_block: int | None = None) -> SplatDetectorNet:
+    """Load Φ from a weights file; refuse a file whose s/T differ from the requested ones."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"detector weights not found: {path}")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        cfg, arch, state = blob["config"], blob["arch"], blob["state_dict"]
+        s, T = int(cfg["block_size"]), int(cfg["splats_per_block"])
+    except Exception as exc:  # any unpickling / format problem means the file is unusable
+        raise ValueError(f"detector weights file {path} is corrupt or not a detector checkpoint: {exc}") from exc
+    if (block_size is not None and block_size != s) or (splats_per_block is not None and splats_per_block != T):
+        raise ValueError(
+            f"detector weights {path} were trained for block_size={s}, splats_per_block={T}; "
+            f"config asks for block_size={block_size}, splats_per_block={splats_per_block}"
+        )
+    net = SplatDetectorNet(s, T, dim=int(arch["dim"]), conv_channels=tuple(arch["conv_channels"]),
+                           heads=int(arch["heads"]), ffn=int(arch["ffn"]))
+    try:
+        net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    except (RuntimeError, AttributeError) as exc:
+        raise ValueError(f"detector weights file {path} does not match its architecture: {exc}") from exc
+    return net
+
+
+def build_detector(config: DetectorConfig) -> Detector:
+    if config.kind == "grid":
+        return GridDetector(config.block_size, config.splats_per_block, config.device)
+    if config.kind == "learned":
+        path = Path(config.weights_path) if config.weights_path else default_weights_path(config.block_size, config.splats_per_block)
+        net = load_detector_net(path, config.block_size, config.splats_per_block)
+        return LearnedDetector(net, config.device, config.half_on_cuda)
+    raise ValueError(f"unknown detector kind {config.kind!r}; expected 'learned' or 'grid'")
