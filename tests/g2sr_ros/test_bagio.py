@@ -2,6 +2,7 @@
 import os
 import shutil
 import threading
+from collections import Counter
 import time
 from pathlib import Path
 
@@ -220,3 +221,25 @@ def test_play_publishes_to_a_subscriber(tmp_path, monkeypatch, capsys):
     assert elapsed >= 1.5 + 0.3 / 2 - 0.05  # 0.3 s of log time at rate 2
     out = capsys.readouterr().out
     assert "/remapped/image: 4" in out and "/camera/pose: 4" in out and "camera_info" not in out
+
+
+def test_play_loops_until_stopped(tmp_path):
+    import rclpy
+    from rclpy.context import Context
+
+    from g2sr_ros.play import play_bag
+
+    write_mcap_dir(tmp_path / "bag", sample_messages(2))
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=200 + os.getpid() % 30)
+    node = rclpy.create_node("play_loop_test", context=ctx)
+    published = Counter()
+    try:
+        play_bag(node, tmp_path / "bag", rate=50.0, loop=True, topics=["/camera/pose"], qos="sensor",
+                 should_stop=lambda: published["/camera/pose"] >= 5, published=published)
+        with pytest.raises(ValueError, match="rate"):
+            play_bag(node, tmp_path / "bag", rate=0.0)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    assert published == {"/camera/pose": 5}  # 2 per pass: the bag was replayed from the start
