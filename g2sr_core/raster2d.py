@@ -71,7 +71,8 @@ def rasterize_splats2d(
     origin = (torch.stack([bu, bv], dim=-1).to(dt) * s).reshape(1, Hb * Wb, 1, 2).expand(B, Hb * Wb, T, 2)
     mu = means - origin.reshape(B, N, 2)  # [B, N, 2] relative to the splat's own block
     mu_u, mu_v = mu[..., 0], mu[..., 1]
-    log_a = torch.log(opacities.clamp(1e-6, 1.0))
+    # Zero opacity must give exactly zero weight (log 0 = -inf would poison gradients).
+    log_a = torch.where(opacities > 0, torch.log(opacities.clamp(1e-30, 1.0)), torch.full_like(opacities, -1e4))
     coef = torch.stack(
         [
             -0.5 * ia, -ib, -0.5 * ic,

@@ -1,0 +1,180 @@
+"""Splat detectors: held-out quality of the shipped weights, shapes, validity, errors, training CLI."""
+from pathlib import Path
+
+import pytest
+import torch
+
+from g2sr_core.detect import (
+    DetectorConfig,
+    GridDetector,
+    LearnedDetector,
+    SplatDetectorNet,
+    build_detector,
+    decode_splats,
+    default_weights_path,
+    load_detector_net,
+    save_detector_weights,
+)
+from g2sr_core.raster2d import rasterize_splats2d
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "hololens-000"
+
+
+def _render(sp, H, W, s):
+    return rasterize_splats2d(sp.means[None], sp.covs[None], sp.colors[None], sp.opacities[None], H, W, s)
+
+
+def _psnr(a, b):
+    return float(10 * torch.log10(1.0 / ((a.clamp(0, 1) - b) ** 2).mean()))
+
+
+@pytest.mark.skipif(not (DATA / "color").is_dir(), reason="../shared/data/hololens-000 not available")
+def test_learned_detector_on_held_out_frames_beats_grid():
+    from g2sr_core.train_detector import frame_paths, load_frame
+
+    held = frame_paths(DATA, held_out=True)
+    assert held and all(int(p.stem) % 10 == 0 for p in held)
+    picks = [held[0], held[len(held) // 2], held[-1]]
+    learned = build_detector(DetectorConfig(kind="learned"))
+    grid = build_detector(DetectorConfig(kind="grid"))
+    for path in picks:
+        img = load_frame(path)[None]  # [1, 3, 384, 512]
+        rgb_l, acc_l = _render(learned.detect(img)[0], 384, 512, 8)
+        rgb_g, _ = _render(grid.detect(img)[0], 384, 512, 8)
+        p_l, p_g = _psnr(rgb_l, img), _psnr(rgb_g, img)
+        assert p_l >= 24.0, f"{path.name}: learned PSNR {p_l:.2f} dB"
+        assert float((acc_l >= 0.5).float().mean()) >= 0.95, path.name
+        assert p_l > p_g, f"{path.name}: learned {p_l:.2f} dB vs grid {p_g:.2f} dB"
+
+
+def test_shipped_weights_load_and_are_small():
+    path = default_weights_path(8, 4)
+    assert path.is_file(), f"shipped weights missing: {path}"
+    assert path.stat().st_size <= 2 * 1024 * 1024
+    net = load_detector_net(path, 8, 4)
+    assert sum(p.numel() for p in net.parameters()) <= 500_000
+
+
+@pytest.mark.parametrize("s,T", [(8, 4), (4, 2), (16, 3), (8, 1)])
+def test_network_shapes_and_splat_validity(s, T):
+    torch.manual_seed(0)
+    net = SplatDetectorNet(s, T).eval()
+    assert sum(p.numel() for p in net.parameters()) <= 500_000
+    H, W = 3 * s * 2, 5 * s
+    x = torch.rand(2, 3, H, W)
+    with torch.no_grad():
+        raw = net(x)
+    Hb, Wb = H // s, W // s
+    assert raw.shape == (2, Hb, Wb, T, 10)
+    # Large raw values stress the bounded activations.
+    means, covs, colors, opac = decode_splats(raw * 20, s)
+    N = Hb * Wb * T
+    assert means.shape == (2, N, 2) and covs.shape == (2, N, 2, 2) and colors.shape == (2, N, 3) and opac.shape == (2, N)
+    blk = torch.arange(N) // T
+    block_uv = torch.stack([blk % Wb, blk // Wb], -1).float()  # [N, 2] (col, row)
+    lo = block_uv * s - 0.5
+    assert ((means >= lo) & (means <= lo + s)).all(), "centres must lie inside their block"
+    torch.testing.assert_close(covs, covs.transpose(-1, -2))
+    assert (torch.linalg.eigvalsh(covs.double()) > 0).all()
+    assert ((colors >= 0) & (colors <= 1)).all() and ((opac >= 0) & (opac <= 1)).all()
+    # Images are independent within a batch.
+    with torch.no_grad():
+        single = net(x[1:])
+    torch.testing.assert_close(single, raw[1:], atol=1e-5, rtol=1e-4)
+
+
+def test_grid_detector_layout_and_colours():
+    img = torch.zeros(1, 3, 16, 24)
+    img[:, 0, :, 12:] = 1.0  # right half red
+    det = GridDetector(8, 4)
+    sp = det.detect(img)[0]
+    assert len(sp) == 2 * 3 * 4
+    # Block (0, 0): sub-cell centres at 1.5 and 5.5 px.
+    torch.testing.assert_close(sp.means[:4], torch.tensor([[1.5, 1.5], [5.5, 1.5], [1.5, 5.5], [5.5, 5.5]]))
+    red = sp.colors[:, 0]
+    assert torch.equal(red > 0.5, sp.means[:, 0] > 12)
+    assert torch.allclose(sp.covs[:, 0, 1], torch.zeros(())) and (sp.covs[:, 0, 0] == sp.covs[:, 1, 1]).all()
+    _, acc = _render(sp, 16, 24, 8)
+    assert float(acc.min()) > 0.5
+
+
+def test_learned_detector_returns_splats_per_image(tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / "d.pt"
+    save_detector_weights(SplatDetectorNet(8, 4), path, {"steps": 0})
+    det = build_detector(DetectorConfig(kind="learned", weights_path=str(path)))
+    assert isinstance(det, LearnedDetector)
+    out = det.detect(torch.rand(3, 3, 32, 48))
+    assert len(out) == 3
+    assert all(len(sp) == 4 * 6 * 4 and sp.means.dtype == torch.float32 for sp in out)
+    black = det.detect(torch.zeros(1, 3, 32, 32))[0]
+    for t in (black.means, black.covs, black.colors, black.opacities):
+        assert torch.isfinite(t).all()
+    shipped_black = build_detector(DetectorConfig()).detect(torch.zeros(1, 3, 32, 32))[0]
+    assert torch.isfinite(shipped_black.covs).all() and torch.isfinite(shipped_black.colors).all()
+
+
+def test_bad_inputs_and_weights(tmp_path):
+    det = GridDetector(8, 4)
+    with pytest.raises(ValueError, match="30x64"):
+        det.detect(torch.rand(1, 3, 30, 64))
+    with pytest.raises(ValueError, match="32x60"):
+        SplatDetectorNet(8, 4)(torch.rand(1, 3, 32, 60))
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        build_detector(DetectorConfig(weights_path=str(missing)))
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"definitely not a torch checkpoint")
+    with pytest.raises(ValueError, match="corrupt.pt"):
+        build_detector(DetectorConfig(weights_path=str(corrupt)))
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"hello": 1}, wrong)
+    with pytest.raises(ValueError, match="wrong.pt"):
+        build_detector(DetectorConfig(weights_path=str(wrong)))
+    good = tmp_path / "s8t4.pt"
+    save_detector_weights(SplatDetectorNet(8, 4), good)
+    with pytest.raises(ValueError, match="splats_per_block=4"):
+        build_detector(DetectorConfig(weights_path=str(good), splats_per_block=2))
+    with pytest.raises(ValueError, match="block_size=8"):
+        build_detector(DetectorConfig(weights_path=str(good), block_size=16))
+    with pytest.raises(ValueError, match="kind"):
+        build_detector(DetectorConfig(kind="superpixel"))
+
+
+def test_weights_round_trip_is_close(tmp_path):
+    torch.manual_seed(1)
+    net = SplatDetectorNet(8, 4).eval()
+    path = tmp_path / "rt.pt"
+    save_detector_weights(net, path, {"steps": 3})
+    loaded = load_detector_net(path, 8, 4).eval()
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        a = decode_splats(net(x), 8)
+        b = decode_splats(loaded(x), 8)
+    for u, v in zip(a, b):
+        torch.testing.assert_close(u, v, atol=5e-3, rtol=1e-2)  # fp16 storage
+
+
+def test_training_cli_writes_loadable_weights_and_curve(tmp_path):
+    from g2sr_core import train_detector
+
+    out = tmp_path / "w" / "det.pt"
+    rc = train_detector.main(["--steps", "3", "--batch", "2", "--crop", "32", "--out", str(out),
+                              "--data", str(tmp_path / "no_data"), "--threads", "1", "--checkpoint-every", "2"])
+    assert rc == 0
+    assert (out.parent / "loss_curve.csv").read_text().count("\n") == 4  # header + 3 steps
+    assert (out.parent / "loss_curve.png").stat().st_size > 0
+    net = load_detector_net(out, 8, 4)
+    assert sum(p.numel() for p in net.parameters()) <= 500_000
+
+
+def test_ssim_is_one_for_identical_and_lower_for_noise():
+    from g2sr_core.train_detector import detection_loss, procedural_images, ssim
+
+    gen = torch.Generator().manual_seed(0)
+    x = procedural_images(2, 48, gen)
+    assert x.shape == (2, 3, 48, 48) and float(x.min()) >= 0 and float(x.max()) <= 1
+    assert float(ssim(x, x)) == pytest.approx(1.0, abs=1e-5)
+    noisy = (x + 0.2 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
+    assert float(ssim(x, noisy)) < 0.8
+    assert float(detection_loss(x, x)) == pytest.approx(0.0, abs=1e-5)
