@@ -79,10 +79,10 @@ def write_demo_bag(
     out: str | Path, frames: int = 40, width: int = 512, height: int = 384, seed: int = 0, overwrite: bool = False
 ) -> Path:
     """Generate the synthetic sequence and write it to ``out``. Returns the bag path."""
-    from g2sr_core.synthetic import make_sequence  # heavy (torch rendering): only when a demo bag is made
-
     if frames < 1 or width < 8 or height < 8:
         raise ValueError(f"demo bag needs frames >= 1 and an image of at least 8x8, got {frames} frames {width}x{height}")
+    from g2sr_core.synthetic import make_sequence  # heavy (scene rendering): only when a demo bag is made
+
     seq = make_sequence(num_frames=frames, width=width, height=height, fps=DEMO_FPS, seed=seed)
     write_frames_to_bag((_tensor_free(f) for f in seq), out, compressed=False, overwrite=overwrite)
     return Path(out)
