@@ -1,0 +1,225 @@
+"""Surfel rasterizer: depth, colour and opacity of Gaussian surfels at any camera (DESIGN.md, "Rendering").
+
+Footprint: the projected 2D Gaussian of ``geometry.project_surfels`` (EWA, the same affine model the
+triangulation fits), dilated by a small pixel-space low-pass so edge-on surfels still cover a pixel.
+Depth: where the pixel's ray meets the surfel's plane (2DGS), clamped to the depth range the surfel's
+disc can span, so near-grazing planes cannot shoot to infinity.
+
+Compositing is front-to-back and tile-based: surfels are sorted once by centre depth, each tile gets
+the depth-ordered list of surfels whose pixel box touches it, and tiles with similar list lengths are
+blended together as dense [tiles, slots, tile pixels] tensors (cumulative product of 1 - α over the
+slots), in chunks of bounded size. Transmittance carries across slot chunks, so the result is exact.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from g2sr_core.geometry import project_surfels, quat_to_rotmat
+from g2sr_core.types import Camera, Surfels
+
+
+@dataclass
+class RenderConfig:
+    min_opacity: float = 0.5  # depth reported only where accumulated opacity >= this (and > 0)
+    sigma_cutoff: float = 3.0  # footprint radius in std-devs
+    near: float = 0.05  # surfels whose centre is nearer than this (metres, camera z) are dropped
+    blur_px2: float = 0.3  # isotropic pixel-space variance added to every footprint (3DGS low-pass)
+    max_alpha: float = 0.99  # per-pair alpha cap, keeps log(1 - α) finite
+    min_alpha: float = 1.0 / 255.0  # pairs fainter than this are skipped
+    tile: int = 8  # tile side in pixels: smaller tiles waste less on surfel boxes, larger ones batch better
+    chunk_pairs: int = 65_536  # (surfel slot, pixel) elements per dense batch: cache-sized temporaries, bounded memory
+
+
+@dataclass
+class RenderOutput:
+    depth: Tensor  # [H, W] metres, NaN where opacity < min_opacity
+    color: Tensor  # [H, W, 3] in [0, 1] (blend normalised by opacity where opacity>0, else 0)
+    opacity: Tensor  # [H, W] accumulated opacity in [0, 1]
+
+
+@dataclass
+class _Projected:
+    """Per-surfel quantities for the surfels that reach the image, sorted front to back."""
+
+    params: Tensor  # [16, M + 1] packed fields per surfel (layout in _project); the last is a no-op padding surfel
+    box: Tensor  # [M, 4] long: x0, y0, width, height of the clipped pixel box
+
+
+def render_surfels(cam: Camera, surfels: Surfels, config: RenderConfig = RenderConfig()) -> RenderOutput:
+    """Render ``surfels`` at ``cam``; CPU or CUDA, following the device and float dtype of ``surfels.means``."""
+    if cam.width <= 0 or cam.height <= 0:
+        raise ValueError(f"camera size must be positive, got {cam.width}x{cam.height}")
+    if config.sigma_cutoff <= 0 or config.tile <= 0 or config.chunk_pairs <= 0 or not 0 < config.max_alpha < 1:
+        raise ValueError("RenderConfig needs sigma_cutoff > 0, tile > 0, chunk_pairs > 0 and 0 < max_alpha < 1")
+    W, H = cam.width, cam.height
+    device = surfels.means.device
+    dtype = surfels.means.dtype if surfels.means.dtype.is_floating_point else torch.float32
+    cam = cam.to(device=device, dtype=dtype)
+    if surfels.valid is not None:
+        surfels = surfels.select(surfels.valid.to(device=device, dtype=torch.bool))
+
+    proj = _project(cam, surfels, config, dtype)
+    if proj is None:
+        trans = torch.ones(H * W, dtype=dtype, device=device)
+        acc_depth, acc_color = torch.zeros_like(trans), torch.zeros(H * W, 3, dtype=dtype, device=device)
+    else:
+        trans, acc_depth, acc_color = _composite(proj, W, H, config)
+
+    opacity = (1.0 - trans).clamp(0.0, 1.0)  # [H*W]
+    has = opacity > 0
+    denom = torch.where(has, opacity, torch.ones_like(opacity))
+    color = torch.where(has[:, None], acc_color / denom[:, None], torch.zeros_like(acc_color)).clamp(0.0, 1.0)
+    shown = has & (opacity >= config.min_opacity)
+    depth = torch.where(shown, acc_depth / denom, torch.full_like(acc_depth, float("nan")))
+    return RenderOutput(depth.reshape(H, W), color.reshape(H, W, 3), opacity.reshape(H, W))
+
+
+def _project(cam: Camera, surfels: Surfels, config: RenderConfig, dtype: torch.dtype) -> _Projected | None:
+    """EWA-project, cull (behind camera, off-image, non-finite, transparent) and sort by centre depth."""
+    if len(surfels) == 0:
+        return None
+    means, quats = surfels.means.to(dtype), surfels.quats.to(dtype)
+    scales = surfels.scales.to(dtype).abs()
+    colors, opac = surfels.colors.to(device=means.device, dtype=dtype), surfels.opacities.to(device=means.device, dtype=dtype)
+    mu2, S2, z, _ = project_surfels(cam, means, quats, scales)  # [N, 2], [N, 2, 2], [N]
+    a = S2[:, 0, 0] + config.blur_px2
+    b = S2[:, 0, 1]
+    c = S2[:, 1, 1] + config.blur_px2
+    det = a * c - b * b
+    r = config.sigma_cutoff
+    ru, rv = r * a.clamp_min(0).sqrt(), r * c.clamp_min(0).sqrt()  # exact half-extents of the cutoff ellipse
+    x0 = torch.ceil(mu2[:, 0] - ru).clamp(min=0)
+    x1 = torch.floor(mu2[:, 0] + ru).clamp(max=cam.width - 1)
+    y0 = torch.ceil(mu2[:, 1] - rv).clamp(min=0)
+    y1 = torch.floor(mu2[:, 1] + rv).clamp(max=cam.height - 1)
+    finite = torch.isfinite(mu2).all(-1) & torch.isfinite(S2).flatten(1).all(-1) & torch.isfinite(colors).all(-1)
+    keep = finite & (z > config.near) & (det > 0) & (x1 >= x0) & (y1 >= y0) & (opac > 0)
+    if not bool(keep.any()):
+        return None
+    order = torch.argsort(torch.where(keep, z, torch.full_like(z, float("inf"))))[: int(keep.sum())]  # [M] front to back
+
+    # Plane through the mean with normal n, camera coordinates: the ray of pixel (u, v), (x, y, 1) z,
+    # meets it at z = (n·p) / (n_x (u - cx)/fx + n_y (v - cy)/fy + n_z) = p3 / (p0 u + p1 v + p2).
+    fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
+    n = quat_to_rotmat(quats[order])[:, :, 2] @ cam.R_cw.T  # [M, 3]
+    p = means[order] @ cam.R_cw.T + cam.t_cw  # [M, 3]
+    n = n * torch.where((n * p).sum(-1) < 0, -1.0, 1.0)[:, None]  # orient so p3 > 0; z is sign-free
+    p3 = (n * p).sum(-1).clamp_min(1e-12)
+    # Any point of the disc within the cutoff lies within r·s_max of the mean, hence within that much in
+    # z; the factor 2 covers the affine footprint reaching slightly past the disc under perspective.
+    # Clamping the denominator to [p3/z_max, p3/z_min] keeps grazing rays on the disc's depth range.
+    reach = 2.0 * r * scales[order].max(-1).values
+    z_min, z_max = (z[order] - reach).clamp_min(config.near), z[order] + reach
+    ao, bo, co, do = a[order], b[order], c[order], det[order]
+    log_o = torch.log(opac[order].clamp(max=config.max_alpha))  # caps alpha = o exp(-q/2) at max_alpha
+    # alpha = exp(Q), Q = log o - q/2 with q = (co du² - 2 bo du dv + ao dv²) / det; the pair counts when
+    # q <= r² and alpha >= min_alpha, i.e. Q >= thr.
+    thr = torch.clamp_min(log_o - 0.5 * r * r, math.log(config.min_alpha))
+    params = torch.stack(
+        [
+            mu2[order, 0], mu2[order, 1], -0.5 * co / do, bo / do, -0.5 * ao / do, log_o, thr,  # 0-6 footprint
+            n[:, 0] / fx, n[:, 1] / fy, n[:, 2] - n[:, 0] * cx / fx - n[:, 1] * cy / fy, p3,  # 7-10 plane
+            p3 / z_max, p3 / z_min,  # 11-12 denominator range
+            colors[order, 0], colors[order, 1], colors[order, 2],  # 13-15 rgb
+        ],
+        -1,
+    )
+    pad = torch.zeros_like(params[:1])
+    pad[0, 6], pad[0, 11], pad[0, 12] = float("inf"), 1.0, 1.0  # never passes the alpha threshold
+    # Field-major so that a gather by slot table yields one contiguous [n, K] tensor per field.
+    box = torch.stack([x0[order], y0[order], x1[order] - x0[order] + 1, y1[order] - y0[order] + 1], -1).long()
+    return _Projected(torch.cat([params, pad]).T.contiguous(), box)
+
+
+def _composite(proj: _Projected, W: int, H: int, config: RenderConfig) -> tuple[Tensor, Tensor, Tensor]:
+    """Blend all surfels tile by tile -> transmittance [H*W], depth and colour sums [H*W], [H*W, 3]."""
+    device, dtype = proj.params.device, proj.params.dtype
+    ts = config.tile
+    ntx, nty = -(-W // ts), -(-H // ts)
+    n_tiles, n_px = ntx * nty, ts * ts
+    M = proj.params.shape[1] - 1  # index of the padding surfel
+
+    # (surfel, tile) pairs, surfel-major in depth order; a stable sort by tile keeps that order per tile.
+    tx0, ty0 = proj.box[:, 0] // ts, proj.box[:, 1] // ts
+    tw = (proj.box[:, 0] + proj.box[:, 2] - 1) // ts - tx0 + 1
+    th = (proj.box[:, 1] + proj.box[:, 3] - 1) // ts - ty0 + 1
+    counts = tw * th  # [M]
+    n_pairs = int(counts.sum())
+    sid = torch.repeat_interleave(torch.arange(M, device=device), counts, output_size=n_pairs)  # [Q]
+    local = torch.arange(n_pairs, device=device) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts, output_size=n_pairs)
+    tw_p = tw[sid]
+    tile = (ty0[sid] + local // tw_p) * ntx + tx0[sid] + local % tw_p  # [Q]
+    tile, perm = torch.sort(tile, stable=True)
+    sid = sid[perm]
+    per_tile = torch.bincount(tile, minlength=n_tiles)  # [T]
+    slot = torch.arange(n_pairs, device=device) - (torch.cumsum(per_tile, 0) - per_tile)[tile]  # [Q]
+
+    # Tiles sorted by list length and cut into batches of similar length bound the padding waste;
+    # a batch holds about chunk_pairs (slot, pixel) elements so its temporaries stay cache-sized.
+    tile_order = torch.argsort(per_tile, descending=True)
+    tile_order = tile_order[: int((per_tile > 0).sum())]
+    lengths = per_tile[tile_order].tolist()  # one host copy; the batching below walks tiles, not pixels
+    rank = torch.empty(n_tiles, dtype=torch.long, device=device)
+    rank[tile_order] = torch.arange(tile_order.numel(), device=device)
+    kmax = lengths[0] if lengths else 0
+    table = torch.full((tile_order.numel(), kmax), M, dtype=torch.long, device=device)  # [T', K] surfel ids
+    table[rank[tile], slot] = sid
+
+    trans = torch.ones(n_tiles, n_px, dtype=dtype, device=device)
+    acc_depth = torch.zeros(n_tiles, n_px, dtype=dtype, device=device)
+    acc_color = torch.zeros(n_tiles, n_px, 3, dtype=dtype, device=device)
+    off = torch.arange(ts, device=device, dtype=dtype)
+    k_step = max(1, config.chunk_pairs // n_px)
+    log_max_alpha = math.log(config.max_alpha)
+    r0 = 0
+    while r0 < len(lengths):
+        k = lengths[r0]
+        r1 = min(len(lengths), r0 + max(1, config.chunk_pairs // (min(k, k_step) * n_px)))
+        tid = tile_order[r0:r1]  # [n]
+        xs = ((tid % ntx) * ts).to(dtype)[:, None, None, None] + off  # [n, 1, 1, ts]
+        ys = ((tid // ntx) * ts).to(dtype)[:, None, None, None] + off[:, None]  # [n, 1, ts, 1]
+        t_in = torch.ones(tid.numel(), n_px, dtype=dtype, device=device)
+        d_sum = torch.zeros_like(t_in)
+        c_sum = torch.zeros(tid.numel(), n_px, 3, dtype=dtype, device=device)
+        for k0 in range(0, k, k_step):
+            prm = proj.params[:, table[r0:r1, k0 : min(k, k0 + k_step)]]  # [16, n, K]
+            d, c, t_in = _blend(prm, xs, ys, t_in, log_max_alpha)
+            d_sum += d
+            c_sum += c
+        trans[tid], acc_depth[tid], acc_color[tid] = t_in, d_sum, c_sum
+        r0 = r1
+
+    def to_image(x: Tensor) -> Tensor:  # [T, ts*ts, ...] -> [H*W, ...]; tiles may overhang right and bottom
+        x = x.reshape(nty, ntx, ts, ts, *x.shape[2:]).transpose(1, 2).reshape(nty * ts, ntx * ts, *x.shape[2:])
+        return x[:H, :W].reshape(H * W, *x.shape[2:])
+
+    return to_image(trans), to_image(acc_depth), to_image(acc_color)
+
+
+def _blend(prm: Tensor, xs: Tensor, ys: Tensor, t_in: Tensor, log_max_alpha: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Front-to-back blend of K depth-ordered surfels over n tiles.
+
+    prm [16, n, K] packed surfels, xs [n, 1, 1, ts] and ys [n, 1, ts, 1] pixel coordinates, t_in [n, P]
+    incoming transmittance (P = ts²) -> depth sum [n, P], colour sum [n, P, 3], outgoing transmittance [n, P].
+    Terms that depend on one pixel axis only are formed on [n, K, 1, ts] / [n, K, ts, 1] and broadcast
+    once, which keeps the full-size work to about ten passes.
+    """
+    n, K = prm.shape[1:]
+    f = prm[..., None, None]  # [16, n, K, 1, 1]
+    du, dv = xs - f[0], ys - f[1]  # [n, K, 1, ts], [n, K, ts, 1]
+    Q = torch.addcmul((f[5] + f[2] * du * du) + f[4] * dv * dv, f[3] * dv, du)  # [n, K, ts, ts] log alpha
+    # Culled pairs get exp(-80) ~ 1e-35, which leaves 1 - alpha == 1 exactly; exp of -inf or of values
+    # that underflow to denormals runs two orders of magnitude slower on CPU.
+    alpha = Q.masked_fill_(Q < f[6], -80.0).exp_().reshape(n, K, -1)  # [n, K, P]
+    C = torch.cumprod(torch.rsub(alpha, 1.0), dim=1)  # [n, K, P] transmittance after each slot
+    w = torch.empty_like(C)  # blending weight = transmittance before - after
+    w[:, 0] = 1.0 - C[:, 0]
+    torch.sub(C[:, :-1], C[:, 1:], out=w[:, 1:])
+    den = ((f[7] * xs + f[9]) + f[8] * ys).clamp_(f[11], f[12]).reshape(n, K, -1)
+    depth = torch.bmm((w / den).transpose(1, 2), prm[10, :, :, None])[..., 0]  # [n, P]: sum_k w p3 / den
+    color = torch.bmm(w.transpose(1, 2), prm[13:16].permute(1, 2, 0))  # [n, P, 3]
+    return t_in * depth, t_in[..., None] * color, t_in * C[:, -1]

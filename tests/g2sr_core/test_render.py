@@ -1,0 +1,182 @@
+"""Surfel rasterizer: plane tiling, occlusion, colour, empty and culled inputs, chunking, EWA footprint."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from g2sr_core.geometry import project_surfels, rotmat_to_quat
+from g2sr_core.render import RenderConfig, RenderOutput, render_surfels
+from g2sr_core.types import Camera, Surfels
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+W, H = 320, 240
+
+
+def _camera(device: str = "cpu") -> Camera:
+    K = torch.tensor([[280.0, 0.0, 160.0], [0.0, 280.0, 120.0], [0.0, 0.0, 1.0]])  # axis through a pixel centre
+    return Camera(K, torch.eye(4), W, H).to(device)
+
+
+def _rot(ax: float, ay: float) -> torch.Tensor:  # [3, 3] rotation about x then y
+    cx, sx, cy, sy = math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay)
+    Rx = torch.tensor([[1.0, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = torch.tensor([[cy, 0, sy], [0, 1.0, 0], [-sy, 0, cy]])
+    return Ry @ Rx
+
+
+def _disc(centre, R: torch.Tensor, scale: float, rgb, opacity: float) -> Surfels:
+    q = rotmat_to_quat(R)[None]
+    return Surfels(
+        torch.tensor([centre], dtype=torch.float32),
+        q.float(),
+        torch.full((1, 2), scale),
+        torch.tensor([rgb], dtype=torch.float32),
+        torch.tensor([opacity]),
+    )
+
+
+def _plane_grid(device: str):
+    """Surfels tiling a slanted square (spacing = 1 std-dev) -> surfels, plane point, normal, in-plane axes, half-size."""
+    R = _rot(math.radians(35.0), math.radians(-25.0))
+    p0 = torch.tensor([0.05, -0.03, 2.2])
+    t1, t2, n = R[:, 0], R[:, 1], R[:, 2]
+    sigma, half = 0.015, 0.45
+    g = torch.arange(-half, half + 1e-6, sigma)
+    a, b = torch.meshgrid(g, g, indexing="ij")
+    means = p0 + a.reshape(-1, 1) * t1 + b.reshape(-1, 1) * t2
+    N = means.shape[0]
+    surfels = Surfels(
+        means,
+        rotmat_to_quat(R)[None].expand(N, 4).contiguous(),
+        torch.full((N, 2), sigma),
+        torch.rand(N, 3, generator=torch.Generator().manual_seed(0)),
+        torch.full((N,), 0.9),
+    ).to(device)
+    return surfels, p0, n, t1, t2, half
+
+
+def _pixel_rays(cam: Camera) -> torch.Tensor:  # [H, W, 3] camera-frame rays with z = 1
+    K = cam.K.cpu()
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    return torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_slanted_plane_depth_and_coverage(device):
+    cam = _camera(device)
+    surfels, p0, n, t1, t2, half = _plane_grid(device)
+    out = render_surfels(cam, surfels)
+    assert isinstance(out, RenderOutput)
+    assert out.depth.shape == (H, W) and out.color.shape == (H, W, 3) and out.opacity.shape == (H, W)
+    rays = _pixel_rays(cam)
+    z = (n @ p0) / (rays @ n)  # [H, W] analytic depth of the infinite plane
+    hit = rays * z[..., None] - p0
+    inside = ((hit @ t1).abs() <= half) & ((hit @ t2).abs() <= half)  # the square's image region
+    depth, opacity = out.depth.cpu(), out.opacity.cpu()
+    assert inside.sum() > 5000
+    covered = opacity >= 0.5
+    assert covered[inside].float().mean() >= 0.95
+    assert torch.equal(covered, torch.isfinite(depth))
+    rel = ((depth - z).abs() / z)[covered]
+    assert rel.max() <= 0.005, f"max relative depth error {rel.max():.4f}"
+    assert not covered[~inside].float().mean() > 0.02  # nothing rendered far off the square
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_nearer_surfel_occludes_farther(device):
+    cam = _camera(device)
+    near = _disc([0.0, 0.0, 1.0], torch.eye(3), 0.05, [1.0, 0.0, 0.0], 0.99)
+    far = _disc([0.0, 0.0, 2.0], torch.eye(3), 0.3, [0.0, 0.0, 1.0], 0.99)
+    for parts in ([near, far], [far, near]):  # input order must not matter
+        out = render_surfels(cam, Surfels.cat(parts).to(device))
+        c = out.color[120, 160].cpu()
+        assert c[0] > 0.98 and c[2] < 0.02
+        # Front-to-back blend normalised by opacity (both alphas 0.99 on the axis):
+        # (0.99 * 1 + 0.01 * 0.99 * 2) / (1 - 0.01²).
+        assert float(out.depth[120, 160]) == pytest.approx((0.99 + 0.0198) / 0.9999, abs=1e-4)
+        # 80 px right of centre lies outside the near disc's 3-sigma reach (42 px) but on the far one.
+        assert out.color[120, 240, 2] > 0.99
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_single_surfel_colour_opacity_depth(device):
+    cam = _camera(device)
+    rgb = [0.2, 0.6, 0.9]
+    s = _disc([0.0, 0.0, 1.5], _rot(0.6, 0.5), 0.1, rgb, 0.8).to(device)
+    out = render_surfels(cam, s, RenderConfig(min_opacity=0.05))
+    uv = project_surfels(cam, s.means, s.quats, s.scales)[0][0].round().long().cpu()
+    u, v = int(uv[0]), int(uv[1])
+    assert torch.allclose(out.color[v, u].cpu(), torch.tensor(rgb), atol=1e-5)
+    assert float(out.opacity[v, u]) == pytest.approx(0.8, abs=0.01)
+    # Off the centre, depth follows the tilted plane, not the centre depth.
+    R = _rot(0.6, 0.5)
+    nrm, p = R[:, 2], torch.tensor([0.0, 0.0, 1.5])
+    ray = torch.tensor([(u + 20 - 160.0) / 280.0, (v + 20 - 120.0) / 280.0, 1.0])
+    z_plane = float((nrm @ p) / (nrm @ ray))
+    assert abs(z_plane - 1.5) > 0.02
+    assert float(out.depth[v + 20, u + 20]) == pytest.approx(z_plane, rel=1e-4)
+
+
+def test_footprint_matches_ewa_projection():
+    cam = _camera()
+    s = _disc([0.1, -0.05, 2.0], _rot(0.6, -0.4), 0.05, [0.5, 0.5, 0.5], 0.5)
+    out = render_surfels(cam, s, RenderConfig(blur_px2=0.0, min_alpha=1e-6))
+    mu2, S2, _, _ = project_surfels(cam, s.means, s.quats, s.scales)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    d = torch.stack([u - mu2[0, 0], v - mu2[0, 1]], -1)  # [H, W, 2]
+    q = torch.einsum("hwi,ij,hwj->hw", d, torch.linalg.inv(S2[0]), d)
+    expected = torch.where(q <= 9.0, 0.5 * torch.exp(-0.5 * q), torch.zeros_like(q))
+    assert torch.allclose(out.opacity, expected, atol=1e-4)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_empty_input(device):
+    out = render_surfels(_camera(device), Surfels.empty(device=device))
+    assert out.depth.shape == (H, W) and torch.isnan(out.depth).all()
+    assert (out.opacity == 0).all() and (out.color == 0).all()
+    assert out.depth.device.type == device
+
+
+def test_surfels_behind_camera_and_invalid_are_ignored():
+    cam = _camera()
+    behind = _disc([0.0, 0.0, -1.0], torch.eye(3), 0.3, [1.0, 0.0, 0.0], 0.9)
+    out = render_surfels(cam, behind)
+    assert torch.isnan(out.depth).all() and (out.opacity == 0).all()
+    visible = _disc([0.0, 0.0, 2.0], torch.eye(3), 0.2, [0.0, 1.0, 0.0], 0.9)
+    ref = render_surfels(cam, visible)
+    mixed = Surfels.cat([behind, visible])
+    assert torch.equal(render_surfels(cam, mixed).opacity, ref.opacity)
+    near_big = _disc([0.0, 0.0, 0.5], torch.eye(3), 0.3, [1.0, 0.0, 0.0], 0.9)
+    masked = Surfels.cat([near_big, visible])
+    masked.valid = torch.tensor([False, True])
+    res = render_surfels(cam, masked)
+    assert torch.equal(res.opacity, ref.opacity) and torch.equal(res.color, ref.color)
+
+
+def test_chunking_does_not_change_the_result():
+    cam = _camera()
+    surfels, *_ = _plane_grid("cpu")
+    ref = render_surfels(cam, surfels)
+    small = render_surfels(cam, surfels, RenderConfig(chunk_pairs=64 * 5, tile=8))
+    assert torch.allclose(small.opacity, ref.opacity, atol=1e-5)
+    assert torch.allclose(small.color, ref.color, atol=1e-5)
+    both = torch.isfinite(ref.depth)
+    assert torch.equal(both, torch.isfinite(small.depth))
+    assert torch.allclose(small.depth[both], ref.depth[both], rtol=1e-5)
+    other_tile = render_surfels(cam, surfels, RenderConfig(tile=5))
+    assert torch.allclose(other_tile.opacity, ref.opacity, atol=1e-5)
+
+
+def test_float64_input_keeps_dtype():
+    s = _disc([0.0, 0.0, 2.0], torch.eye(3), 0.2, [0.3, 0.3, 0.3], 0.9).to(dtype=torch.float64)
+    out = render_surfels(_camera(), s)
+    assert out.depth.dtype == torch.float64 and out.color.dtype == torch.float64
+
+
+def test_rejects_bad_config():
+    with pytest.raises(ValueError):
+        render_surfels(_camera(), Surfels.empty(), RenderConfig(sigma_cutoff=0.0))
+    with pytest.raises(ValueError):
+        render_surfels(Camera(torch.eye(3), torch.eye(4), 0, 10), Surfels.empty())
