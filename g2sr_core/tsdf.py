@@ -22,7 +22,7 @@ class TsdfConfig:
     sdf_trunc: float = 0.08  # m
     max_depth_m: float = 5.0
     clear_radius_m: float | None = None  # integrate only / keep only blocks within this radius of the latest camera
-    initial_block_count: int = 20_000  # hash map capacity to start with (it grows on demand)
+    initial_block_count: int = 2_000  # hash map capacity to start with (~20 MB; it grows on demand)
 
     def validate(self) -> None:
         if not (self.voxel_size > 0 and self.sdf_trunc >= self.voxel_size and self.max_depth_m > 0):

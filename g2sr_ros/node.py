@@ -153,12 +153,13 @@ class G2srNode(Node):
         self._rate_snapshot = (self._start_s, 0, 0)
         self._stop = False
         self._worker = threading.Thread(target=self._worker_loop, name="g2sr-worker", daemon=True)
-        self._worker.start()
         self.get_logger().info(
             f"g2sr ready: image '{self._sub_image.topic_name}' ({cfg.image_transport}), camera_info "
             f"'{self._sub_info.topic_name}', pose '{self._sub_pose.topic_name}' ({cfg.pose_type}), "
             f"window {cfg.window_size}, detector {cfg.detector} on {cfg.device}"
         )
+        # last: a SIGINT during construction then leaves no thread holding a half-built node
+        self._worker.start()
 
     # ------------------------------------------------------------------ state and parameters
     def _build_state(self, cfg: NodeConfig) -> None:
@@ -487,26 +488,31 @@ class G2srNode(Node):
             self._cond.notify_all()
         if self._worker.is_alive():
             self._worker.join(timeout=30.0)
+        with self._map_lock:
+            # free Open3D's voxel blocks now: blocks still allocated at interpreter exit make it exit with status 1
+            self._tsdf = None
         super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:
+    """``g2sr-node`` / ``python -m g2sr_ros.node``: 0 on a clean stop (SIGINT), 2 on a bad configuration."""
     rclpy.init(args=args)
+    node: G2srNode | None = None
+    executor = MultiThreadedExecutor(num_threads=2)  # services answer while the subscriptions are busy
     try:
-        node = G2srNode()
-    except (ValueError, FileNotFoundError) as err:  # bad parameters, missing detector weights
-        print(f"g2sr: invalid configuration: {err}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    try:
+        try:
+            node = G2srNode()
+        except (ValueError, FileNotFoundError) as err:  # bad parameters, missing detector weights
+            print(f"g2sr: invalid configuration: {err}", file=sys.stderr)
+            return 2
+        executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        pass  # SIGINT may land anywhere, even during start-up
     finally:
         executor.shutdown()
-        node.destroy_node()
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0
 

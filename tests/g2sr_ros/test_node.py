@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -257,6 +260,25 @@ def test_parameters_validated_at_runtime(rig_factory, frames):
 def test_bad_start_up_parameter_is_a_clear_error(ctx):
     with pytest.raises(ValueError, match="window_size must be 2 or 3"):
         G2srNode(context=ctx, parameter_overrides=[Parameter("window_size", value=9)], reconstructor_factory=lambda c: None)
+
+
+def test_module_entry_point_takes_ros_args_and_stops_on_sigint(tmp_path):
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    cmd = [sys.executable, "-m", "g2sr_ros.node", "--ros-args", "--params-file", os.path.join(repo, "config", "g2sr.yaml"),
+           "-p", "detector:=grid", "-p", "window_size:=3", "-r", "image:=/cam/image_raw"]
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:  # wait for the ready line, then interrupt
+        lines.append(line)
+        if "g2sr ready" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    text = "".join(lines) + out
+    assert proc.returncode == 0, text
+    assert "image '/cam/image_raw'" in text and "window 3" in text and "detector grid" in text
+    bad = subprocess.run(cmd[:-6] + ["-p", "window_size:=4"], cwd=repo, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "window_size must be 2 or 3" in bad.stderr
 
 
 def test_bad_input_is_counted_and_the_node_survives(rig_factory, frames):

@@ -1,5 +1,8 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
+import yaml
 
 from g2sr_ros.node_config import NodeConfig
 
@@ -62,3 +65,22 @@ def test_maps_onto_core_configs():
     rc.validate()
     tc = c.tsdf_config()
     assert tc.clear_radius_m is None and tc.voxel_size == c.tsdf_voxel_size_m
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_yaml_documents_every_parameter_with_its_default():
+    text = (REPO / "config" / "g2sr.yaml").read_text()
+    params = yaml.safe_load(text)["g2sr"]["ros__parameters"]
+    assert set(params) == set(NodeConfig().as_parameters())
+    assert NodeConfig.from_mapping(params) == NodeConfig()
+    for name in params:  # every parameter line carries a comment
+        line = next(ln for ln in text.splitlines() if ln.strip().startswith(f"{name}:"))
+        assert "#" in line or "#" in text.splitlines()[text.splitlines().index(line) - 1], name
+
+
+def test_launch_file_is_valid_python_naming_the_executable():
+    src = (REPO / "launch" / "g2sr.launch.py").read_text()
+    compile(src, "g2sr.launch.py", "exec")
+    assert 'executable="g2sr-node"' in src and "generate_launch_description" in src

@@ -1,0 +1,59 @@
+# Parameters of the g2sr mapping node (g2sr_ros/node.py). Every field of g2sr_ros.node_config.NodeConfig
+# is here with its default. Use:  g2sr-node --ros-args --params-file config/g2sr.yaml
+# Values marked [restart] are read once at start-up; the node refuses to change them at runtime.
+g2sr:
+  ros__parameters:
+    # ---------------------------------------------------------------- inputs
+    # Topics (relative, remap them): image, camera_info, pose. E.g.
+    #   --ros-args -r image:=/camera/color/image_raw -r camera_info:=/camera/color/camera_info -r pose:=/odom
+    image_transport: raw          # [restart] raw: sensor_msgs/Image on 'image'; compressed: sensor_msgs/CompressedImage
+                                  #   on 'image' (remap it to e.g. /camera/image_raw/compressed)
+    pose_type: pose               # [restart] pose: geometry_msgs/PoseStamped; odometry: nav_msgs/Odometry
+    # The camera's optical frame (x right, y down, z forward) in the frame the pose messages describe:
+    # x y z (metres) qx qy qz qw. Identity when 'pose' already is the optical frame's pose in 'map'.
+    # Example, body frame x-forward/z-up with the camera looking forward: [0, 0, 0, -0.5, 0.5, -0.5, 0.5]
+    T_pose_camera: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    input_qos: sensor_data        # [restart] sensor_data (best effort) | reliable | system_default
+    input_qos_depth: 10           # [restart] subscription history depth
+    world_frame: map              # [restart] frame of ~/splats, ~/map_splats, ~/mesh (REP 105); poses must be in it
+
+    # ---------------------------------------------------------------- synchronisation and poses
+    sync_slop_s: 0.02             # image and camera_info pair when their stamps differ by at most this
+    sync_timeout_s: 1.0           # an image (or camera_info) without a partner after this long is dropped, counted
+    sync_warn_after_s: 5.0        # warn (naming topics and counts) after this long without a synchronized frame
+    pose_history_s: 10.0          # poses kept for interpolation; a stamp jump back by more than this restarts sync
+    pose_tolerance_s: 0.005       # a frame this close outside the buffered poses uses the end pose (no extrapolation)
+    pose_max_gap_s: 0.5           # bracketing poses farther apart than this are not interpolated (frame dropped)
+    pose_wait_s: 1.0              # a frame newer than the latest pose waits this long for the next pose
+
+    # ---------------------------------------------------------------- keyframes and worker
+    keyframe_min_translation_m: 0.05  # new keyframe when the camera moved at least this far ...
+    keyframe_min_rotation_deg: 5.0    # ... or turned at least this much since the last keyframe (0 disables one test)
+    window_size: 2                # keyframes per reconstruction: 2 or 3 (the oldest is the reference view)
+    queue_size: 2                 # [restart] windows waiting for the worker; beyond it the oldest is dropped, counted
+
+    # ---------------------------------------------------------------- reconstruction (g2sr_core.pipeline)
+    detector: learned             # learned (shipped weights) | grid (no weights, classical baseline)
+    weights_path: ""              # detector weights; "" = the weights shipped in the package
+    block_size: 8                 # detector block size s (pixels): one set of splats per s x s block
+    splats_per_block: 4           # detector splats per block T
+    flow_preset: medium           # OpenCV DIS optical-flow preset: ultrafast | fast | medium
+    fb_threshold_px: 3.0          # forward-backward flow check: tracks returning farther than this are rejected
+    three_view_mode: joint        # window_size 3 only: joint (reference tracked into both) | pairs ((1,2) + (2,3))
+    device: cpu                   # [restart] cpu | cuda | cuda:N
+
+    # ---------------------------------------------------------------- outputs and memory bounds
+    publish_depth: true           # ~/depth (32FC1 m, NaN = empty) and ~/depth/camera_info at each reference keyframe
+    max_map_splats: 500000        # ~/map_splats keeps at most this many splats ...
+    map_drop_policy: oldest       # ... dropping the oldest or those farthest from the latest camera (farthest)
+    map_period_s: 2.0             # ~/map_splats (reliable, transient_local) is republished at most this often
+    mesh_enabled: true            # fuse rendered depth into a TSDF and publish ~/mesh
+    mesh_period_s: 2.0            # ~/mesh (MarkerArray, reliable, transient_local) at most this often
+    mesh_block_size_m: 1.0        # one TRIANGLE_LIST marker per cube of this size; vanished cubes get DELETE
+    max_triangles: 200000         # total triangles in ~/mesh; a bigger mesh is coarsened to fit
+    tsdf_voxel_size_m: 0.02       # TSDF voxel edge (changing any tsdf_* at runtime starts a new, empty volume)
+    tsdf_sdf_trunc_m: 0.08        # TSDF truncation distance (>= voxel size)
+    tsdf_max_depth_m: 5.0         # depth beyond this is not fused
+    tsdf_clear_radius_m: 8.0      # fuse and keep TSDF blocks only within this radius of the camera; 0 = never clear
+    diagnostics_period_s: 1.0     # /diagnostics (rates, drops by reason, queue depth, latency, splat counts)
+    output_dir: g2sr_output       # ~/save writes g2sr_splats_<time>.ply (3DGS) and g2sr_mesh_<time>.ply here
