@@ -128,9 +128,12 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor | None = None) -> Tensor:
     up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64) if up is None else up.to(torch.float64)
     z = target - eye
     z = z / z.norm()
-    x = torch.linalg.cross(z, -up)
-    if x.norm() < 1e-6:
+    # y (down) = -up projected off z; x = y × z = z × up keeps the frame right-handed
+    x = torch.linalg.cross(z, up)
+    if x.norm() < 1e-6 * up.norm():  # looking along up: any x ⟂ z will do
         x = torch.linalg.cross(z, torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+        if x.norm() < 1e-6:
+            x = torch.linalg.cross(z, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
     x = x / x.norm()
     y = torch.linalg.cross(z, x)
     T = torch.eye(4, dtype=torch.float64)

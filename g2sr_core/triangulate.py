@@ -1,0 +1,490 @@
+"""Analytic backend: batched Levenberg–Marquardt triangulation of surfels (DESIGN.md, "Backend").
+
+Per splat, minimise ``Σ_k d_H²(π_k(G), Ḡ_k)`` over 8 parameters (mean, rotation increment
+``R <- R Exp(δ)``, log-scales). The solver works on a 5-vector residual per view whose squared
+norm is the second-order expansion of d_H²: with the observed covariance ``S̄ = L Lᵀ`` and
+``W = L⁻¹``,
+
+    r_mean = W (μ̂ − μ̄) / √8,     r_cov = (E₀₀, E₁₁, √2 E₀₁) / 4,   E = W Ŝ Wᵀ − I,
+
+since ``d_H² ≈ Δᵀ S̄⁻¹ Δ / 8 + ‖E‖²_F / 16`` near a match. Jacobians are analytic. The reported
+``Surfels.residual`` is the exact squared-Hellinger objective summed over the splat's valid views.
+
+Everything is batched over splats (and over the K ≤ 3 views); no Python loop touches splats.
+Work is in float64 and results come back in the dtype of ``means2d``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from itertools import combinations
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from g2sr_core.geometry import SURFEL_EPS_RATIO, rotmat_to_quat, so3_exp
+from g2sr_core.types import Camera, Surfels
+
+_F = torch.float64
+
+
+@dataclass
+class TriangulationConfig:
+    max_iters: int = 20
+    step_size: float = 1.0  # η
+    damping: float = 1e-3  # initial LM lambda (adapted per splat)
+    min_parallax_deg: float = 0.5  # rays closer to parallel than this -> invalid
+    max_objective: float = 0.5  # final summed squared-Hellinger above this -> invalid
+    ftol: float = 1e-3  # relative cost gain (achieved or predicted) below which a splat has converged
+    cost_tol: float = 1e-14  # surrogate cost below this: converged (exact data)
+    max_damping: float = 1e8  # lambda beyond this: no step improves, the splat sits at its minimum
+    min_depth: float = 1e-6  # metres; a mean closer to (or behind) a valid camera plane is invalid
+    min_cov_det_ratio: float = 1e-10  # det(S) / (tr(S)/2)² below this: singular covariance
+
+
+@dataclass
+class _Views:
+    """Per-view data of the splats being solved, splat-major ([n, K, ...]) so that the normal
+    equations are one contiguous batched matmul."""
+
+    Rcw: Tensor  # [1, K, 3, 3]
+    tcw: Tensor  # [1, K, 3]
+    f: Tensor  # [1, K, 2] (fx, fy)
+    c: Tensor  # [1, K, 2] (cx, cy)
+    m: Tensor  # [n, K, 2] observed centres
+    S: Tensor  # [n, K, 3] observed covariances as (S00, S11, S01)
+    om: Tensor  # [n, K, 9] non-zeros of the whitening Ω (zero for unused views), see _whitening
+    used: Tensor  # [n, K] bool
+
+    def take(self, idx: Tensor) -> "_Views":
+        return _Views(self.Rcw, self.tcw, self.f, self.c, self.m[idx], self.S[idx], self.om[idx], self.used[idx])
+
+
+def _check_shapes(cameras: Sequence[Camera], means2d, covs2d, affines, valid, colors, opacities) -> None:
+    K = len(cameras)
+    if K not in (2, 3):
+        raise ValueError(f"triangulate_surfels needs 2 or 3 cameras, got {K}")
+    if means2d.ndim != 3 or means2d.shape[0] != K or means2d.shape[2] != 2:
+        raise ValueError(f"means2d must be [K={K}, N, 2], got {tuple(means2d.shape)}")
+    N = means2d.shape[1]
+    expected = {
+        "covs2d": (covs2d, (K, N, 2, 2)),
+        "affines": (affines, (K, N, 2, 2)),
+        "valid": (valid, (K, N)),
+        "colors": (colors, (N, 3)),
+        "opacities": (opacities, (N,)),
+    }
+    for name, (t, shape) in expected.items():
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must be {list(shape)}, got {list(t.shape)}")
+
+
+def _det2(S: Tensor) -> Tensor:  # [..., 2, 2] -> [...]
+    return S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+
+
+def _inv2(A: Tensor) -> Tensor:
+    """Closed-form 2x2 inverse (callers guarantee a usable determinant): [..., 2, 2] -> [..., 2, 2]."""
+    d = _det2(A)
+    adj = torch.stack([A[..., 1, 1], -A[..., 0, 1], -A[..., 1, 0], A[..., 0, 0]], -1).reshape(A.shape)
+    return adj / d[..., None, None]
+
+
+def _normalize(v: Tensor) -> Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+
+
+def _camera_stack(cameras: Sequence[Camera], device) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Rigid inverses in float64 (better than a general 4x4 inverse): R_cw [K,3,3], t_cw [K,3],
+    f [K,2], c [K,2], centres [K,3]."""
+    Twc = torch.stack([cam.T_world_cam.to(device=device, dtype=_F) for cam in cameras])  # [K, 4, 4]
+    Ks = torch.stack([cam.K.to(device=device, dtype=_F) for cam in cameras])  # [K, 3, 3]
+    Rcw = Twc[:, :3, :3].transpose(1, 2)
+    centres = Twc[:, :3, 3]
+    tcw = -(Rcw @ centres[..., None])[..., 0]
+    f = torch.stack([Ks[:, 0, 0], Ks[:, 1, 1]], -1)
+    c = torch.stack([Ks[:, 0, 2], Ks[:, 1, 2]], -1)
+    return Rcw, tcw, f, c, centres
+
+
+def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> Tensor:
+    """Inhomogeneous DLT (X = (p, 1)) over the valid views.
+
+    xn [K, N, 2] normalised image coords, Rcw [K, 3, 3], tcw [K, 3], w [K, N] view weights,
+    ok [N] splats with a well-posed system -> p [N, 3] (zeros where not ok).
+    """
+    R3 = Rcw[:, None, 2, :]  # [K, 1, 3]
+    rows = torch.stack(
+        [xn[..., 0:1] * R3 - Rcw[:, None, 0, :], xn[..., 1:2] * R3 - Rcw[:, None, 1, :]], 2
+    )  # [K, N, 2, 3]
+    t3 = tcw[:, None, 2:3]
+    rhs = torch.stack([xn[..., 0] * t3[..., 0] - tcw[:, None, 0], xn[..., 1] * t3[..., 0] - tcw[:, None, 1]], 2)  # [K, N, 2]
+    rows = rows * w[..., None, None]
+    H = torch.einsum("knri,knrj->nij", rows, rows)  # [N, 3, 3]
+    g = -torch.einsum("knri,knr->ni", rows, rhs * w[..., None])  # [N, 3]
+    eye = torch.eye(3, dtype=_F, device=xn.device)
+    H = torch.where(ok[:, None, None], H, eye)
+    p, info = torch.linalg.solve_ex(H, g[..., None])
+    p = p[..., 0]
+    good = ok & (info == 0) & torch.isfinite(p).all(-1)
+    return torch.where(good[:, None], p, torch.zeros_like(p)), good
+
+
+def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
+    """World Jacobians of the projection at X [N, 3] for every view -> Jw [K, N, 2, 3], z [K, N]."""
+    xc = torch.einsum("kij,nj->kni", Rcw, X) + tcw[:, None]  # [K, N, 3]
+    z = xc[..., 2]
+    iz = 1.0 / torch.where(z.abs() < 1e-300, torch.full_like(z, 1e-300), z)
+    fx, fy = f[:, None, 0], f[:, None, 1]
+    R = Rcw[:, None]  # [K, 1, 3, 3]
+    row0 = fx[..., None] * iz[..., None] * (R[..., 0, :] - (xc[..., 0] * iz)[..., None] * R[..., 2, :])
+    row1 = fy[..., None] * iz[..., None] * (R[..., 1, :] - (xc[..., 1] * iz)[..., None] * R[..., 2, :])
+    return torch.stack([row0, row1], -2), z
+
+
+def _init_normals(Jw: Tensor, A: Tensor, w: Tensor, view_dir: Tensor) -> Tensor:
+    """Surface normals from the affine maps (DESIGN.md): rows of D = A_k A_l⁻¹ J_l − J_k are
+    parallel to n. Jw [K, N, 2, 3], A [K, N, 2, 2], w [K, N] view weights, view_dir [N, 3] unit
+    vector from the mean toward the reference camera -> n [N, 3], oriented toward that camera."""
+    K = Jw.shape[0]
+    Ainv = _inv2(A)
+    Ds = []
+    for l, k in combinations(range(K), 2):  # at most 3 view pairs
+        D = (A[k] @ Ainv[l]) @ Jw[l] - Jw[k]  # [N, 2, 3]
+        Ds.append(D * (w[l] * w[k])[:, None, None])
+    D = torch.cat(Ds, 1)  # [N, 2P, 3]
+    M = D.transpose(1, 2) @ D  # [N, 3, 3], ideally rank 1: power iteration converges in a few steps
+    start = torch.take_along_dim(D, D.norm(dim=-1).argmax(-1)[:, None, None], 1)[:, 0]  # largest row
+    v = _normalize(start)
+    for _ in range(4):
+        v = _normalize((M @ v[..., None])[..., 0])
+    degenerate = ~(v.norm(dim=-1) > 0.5)
+    v = torch.where(degenerate[:, None], view_dir, v)
+    return torch.where(((v * view_dir).sum(-1) < 0)[:, None], -v, v)
+
+
+def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Back-project the reference splat onto the tangent plane: B = J_r [t1 t2], C = B⁻¹ S B⁻ᵀ,
+    eigen-decompose C (closed form). n [N, 3], J_ref [N, 2, 3], S_ref [N, 2, 2] ->
+    R [N, 3, 3] = [t_u t_v n], log-scales [N, 2], ok [N] (plane not seen edge-on)."""
+    ex = torch.zeros_like(n)
+    ex[:, 0] = 1.0
+    ey = torch.zeros_like(n)
+    ey[:, 1] = 1.0
+    a = torch.where((n[:, 0].abs() < 0.9)[:, None], ex, ey)
+    t1 = _normalize(torch.linalg.cross(n, a))
+    t2 = torch.linalg.cross(n, t1)
+    B = J_ref @ torch.stack([t1, t2], -1)  # [N, 2, 2]
+    dB = _det2(B)
+    ok = dB.abs() > 1e-9 * (B * B).sum((-1, -2))  # grazing views make B singular
+    B = torch.where(ok[:, None, None], B, torch.eye(2, dtype=_F, device=n.device))
+    Bi = _inv2(B)
+    C = Bi @ S_ref @ Bi.transpose(-1, -2)
+    p, q, r = C[:, 0, 0], 0.5 * (C[:, 0, 1] + C[:, 1, 0]), C[:, 1, 1]
+    phi = 0.5 * torch.atan2(2 * q, p - r)
+    mid, rad = 0.5 * (p + r), torch.sqrt((0.5 * (p - r)) ** 2 + q * q)
+    lam1, lam2 = mid + rad, mid - rad
+    cp, sp = torch.cos(phi)[:, None], torch.sin(phi)[:, None]
+    tu = cp * t1 + sp * t2
+    tv = -sp * t1 + cp * t2  # = n x t_u, so [t_u t_v n] is a rotation
+    R = torch.stack([tu, tv, n], -1)
+    lam1 = lam1.clamp_min(1e-300)
+    log_s = 0.5 * torch.log(torch.stack([lam1, lam2.clamp_min(1e-12 * lam1)], -1))
+    ok = ok & torch.isfinite(log_s).all(-1)
+    return R, torch.where(ok[:, None], log_s, torch.zeros_like(log_s)), ok
+
+
+def _whitening(S: Tensor, vis: Tensor) -> Tensor:
+    """Non-zeros of Ω with r = Ω ρ for the raw residual ρ = (Δu, Δv, ΔS00, ΔS11, ΔS01).
+
+    With S̄ = L Lᵀ and W = L⁻¹ (closed form): r_mean = W Δμ / √8 and r_cov = D vec(W ΔS Wᵀ),
+    D = diag(1, 1, √2) / 4. S [..., 2, 2] (positive definite where vis), vis [...] bool ->
+    [..., 9] = (Ω00, Ω10, Ω11, Ω22, Ω32, Ω33, Ω34, Ω42, Ω44).
+    """
+    l00 = S[..., 0, 0].clamp_min(1e-300).sqrt()
+    l10 = S[..., 1, 0] / l00
+    l11 = (S[..., 1, 1] - l10 * l10).clamp_min(1e-300).sqrt()
+    w00, w10, w11 = 1 / l00, -l10 / (l00 * l11), 1 / l11
+    i8, q, q2 = 1 / math.sqrt(8.0), 0.25, 0.25 * math.sqrt(2.0)
+    om = torch.stack(
+        [w00 * i8, w10 * i8, w11 * i8, q * w00 * w00, q * w10 * w10, q * w11 * w11, 2 * q * w10 * w11, q2 * w00 * w10, q2 * w00 * w11],
+        -1,
+    )
+    return om * vis[..., None].to(om.dtype)
+
+
+def _whiten(om: Tensor, x: Tensor) -> Tensor:
+    """Ω x for x [n, K, 5, ...] (rows are residual components) -> [n, K, 5, ...]."""
+    o = om.unbind(-1)
+    e = (slice(None), slice(None)) + (None,) * (x.ndim - 3)
+    x0, x1, x2, x3, x4 = x.unbind(2)
+    return torch.stack(
+        [
+            o[0][e] * x0,
+            o[1][e] * x0 + o[2][e] * x1,
+            o[3][e] * x2,
+            o[4][e] * x2 + o[5][e] * x3 + o[6][e] * x4,
+            o[7][e] * x2 + o[8][e] * x4,
+        ],
+        2,
+    )
+
+
+def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True):
+    """Whitened residuals (and Jacobians) in every view.
+
+    mu [n, 3], R [n, 3, 3], log_s [n, 2] -> r [n, K, 5], Jr [n, K, 5, 8] or None (columns: μ,
+    δ of R <- R Exp(δ), log-scales), z [n, K], uv [n, K, 2], Ŝ [n, K, 3] as (00, 11, 01).
+    """
+    s = torch.exp(log_s)  # [n, 2]
+    eps = SURFEL_EPS_RATIO * s.max(-1).values  # same ε convention as geometry.project_surfels
+    s3 = torch.cat([s, eps[:, None]], -1)  # [n, 3]
+    n, K = mu.shape[0], v.Rcw.shape[1]
+    RcwT = v.Rcw[0].permute(2, 0, 1).reshape(3, 3 * K)  # [3 (j), K*3 (k, i)]: GEMMs beat tiny bmm
+    xc = (mu @ RcwT).reshape(n, K, 3) + v.tcw  # [n, K, 3]
+    z = xc[..., 2]
+    iz = 1.0 / torch.where(z.abs() < 1e-300, torch.full_like(z, 1e-300), z)
+    xi, yi = xc[..., 0] * iz, xc[..., 1] * iz  # [n, K]
+    fx, fy = v.f[..., 0], v.f[..., 1]  # [1, K]
+    uv = torch.stack([fx * xi, fy * yi], -1) + v.c  # [n, K, 2]
+    RcR = (R.transpose(1, 2).reshape(3 * n, 3) @ RcwT).reshape(n, 3, K, 3).permute(0, 2, 3, 1)  # [n, K, 3, 3] = R_cw R
+    P = RcR * s3[:, None, None, :]  # R_cw R diag(s_u, s_v, ε)
+    a, b = fx * iz, fy * iz  # [n, K]
+    Q = P[..., 2, :]  # [n, K, 3]
+    JP0 = a[..., None] * (P[..., 0, :] - xi[..., None] * Q)  # rows of M = J R_cw R diag(s, ε)
+    JP1 = b[..., None] * (P[..., 1, :] - yi[..., None] * Q)
+    s00, s11, s01 = (JP0 * JP0).sum(-1), (JP1 * JP1).sum(-1), (JP0 * JP1).sum(-1)
+    S_hat = torch.stack([s00, s11, s01], -1)  # [n, K, 3]
+    r = _whiten(v.om, torch.cat([uv - v.m, S_hat - v.S], -1)[..., None])[..., 0]  # [n, K, 5]
+    if not jac:
+        return r, None, z, uv, S_hat
+
+    Jraw = torch.zeros(r.shape + (8,), dtype=_F, device=mu.device)
+    Rc = v.Rcw  # [1, K, 3, 3]
+    Jraw[..., 0, :3] = a[..., None] * (Rc[..., 0, :] - xi[..., None] * Rc[..., 2, :])  # d(uv)/dμ = J R_cw
+    Jraw[..., 1, :3] = b[..., None] * (Rc[..., 1, :] - yi[..., None] * Rc[..., 2, :])
+
+    # covariance wrt the camera-frame mean (J depends on x_c), with τ_r = Q·M_r; then chain R_cw
+    t0, t1 = (Q * JP0).sum(-1), (Q * JP1).sum(-1)
+    ai, bi = a * iz, b * iz
+    zero = torch.zeros_like(z)
+    dx = torch.stack(
+        [
+            torch.stack([-2 * ai * t0, zero, 2 * (xi * ai * t0 - iz * s00)], -1),
+            torch.stack([zero, -2 * bi * t1, 2 * (yi * bi * t1 - iz * s11)], -1),
+            torch.stack([-ai * t1, -bi * t0, xi * ai * t1 + yi * bi * t0 - 2 * iz * s01], -1),
+        ],
+        -2,
+    )  # [n, K, 3 (S00, S11, S01), 3 (x, y, z)]
+    Jraw[..., 2:, :3] = dx @ Rc
+
+    # rotation: dŜ/dδ_i = c_i (h_a h_bᵀ + h_b h_aᵀ), h = columns of J R_cw R
+    m0 = torch.stack([JP0[..., 0], JP1[..., 0]], -1)  # [n, K, 2] columns of M
+    m1 = torch.stack([JP0[..., 1], JP1[..., 1]], -1)
+    m2 = torch.stack([JP0[..., 2], JP1[..., 2]], -1)
+
+    def sym(x, y):  # (00, 11, 01) of x yᵀ + y xᵀ
+        return torch.stack([2 * x[..., 0] * y[..., 0], 2 * x[..., 1] * y[..., 1], x[..., 0] * y[..., 1] + x[..., 1] * y[..., 0]], -1)
+
+    su, sv, ep = s3.unbind(-1)  # [n]
+    c0 = ((sv * sv - ep * ep) / (sv * ep))[:, None, None]
+    c1 = ((ep * ep - su * su) / (ep * su))[:, None, None]
+    c2 = ((su * su - sv * sv) / (su * sv))[:, None, None]
+    Jraw[..., 2:, 3:6] = torch.stack([c0 * sym(m2, m1), c1 * sym(m2, m0), c2 * sym(m1, m0)], -1)
+
+    # log-scales: dŜ/dℓ_i = 2 m_i m_iᵀ (ε's dependence on the scales is negligible)
+    Jraw[..., 2:, 6] = sym(m0, m0)
+    Jraw[..., 2:, 7] = sym(m1, m1)
+    return r, _whiten(v.om, Jraw), z, uv, S_hat
+
+
+def _normal_equations(r: Tensor, Jr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """r [n, K, 5], Jr [n, K, 5, 8] -> H [n, 8, 8], g [n, 8], cost [n] (contiguous: one bmm)."""
+    n = r.shape[0]
+    Jf = Jr.reshape(n, -1, 8)  # [n, 5K, 8]
+    rf = r.reshape(n, -1, 1)
+    JfT = Jf.transpose(1, 2)
+    return JfT @ Jf, (JfT @ rf)[..., 0], (rf * rf).sum((1, 2))
+
+
+def _levenberg_marquardt(
+    views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, active: Tensor, cfg: TriangulationConfig
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Damped Gauss–Newton with a per-splat accept/reject and lambda; splats that have converged
+    drop out of the working set, so late iterations only pay for the stragglers.
+
+    mu [N, 3], R [N, 3, 3], log_s [N, 2], active [N] -> refined (mu, R, log_s), converged [N].
+    """
+    dev = mu.device
+    mu, R, log_s = mu.clone(), R.clone(), log_s.clone()
+    converged = torch.zeros_like(active)
+    idx = active.nonzero()[:, 0]
+    v = views.take(idx)
+    w_mu, w_R, w_ls = mu[idx], R[idx], log_s[idx]
+    H, g, cost = _normal_equations(*_evaluate(v, w_mu, w_R, w_ls)[:2])
+    lam = torch.full_like(cost, cfg.damping)
+    act = ~(cost < cfg.cost_tol)
+    conv = ~act
+    eye8 = torch.eye(8, dtype=_F, device=dev)
+
+    def write_back():
+        mu[idx], R[idx], log_s[idx], converged[idx] = w_mu, w_R, w_ls, conv
+
+    for _ in range(cfg.max_iters):
+        n_act = int(act.sum())
+        if n_act == 0:
+            break
+        if n_act < 0.6 * idx.numel():  # shrink the working set to the splats still moving
+            write_back()
+            keep = act.nonzero()[:, 0]
+            idx, v = idx[keep], v.take(keep)
+            w_mu, w_R, w_ls, H, g, cost, lam, act, conv = (t[keep] for t in (w_mu, w_R, w_ls, H, g, cost, lam, act, conv))
+        diag = torch.diagonal(H, dim1=-2, dim2=-1)
+        diag = torch.maximum(diag, 1e-9 * diag.amax(-1, keepdim=True) + 1e-300)  # no zero rows (isotropic splats)
+        Hd = torch.where(act[:, None, None], H + lam[:, None, None] * torch.diag_embed(diag), eye8)
+        L, info = torch.linalg.cholesky_ex(Hd)
+        step = torch.cholesky_solve(-g[..., None], L)[..., 0] * cfg.step_size  # [n, 8]
+        solved = act & (info == 0) & torch.isfinite(step).all(-1)
+        step = torch.where(solved[:, None], step, torch.zeros_like(step))
+        mu_t, R_t, ls_t = w_mu + step[:, :3], w_R @ so3_exp(step[:, 3:6]), w_ls + step[:, 6:]
+        r_t, J_t, z_t, _, _ = _evaluate(v, mu_t, R_t, ls_t)
+        H_t, g_t, cost_t = _normal_equations(r_t, J_t)
+        in_front = ~(v.used & ~(z_t > cfg.min_depth)).any(1)
+        accept = solved & in_front & torch.isfinite(cost_t) & (cost_t < cost)
+        # converged: an accepted step gained little, or the model predicts no real gain left
+        small = ((cost - cost_t) <= cfg.ftol * cost) | (-(g * step).sum(-1) <= cfg.ftol * cost)
+        w_mu = torch.where(accept[:, None], mu_t, w_mu)
+        w_R = torch.where(accept[:, None, None], R_t, w_R)
+        w_ls = torch.where(accept[:, None], ls_t, w_ls)
+        H = torch.where(accept[:, None, None], H_t, H)
+        g = torch.where(accept[:, None], g_t, g)
+        cost = torch.where(accept, cost_t, cost)
+        lam = torch.where(accept, (lam * (1 / 3)).clamp_min(1e-12), lam * 8)
+        done = act & (small | (cost < cfg.cost_tol) | (lam > cfg.max_damping))
+        conv = conv | done
+        act = act & ~done
+    write_back()
+    return mu, R, log_s, converged
+
+
+def _hellinger2(mu_a: Tensor, S_a: Tensor, mu_b: Tensor, S_b: Tensor) -> Tensor:
+    """Squared Hellinger distance between 2D Gaussians: [..., 2], [..., 2, 2] (twice) -> [...]."""
+    Sm = 0.5 * (S_a + S_b)
+    da, db, dm = _det2(S_a).clamp_min(0), _det2(S_b).clamp_min(0), _det2(Sm)
+    d = mu_a - mu_b
+    quad = (d[..., 0] * (Sm[..., 1, 1] * d[..., 0] - Sm[..., 0, 1] * d[..., 1]) + d[..., 1] * (Sm[..., 0, 0] * d[..., 1] - Sm[..., 1, 0] * d[..., 0])) / dm
+    bc = (da * db).pow(0.25) / dm.sqrt() * torch.exp(-quad / 8)
+    return 1 - bc
+
+
+def triangulate_surfels(
+    cameras: Sequence[Camera],
+    means2d: Tensor,  # [K, N, 2] tracked centres (view 0: detected centres)
+    covs2d: Tensor,  # [K, N, 2, 2]
+    affines: Tensor,  # [K, N, 2, 2] A_k: reference offsets -> view-k offsets (A_0 = I)
+    valid: Tensor,  # [K, N] bool
+    colors: Tensor,  # [N, 3]
+    opacities: Tensor,  # [N]
+    config: TriangulationConfig = TriangulationConfig(),
+) -> Surfels:
+    """Triangulate N splats tracked through K = 2 or 3 posed views into 3D surfels.
+
+    A splat is used in the views where ``valid`` is True; a view marked invalid is ignored
+    (whatever its numbers). The result has ``.valid`` [N] and ``.residual`` [N] (summed squared
+    Hellinger distance over the used views); invalid rows are zeros with quaternion (1, 0, 0, 0).
+    A splat is invalid when it has < 2 usable views, non-finite or non-positive-definite inputs in
+    a used view (or non-finite colour/opacity), near-parallel rays, a mean at or behind a used
+    camera, a failed or non-converged fit, or an objective above ``config.max_objective``.
+    Raises ValueError only for inconsistent shapes or K not in {2, 3}.
+    """
+    _check_shapes(cameras, means2d, covs2d, affines, valid, colors, opacities)
+    K, N = means2d.shape[:2]
+    dev, out_dtype = means2d.device, means2d.dtype if means2d.is_floating_point() else torch.float32
+    eye2 = torch.eye(2, dtype=_F, device=dev)
+
+    # ---- input validity; sanitise unused views so no NaN can leak into the batch -------------
+    m = means2d.to(_F)
+    S = covs2d.to(_F)
+    A = affines.to(dev, _F)
+    vis = valid.to(dev, torch.bool)
+    finite = torch.isfinite(m).all(-1) & torch.isfinite(S).flatten(2).all(-1) & torch.isfinite(A).flatten(2).all(-1)
+    S = 0.5 * (S + S.transpose(-1, -2))
+    s00, s11, detS = S[..., 0, 0], S[..., 1, 1], _det2(S)
+    pd = (s00 > 0) & (s11 > 0) & (detS > config.min_cov_det_ratio * (0.5 * (s00 + s11)) ** 2)
+    detA = _det2(A)
+    affine_ok = detA.abs() > 1e-12
+    ok = ~(vis & ~(finite & pd & affine_ok)).any(0)
+    ok &= torch.isfinite(colors).all(-1).to(dev) & torch.isfinite(opacities).to(dev)
+    vis = vis & ok
+    m = torch.where(vis[..., None], m, torch.zeros_like(m))
+    S = torch.where(vis[..., None, None], S, eye2)
+    A = torch.where(vis[..., None, None], A, eye2)
+    ok &= vis.sum(0) >= 2
+    vis = vis & ok
+    w = vis.to(_F)  # [K, N]
+
+    Rcw, tcw, f, c, centres = _camera_stack(cameras, dev)
+
+    # ---- observed rays: near-parallel rays (incl. zero baseline with equal pixels) are ill-posed
+    xn = (m - c[:, None]) / f[:, None]  # [K, N, 2] normalised coordinates
+    rays = _normalize(torch.einsum("kji,knj->kni", Rcw, torch.cat([xn, torch.ones_like(xn[..., :1])], -1)))  # world
+    cos_par = math.cos(math.radians(config.min_parallax_deg))
+
+    def parallax_ok(dirs: Tensor) -> Tensor:  # dirs [K, N, 3] unit -> [N]: some used pair wide enough
+        wide = torch.zeros(N, dtype=torch.bool, device=dev)
+        for l, k in combinations(range(K), 2):
+            wide |= vis[l] & vis[k] & ((dirs[l] * dirs[k]).sum(-1) < cos_par)
+        return wide
+
+    ok &= parallax_ok(rays)
+
+    # ---- initialisation: DLT mean, affine normal, back-projected in-plane frame -----------------
+    mu, ok = _dlt(xn, Rcw, tcw, w * ok, ok)
+    Jw, z0 = _project_jacobians(mu, Rcw, tcw, f)
+    ok &= ~(vis & ~(z0 > config.min_depth)).any(0)
+    ref = vis.to(torch.int8).argmax(0)  # first used view per splat (view 0 unless it was dropped)
+    J_ref = torch.take_along_dim(Jw, ref[None, :, None, None], 0)[0]
+    S_ref = torch.take_along_dim(S, ref[None, :, None, None], 0)[0]
+    c_ref = centres[ref]  # [N, 3]
+    n = _init_normals(Jw, A, w * ok, _normalize(c_ref - mu))
+    R, log_s, ok_plane = _init_inplane(n, J_ref, S_ref)
+    ok &= ok_plane
+    vis = vis & ok
+
+    # ---- Levenberg–Marquardt on the whitened 5-vector residual per view ---------------------
+    S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1)  # [K, N, 3]
+    tr = lambda t: t.transpose(0, 1).contiguous()  # noqa: E731  [K, N, ...] -> [N, K, ...]
+    views = _Views(Rcw[None], tcw[None], f[None], c[None], tr(m), tr(S3), tr(_whitening(S, vis)), tr(vis))
+    mu, R, log_s, converged = _levenberg_marquardt(views, mu, R, log_s, ok, config)
+
+    # ---- exact objective and final validity ----------------------------------------------------
+    _, _, z, uv, S_hat = _evaluate(views, mu, R, log_s, jac=False)
+    z, uv = z.T, uv.transpose(0, 1)  # back to [K, N, ...]
+    S_hat = torch.stack([S_hat[..., 0], S_hat[..., 2], S_hat[..., 2], S_hat[..., 1]], -1).reshape(N, K, 2, 2).transpose(0, 1)
+    dh2 = _hellinger2(uv, S_hat, m, S)  # [K, N]
+    objective = (dh2 * vis).sum(0)
+    point_rays = _normalize(mu[None] - centres[:, None])  # [K, N, 3]
+    valid_out = (
+        ok
+        & converged
+        & (objective <= config.max_objective)
+        & ~(vis & ~(z > config.min_depth)).any(0)
+        & parallax_ok(point_rays)
+        & torch.isfinite(mu).all(-1)
+        & torch.isfinite(log_s).all(-1)
+        & torch.isfinite(objective)
+    )
+    quats = rotmat_to_quat(R)
+    scales = torch.exp(log_s)
+    zero = lambda t: torch.where(valid_out.view((-1,) + (1,) * (t.ndim - 1)), t, torch.zeros_like(t))  # noqa: E731
+    identity_q = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=_F, device=dev).expand(N, 4)
+    return Surfels(
+        means=zero(mu).to(out_dtype),
+        quats=torch.where(valid_out[:, None], quats, identity_q).to(out_dtype),
+        scales=zero(scales).to(out_dtype),
+        colors=zero(colors.to(dev, _F)).to(out_dtype),
+        opacities=zero(opacities.to(dev, _F)).to(out_dtype),
+        valid=valid_out,
+        residual=zero(objective).to(out_dtype),
+    )
