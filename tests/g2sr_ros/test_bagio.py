@@ -202,7 +202,7 @@ def test_play_publishes_to_a_subscriber(tmp_path, monkeypatch, capsys):
     spinner.start()
     try:
         t0 = time.monotonic()
-        rc = play_main([str(tmp_path / "bag"), "--rate", "2", "--start-delay", "1.5",
+        rc = play_main([str(tmp_path / "bag"), "--rate", "2", "--start-delay", "2.0",
                         "--topics", "/camera/color/image_raw", "/camera/pose",
                         "--remap", "/camera/color/image_raw:=/remapped/image"])
         elapsed = time.monotonic() - t0
@@ -218,7 +218,7 @@ def test_play_publishes_to_a_subscriber(tmp_path, monkeypatch, capsys):
     assert len(images) == 4 and len(poses) == 4
     assert np.array_equal(decode_color(images[2]), RGB)
     assert [stamp_to_ns(p.header.stamp) for p in poses] == [T0 + i * 100_000_000 for i in range(4)]
-    assert elapsed >= 1.5 + 0.3 / 2 - 0.05  # 0.3 s of log time at rate 2
+    assert elapsed >= 2.0 + 0.3 / 2 - 0.05  # 0.3 s of log time at rate 2
     out = capsys.readouterr().out
     assert "/remapped/image: 4" in out and "/camera/pose: 4" in out and "camera_info" not in out
 
