@@ -302,8 +302,8 @@ def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True)
 def _normal_equations(r: Tensor, Jr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """r [n, K, 5], Jr [n, K, 5, 8] -> H [n, 8, 8], g [n, 8], cost [n] (contiguous: one bmm)."""
     n = r.shape[0]
-    Jf = Jr.reshape(n, -1, 8)  # [n, 5K, 8]
-    rf = r.reshape(n, -1, 1)
+    Jf = Jr.reshape(n, Jr.shape[1] * 5, 8)  # [n, 5K, 8]
+    rf = r.reshape(n, Jr.shape[1] * 5, 1)
     JfT = Jf.transpose(1, 2)
     return JfT @ Jf, (JfT @ rf)[..., 0], (rf * rf).sum((1, 2))
 
