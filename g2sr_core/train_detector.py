@@ -1,7 +1,7 @@
 """Self-supervised training of the splat detector Φ (DESIGN.md, "Frontend 1 — splat detection").
 
 Loss 0.8·L1 + 0.2·(1 − SSIM) between the input crop and its splats rasterized in a fresh random
-order every step. Data: random crops of the HoloLens frames (frame index % 10 == 0 held out for
+order every step, composited over a random background colour (so coverage is learned). Data: random crops of the HoloLens frames (frame index % 10 == 0 held out for
 evaluation, never trained on) mixed with procedurally generated images. Never 7-Scenes.
 
     python -m g2sr_core.train_detector --steps 6000 --out runs/detector_s8_t4.pt
@@ -288,7 +288,10 @@ def main(argv: list[str] | None = None) -> int:
         x = sampler.batch(args.batch).to(dev)
         means, covs, colors, opac = decode_splats(net(x), args.block_size)
         order = torch.argsort(torch.rand(opac.shape, device=dev), dim=1)  # fresh random priority
-        pred, _ = rasterize_splats2d(means, covs, colors, opac, x.shape[-2], x.shape[-1], args.block_size, order=order)
+        rgb, acc = rasterize_splats2d(means, covs, colors, opac, x.shape[-2], x.shape[-1], args.block_size, order=order)
+        # Random background colour: uncovered pixels cost loss, so Φ cannot paint dark regions with
+        # transparency (the black evaluation background would hide it, but 3D needs coverage).
+        pred = rgb + (1 - acc) * torch.rand(x.shape[0], 3, 1, 1, device=dev)
         loss = detection_loss(pred, x)
         opt.zero_grad(set_to_none=True)
         loss.backward()
