@@ -4,11 +4,11 @@ A flow is ``[H, W, 2]`` float32 (du, dv) on the images' device: pixel x of image
 in image1.
 
 Splat tracking differentiates the flow over a few pixels (sigma points at ±√2·σ), so what matters is
-the flow's local *gradient*, not only its end-point error. Stock DIS is noisy at that scale; two
-changes make it accurate (measured on textured homography pairs, see tests/g2sr_core/test_track.py):
-a strong smoothness weight in DIS's variational refinement (removes patch noise) and a few
-Gauss-Newton Lucas-Kanade iterations on full-resolution float grey images (removes the bias the
-smoothness puts on the flow gradient and refines translation to a few hundredths of a pixel).
+the flow's local *gradient*, not only its end-point error. Stock DIS (smoothness weight 20) is noisy
+at that scale; a strong weight (200) halves the affine error on real pairs (7-Scenes, HoloLens,
+against depth-derived flow) and on rendered homographies. A smooth flow also bridges occlusions
+consistently in both directions, so the forward-backward check alone misses them; a photometric
+check (``PhotometricCheck``) marks pixels whose warped neighbourhood does not match as NaN.
 """
 from __future__ import annotations
 
@@ -23,7 +23,10 @@ from torch import Tensor
 
 class FlowEstimator(Protocol):
     def __call__(self, image0: Tensor, image1: Tensor) -> Tensor:
-        """image0, image1: [3, H, W] float in [0, 1] -> flow [H, W, 2] float32 on the images' device."""
+        """image0, image1: [3, H, W] float in [0, 1] -> flow [H, W, 2] float32 on the images' device.
+
+        NaN marks pixels without a match (see PhotometricCheck); consumers treat them as invalid.
+        """
         ...
 
 
@@ -40,8 +43,10 @@ class FlowConfig:
     dis_preset: str = "medium"  # "ultrafast" | "fast" | "medium"
     finest_scale: Optional[int] = None  # DIS finest pyramid level; None keeps the preset's (0 = full resolution)
     variational_alpha: float = 200.0  # DIS variational smoothness weight (OpenCV default 20 is too noisy)
-    refine_iters: int = 3  # Lucas-Kanade refinement iterations after DIS (0 = off)
-    refine_sigma: float = 4.0  # std (px) of the Gaussian window of that refinement
+    # Photometric check on any estimator's flow (None = off): flow -> NaN where the normalised residual
+    # of the warped image over a Gaussian window of std photometric_sigma px exceeds photometric_max.
+    photometric_max: Optional[float] = 0.5
+    photometric_sigma: float = 5.0
 
 
 def check_pair(image0: Tensor, image1: Tensor, who: str) -> None:
@@ -53,87 +58,109 @@ def check_pair(image0: Tensor, image1: Tensor, who: str) -> None:
         raise ValueError(f"{who}: images differ in size: {tuple(image0.shape)} vs {tuple(image1.shape)}")
 
 
-# Tikhonov term of the LK normal equations (grey in [0, 1], gradients per pixel): far below a textured
-# window's structure tensor (~1e-3), so it only stops flat windows from dividing by zero.
-_LK_DAMPING = 1e-6
-
-
-def refine_flow_lk(grey0: np.ndarray, grey1: np.ndarray, flow: np.ndarray, iters: int, sigma: float) -> np.ndarray:
-    """Dense Gauss-Newton Lucas-Kanade refinement of a flow.
-
-    grey0, grey1: [H, W] float32; flow: [H, W, 2] float32 (image0 -> image1) -> refined [H, W, 2].
-    Each iteration warps image1 by the current flow and solves, per pixel, the 2x2 normal equations
-    of the photometric residual over a Gaussian window (gradient = mean of both images', as ESM).
-    Pixels that map outside image1 carry no weight; updates are capped at 1 px per iteration so
-    textureless windows cannot jump.
-    """
-    H, W = grey0.shape
-    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    d = lambda im, dx, dy: cv2.Sobel(im, cv2.CV_32F, dx, dy, ksize=1, scale=0.5)  # noqa: E731 central difference
-    k = 2 * int(3.0 * sigma) + 1  # window truncated at 3 sigma
-    blur = lambda im: cv2.GaussianBlur(im, (k, k), sigma)  # noqa: E731
-    gx0, gy0 = d(grey0, 1, 0), d(grey0, 0, 1)
-    fu, fv = flow[..., 0].copy(), flow[..., 1].copy()
-    for _ in range(iters):
-        mx, my = xs + fu, ys + fv
-        m = ((mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)).astype(np.float32)
-        w1 = cv2.remap(grey1, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        m *= 0.5  # the gradient is the mean of the two images'
-        gx, gy = m * (gx0 + d(w1, 1, 0)), m * (gy0 + d(w1, 0, 1))
-        e = w1 - grey0
-        a, b, c = blur(gx * gx) + _LK_DAMPING, blur(gx * gy), blur(gy * gy) + _LK_DAMPING
-        p, q = blur(gx * e), blur(gy * e)
-        inv_det = 1.0 / (a * c - b * b)
-        du, dv = (b * q - c * p) * inv_det, (b * p - a * q) * inv_det
-        cap = np.minimum(1.0, 1.0 / np.maximum(np.hypot(du, dv), 1e-12))
-        fu += du * cap
-        fv += dv * cap
-    return np.stack([fu, fv], -1)
-
-
-def _to_grey(image: Tensor) -> np.ndarray:
-    """[3, H, W] float in [0, 1] -> [H, W] float32 luma in [0, 1] (BT.601 weights, as cv2.cvtColor)."""
+def _grey(image: Tensor) -> Tensor:
+    """[3, H, W] float in [0, 1] -> [H, W] luma (BT.601 weights, as cv2.cvtColor), NaN-safe."""
     w = torch.tensor([0.299, 0.587, 0.114], dtype=image.dtype, device=image.device)
-    return torch.einsum("c,chw->hw", w, image.nan_to_num(0.0).clamp(0.0, 1.0)).to(torch.float32).cpu().numpy()
+    return torch.einsum("c,chw->hw", w, image.nan_to_num(0.0).clamp(0.0, 1.0))
+
+
+def _to_grey_u8(image: Tensor) -> np.ndarray:
+    return (_grey(image) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+def _gaussian_blur_torch(maps: Tensor, sigma: float) -> Tensor:
+    """Separable Gaussian (truncated at 3 sigma, replicated borders) of maps [C, H, W], any device."""
+    r = max(1, int(3.0 * sigma))
+    x = torch.arange(-r, r + 1, dtype=maps.dtype, device=maps.device)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    k = k / k.sum()
+    C = maps.shape[0]
+    out = torch.nn.functional.pad(maps[None], (r, r, r, r), mode="replicate")
+    out = torch.nn.functional.conv2d(out, k.view(1, 1, 1, -1).expand(C, 1, 1, -1), groups=C)
+    out = torch.nn.functional.conv2d(out, k.view(1, 1, -1, 1).expand(C, 1, -1, 1), groups=C)
+    return out[0]
+
+
+def _gaussian_blur(maps: Tensor, sigma: float) -> Tensor:
+    """_gaussian_blur_torch, through OpenCV on CPU (about 10x faster there than torch's conv2d)."""
+    if maps.device.type != "cpu":
+        return _gaussian_blur_torch(maps, sigma)
+    r = max(1, int(3.0 * sigma))
+    a = maps.detach().to(torch.float32).numpy()
+    out = [cv2.GaussianBlur(m, (2 * r + 1, 2 * r + 1), sigma, borderType=cv2.BORDER_REPLICATE) for m in a]
+    return torch.from_numpy(np.stack(out)).to(maps.dtype)
+
+
+def warp_backward(image: Tensor, flow: Tensor) -> Tensor:
+    """Sample image [C, H, W] at x + flow(x) (bilinear, borders replicated) -> [C, H, W]."""
+    C, H, W = image.shape
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=flow.dtype, device=flow.device), torch.arange(W, dtype=flow.dtype, device=flow.device), indexing="ij"
+    )
+    # align_corners=True: normalised -1/+1 are the centres of the first/last pixel.
+    gx = 2.0 * (u + flow[..., 0]) / max(W - 1, 1) - 1.0
+    gy = 2.0 * (v + flow[..., 1]) / max(H - 1, 1) - 1.0
+    grid = torch.stack([gx, gy], -1)[None].nan_to_num(0.0)
+    return torch.nn.functional.grid_sample(image[None], grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
+
+
+# Variance floor of the photometric check (grey in [0, 1]): a grey-level std of ~2.5/255 counts as
+# texture, so sensor noise on a flat wall is not mistaken for a mismatch.
+_PHOTOMETRIC_VAR_FLOOR = 1e-4
+
+
+def photometric_residual(image0: Tensor, image1: Tensor, flow: Tensor, sigma: float) -> Tensor:
+    """Normalised local residual of image1 warped back by flow: [3, H, W] x2, [H, W, 2] -> [H, W].
+
+    rho = var_w(e) / (var_w(I0) + var_w(I1∘warp) + floor), e = I1∘warp - I0, all variances over a
+    Gaussian window of std ``sigma``. Zero-mean, so a local brightness offset costs nothing; ~0 where
+    the flow matches, ~1 where two unrelated textures meet (an occlusion or a wrong match).
+    """
+    g0, g1 = _grey(image0), _grey(image1)
+    w1 = warp_backward(g1[None], flow)[0]
+    e = w1 - g0
+    m = _gaussian_blur(torch.stack([e, e * e, g0, g0 * g0, w1, w1 * w1]), sigma)
+    var = lambda i: (m[i + 1] - m[i] ** 2).clamp_min(0.0)  # noqa: E731
+    return var(0) / (var(2) + var(4) + _PHOTOMETRIC_VAR_FLOOR)
+
+
+class PhotometricCheck:
+    """Wraps any FlowEstimator: its flow becomes NaN where ``photometric_residual`` > max_residual."""
+
+    def __init__(self, estimator: FlowEstimator, max_residual: float, sigma: float):
+        if not max_residual > 0 or not sigma > 0:
+            raise ValueError(f"PhotometricCheck: need max_residual > 0 and sigma > 0, got {max_residual}, {sigma}")
+        self.estimator, self.max_residual, self.sigma = estimator, max_residual, sigma
+
+    def __call__(self, image0: Tensor, image1: Tensor) -> Tensor:
+        flow = self.estimator(image0, image1)
+        rho = photometric_residual(image0.to(flow.dtype), image1.to(flow.dtype), flow, self.sigma)
+        return torch.where((rho > self.max_residual)[..., None], torch.full_like(flow, float("nan")), flow)
 
 
 class DISFlow:
-    """OpenCV DIS (Kroeger et al. 2016) on grey uint8 images of any size, then LK refinement."""
+    """OpenCV DIS (Kroeger et al. 2016) on grey uint8 images of any size."""
 
-    def __init__(
-        self,
-        preset: str = "medium",
-        finest_scale: Optional[int] = None,
-        variational_alpha: float = 200.0,
-        refine_iters: int = 3,
-        refine_sigma: float = 4.0,
-    ):
+    def __init__(self, preset: str = "medium", finest_scale: Optional[int] = None, variational_alpha: float = 200.0):
         if preset not in _DIS_PRESETS:
             raise ValueError(f"DISFlow: unknown preset {preset!r}; choose from {sorted(_DIS_PRESETS)}")
         if finest_scale is not None and finest_scale < 0:
             raise ValueError(f"DISFlow: finest_scale must be >= 0, got {finest_scale}")
         if not variational_alpha > 0:
             raise ValueError(f"DISFlow: variational_alpha must be > 0, got {variational_alpha}")
-        if refine_iters < 0 or not refine_sigma > 0:
-            raise ValueError(f"DISFlow: need refine_iters >= 0 and refine_sigma > 0, got {refine_iters}, {refine_sigma}")
         self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
         if finest_scale is not None:
             self._dis.setFinestScale(finest_scale)
         self._dis.setVariationalRefinementAlpha(float(variational_alpha))
-        self.refine_iters, self.refine_sigma = refine_iters, refine_sigma
 
     def __call__(self, image0: Tensor, image1: Tensor) -> Tensor:
         check_pair(image0, image1, "DISFlow")
-        g0, g1 = _to_grey(image0), _to_grey(image1)  # [H, W] float32
-        u8 = lambda g: (g * 255.0 + 0.5).astype(np.uint8)  # noqa: E731 DIS takes 8-bit grey
-        flow = self._dis.calc(u8(g0), u8(g1), None)  # [H, W, 2] float32
-        if self.refine_iters > 0:
-            flow = refine_flow_lk(g0, g1, flow, self.refine_iters, self.refine_sigma)
+        flow = self._dis.calc(_to_grey_u8(image0), _to_grey_u8(image1), None)  # [H, W, 2] float32
         return torch.from_numpy(flow).to(image0.device)
 
 
 def _make_dis(config: FlowConfig) -> FlowEstimator:
-    return DISFlow(config.dis_preset, config.finest_scale, config.variational_alpha, config.refine_iters, config.refine_sigma)
+    return DISFlow(config.dis_preset, config.finest_scale, config.variational_alpha)
 
 
 # name -> factory; register a learned flow here to make it selectable by FlowConfig.method.
@@ -144,7 +171,10 @@ def build_flow(config: FlowConfig) -> FlowEstimator:
     factory = FLOW_ESTIMATORS.get(config.method)
     if factory is None:
         raise ValueError(f"build_flow: unknown flow method {config.method!r}; choose from {sorted(FLOW_ESTIMATORS)}")
-    return factory(config)
+    estimator = factory(config)
+    if config.photometric_max is None:
+        return estimator
+    return PhotometricCheck(estimator, config.photometric_max, config.photometric_sigma)
 
 
 def flow_forward_backward(estimator: FlowEstimator, image0: Tensor, image1: Tensor) -> tuple[Tensor, Tensor]:

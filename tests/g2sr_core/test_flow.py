@@ -1,0 +1,172 @@
+"""Dense flow: DIS estimator, registry, forward/backward pairs and bad input."""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from g2sr_core import flow as flow_mod
+from g2sr_core.flow import (
+    DISFlow,
+    FlowConfig,
+    PhotometricCheck,
+    build_flow,
+    flow_forward_backward,
+    photometric_residual,
+    warp_backward,
+)
+from g2sr_core.image import to_rgb_float
+
+
+def _texture(h: int, w: int, seed: int) -> np.ndarray:
+    """Seeded multi-octave value noise, uint8 RGB [h, w, 3]."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.float32)
+    for o, cell in enumerate([32, 16, 8, 4]):
+        n = rng.random((h // cell + 3, w // cell + 3, 3)).astype(np.float32)
+        big = cv2.resize(n, ((w // cell + 3) * cell, (h // cell + 3) * cell), interpolation=cv2.INTER_CUBIC)
+        img += big[cell : cell + h, cell : cell + w] * 0.7**o
+    img -= img.min()
+    return (255 * img / img.max()).astype(np.uint8)
+
+
+def _shifted_pair(du: float, dv: float, h: int = 120, w: int = 160, seed: int = 0):
+    """(image0, image1) with image1(x) = image0(x - (du, dv)): the true flow is (du, dv) everywhere.
+
+    Sub-pixel shifts are exact: both images are 4x area-downsampled from a finer texture shifted by
+    whole fine pixels (interpolating a sub-pixel shift would blur and bias the truth).
+    """
+    f = 4
+    su, sv = round(du * f), round(dv * f)
+    assert (su, sv) == (du * f, dv * f), "shifts must be multiples of 1/4 px"
+    m = 8 * f
+    fine = _texture(f * h + 2 * m, f * w + 2 * m, seed)
+    crop = lambda ou, ov: fine[m - ov : m - ov + f * h, m - ou : m - ou + f * w]  # noqa: E731
+    down = lambda im: cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA)  # noqa: E731
+    return to_rgb_float(down(crop(0, 0))), to_rgb_float(down(crop(su, sv)))
+
+
+def _interior(flow: torch.Tensor, margin: int = 16) -> torch.Tensor:
+    return flow[margin:-margin, margin:-margin].reshape(-1, 2)
+
+
+def test_default_build_is_checked_dis_and_recovers_a_shift():
+    est = build_flow(FlowConfig())
+    assert isinstance(est, PhotometricCheck) and isinstance(est.estimator, DISFlow)
+    assert isinstance(build_flow(FlowConfig(photometric_max=None)), DISFlow)
+    a, b = _shifted_pair(5.0, -3.0)
+    fwd = est(a, b)
+    assert fwd.shape == (120, 160, 2) and fwd.dtype == torch.float32 and fwd.device == a.device
+    err = (_interior(fwd) - torch.tensor([5.0, -3.0])).norm(dim=-1)
+    assert err.median() < 0.05 and (err < 0.25).float().mean() > 0.98
+
+
+def test_forward_backward_are_opposite():
+    a, b = _shifted_pair(-4.0, 2.5, seed=1)
+    fwd, bwd = flow_forward_backward(build_flow(FlowConfig()), a, b)
+    assert fwd.shape == bwd.shape == (120, 160, 2)
+    torch.testing.assert_close(_interior(fwd).median(0).values, torch.tensor([-4.0, 2.5]), atol=0.05, rtol=0)
+    torch.testing.assert_close(_interior(bwd).median(0).values, torch.tensor([4.0, -2.5]), atol=0.05, rtol=0)
+
+
+def test_subpixel_shift_is_accurate():
+    a, b = _shifted_pair(2.25, -1.75, seed=2)
+    err = (_interior(build_flow(FlowConfig())(a, b)) - torch.tensor([2.25, -1.75])).norm(dim=-1)
+    assert err.median() < 0.1 and (err < 0.3).float().mean() > 0.98
+
+
+def test_warp_backward_undoes_a_shift():
+    a, b = _shifted_pair(3.0, -2.0, seed=5)
+    flow = torch.zeros(120, 160, 2)
+    flow[..., 0], flow[..., 1] = 3.0, -2.0
+    warped = warp_backward(b, flow)  # b(x + d) = a(x)
+    torch.testing.assert_close(warped[:, 4:-4, 4:-4], a[:, 4:-4, 4:-4], atol=1e-5, rtol=0)
+
+
+def test_photometric_residual_separates_matches_from_unrelated_texture():
+    a, b = _shifted_pair(3.0, -2.0, seed=6)
+    flow = torch.zeros(120, 160, 2)
+    flow[..., 0], flow[..., 1] = 3.0, -2.0
+    b_occluded = b.clone()
+    b_occluded[:, 40:90, 50:120] = to_rgb_float(_texture(50, 70, 99))  # unrelated patch in image 1
+    rho_ok = photometric_residual(a, (b + 0.1).clamp(0, 1), flow, 5.0)  # brightness offset is no mismatch
+    rho_occ = photometric_residual(a, b_occluded, flow, 5.0)
+    assert rho_ok[10:-10, 10:-10].max() < 0.1
+    # Pixels whose match lands inside the patch (x + d in [50, 120) x [40, 90)) by 3 window stds.
+    assert (rho_occ[57:77, 62:102] > 0.5).float().mean() > 0.95
+    black = torch.zeros(3, 30, 40)
+    assert photometric_residual(black, black, torch.zeros(30, 40, 2), 5.0).abs().max() == 0
+
+
+def test_photometric_check_marks_occluded_flow_nan():
+    a, b = _shifted_pair(3.0, -2.0, seed=7)
+    b = b.clone()
+    b[:, 40:90, 50:120] = to_rgb_float(_texture(50, 70, 98))
+    checked = build_flow(FlowConfig())(a, b)
+    bare = build_flow(FlowConfig(photometric_max=None))(a, b)
+    assert torch.isfinite(bare).all()
+    nan = torch.isnan(checked).any(-1)
+    assert nan[57:77, 62:102].float().mean() > 0.85  # the occluded content (see above); DIS may still find stray matches
+    assert nan[:30, :].float().mean() < 0.02  # far from the patch everything is kept
+    keep = ~nan
+    torch.testing.assert_close(checked[keep], bare[keep])
+
+
+def test_blur_paths_agree():
+    from g2sr_core.flow import _gaussian_blur, _gaussian_blur_torch
+
+    maps = torch.rand(3, 37, 53)
+    torch.testing.assert_close(_gaussian_blur(maps, 2.5), _gaussian_blur_torch(maps, 2.5), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("preset", ["ultrafast", "fast", "medium"])
+def test_presets_run_on_odd_sizes(preset):
+    a, b = _shifted_pair(3.0, 1.0, h=77, w=101, seed=4)
+    fwd = build_flow(FlowConfig(dis_preset=preset, photometric_max=None))(a, b)
+    assert fwd.shape == (77, 101, 2) and torch.isfinite(fwd).all()
+    assert (_interior(fwd, 12).median(0).values - torch.tensor([3.0, 1.0])).norm() < 0.5
+
+
+def test_black_images_give_finite_flow():
+    black = torch.zeros(3, 64, 80)
+    fwd, bwd = flow_forward_backward(build_flow(FlowConfig()), black, black)
+    assert torch.isfinite(fwd).all() and torch.isfinite(bwd).all()
+    assert fwd.abs().max() < 1e-3
+
+
+def test_size_mismatch_and_bad_shapes_raise():
+    est = build_flow(FlowConfig())
+    with pytest.raises(ValueError, match="differ"):
+        est(torch.rand(3, 40, 50), torch.rand(3, 40, 52))
+    with pytest.raises(ValueError, match="differ"):
+        flow_forward_backward(est, torch.rand(3, 40, 50), torch.rand(3, 41, 50))
+    with pytest.raises(ValueError):
+        est(torch.rand(40, 50), torch.rand(40, 50))
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="unknown flow method"):
+        build_flow(FlowConfig(method="raft"))
+    with pytest.raises(ValueError, match="preset"):
+        build_flow(FlowConfig(dis_preset="slow"))
+    with pytest.raises(ValueError):
+        build_flow(FlowConfig(photometric_sigma=0.0))
+    with pytest.raises(ValueError):
+        build_flow(FlowConfig(variational_alpha=0.0))
+    with pytest.raises(ValueError):
+        build_flow(FlowConfig(finest_scale=-1))
+
+
+def test_registry_is_pluggable(monkeypatch):
+    calls = []
+
+    def constant(config: FlowConfig):
+        def estimate(image0, image1):
+            calls.append(config.method)
+            return torch.ones(image0.shape[1], image0.shape[2], 2)
+
+        return estimate
+
+    monkeypatch.setitem(flow_mod.FLOW_ESTIMATORS, "constant", constant)
+    est = build_flow(FlowConfig(method="constant", photometric_max=None))
+    fwd, bwd = flow_forward_backward(est, torch.rand(3, 8, 9), torch.rand(3, 8, 9))
+    assert calls == ["constant", "constant"] and fwd.shape == (8, 9, 2)
