@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
-from g2sr_core.detect import DetectorConfig, default_weights_path
+from g2sr_core.detect import default_weights_path
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig
 from g2sr_core.profiling import PeakMemory
 from g2sr_core.render import render_surfels
@@ -88,7 +88,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         dense_render_ms.append(1e3 * (d2 - d1))
     total = _median(stages["total"])
     n_tri = _median([float(c) for c in counts])
-    wpath = default_weights_path(DetectorConfig(block_size=cfg.block_size, splats_per_block=cfg.splats_per_block))
+    wpath = default_weights_path(cfg.block_size, cfg.splats_per_block)
     return {
         "machine": machine_description(device),
         "device": device,

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -32,7 +33,8 @@ from g2sr_core.render import RenderConfig, render_surfels
 from g2sr_core.tsdf import TsdfConfig, TsdfMap
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.bagio import BagReader, BagWriter
-from g2sr_ros.keyframes import KeyframePolicy
+from g2sr_ros.keyframes import Keyframe, KeyframeWindow
+from g2sr_ros.node_config import NodeConfig
 from g2sr_ros.pose_buffer import PoseBuffer
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
@@ -63,7 +65,7 @@ class ReplayOptions:
     max_windows: int | None = None
     method: str = "g2sr"  # "g2sr" | "dense"
     map_every: int | None = None  # add every n-th window to the map/mesh/output bag (default: the context gap)
-    pose_tolerance_s: float = 0.1
+    pose_tolerance_s: float = 0.5  # bracketing poses farther apart than this: frame dropped
     depth_tolerance_s: float = 0.02
     write_bag: bool = True
     progress: bool = True
@@ -96,9 +98,15 @@ def plan_windows(num_frames: int, views: int, gap: int, stride: int = 1) -> list
     ]
 
 
-def keyframe_windows(frames: Sequence[Frame], views: int, policy: KeyframePolicy) -> list[Window]:
+def keyframe_windows(frames: Sequence[Frame], views: int, min_translation_m: float, min_rotation_deg: float) -> list[Window]:
     """Windows of consecutive keyframes chosen by the node's motion policy; targets midway by index."""
-    keys = [i for i, f in enumerate(frames) if policy.consider(f.camera.T_world_cam.cpu().numpy().astype(np.float64), f.stamp_ns)]
+    policy = KeyframeWindow(min_translation_m, min_rotation_deg, views)
+    keys = []
+    for i, f in enumerate(frames):
+        T = f.camera.T_world_cam.cpu().numpy().astype(np.float64)
+        if policy.decide(f.stamp_ns, T) == "keyframe":
+            policy.add(Keyframe(f.stamp_ns, f.rgb, f.camera.K.cpu().numpy(), T, OPTICAL_FRAME))
+            keys.append(i)
     wins = []
     for j in range(len(keys) - views + 1):
         ctx = keys[j : j + views]
@@ -128,7 +136,8 @@ class FrameLoader:
         with BagReader(o.bag) as bag:
             has_gt = self._check_topics(bag.topics())
             wanted = [o.image_topic, o.camera_info_topic, o.pose_topic] + ([o.gt_depth_topic] if has_gt else [])
-            poses = PoseBuffer(max_age_s=math.inf)
+            # the whole bag is buffered: history covers it; max_gap_s is how far apart bracketing poses may be
+            poses = PoseBuffer(history_s=1e7, tolerance_s=0.0, max_gap_s=o.pose_tolerance_s)
             infos: list[tuple[int, np.ndarray, int, int]] = []
             images: list[tuple[int, object]] = []
             depths: dict[int, object] = {}
@@ -136,7 +145,9 @@ class FrameLoader:
                 try:
                     stamp = stamp_to_ns(msg.header.stamp)
                     if topic == o.pose_topic:
-                        poses.add(stamp, pose_to_matrix(msg))
+                        status = poses.add(stamp, pose_to_matrix(msg))
+                        if status != "ok":
+                            self.drops[f"pose_{status}"] += 1
                     elif topic == o.camera_info_topic:
                         infos.append((stamp, *intrinsics_from_camera_info(msg)))
                     elif topic == o.image_topic:
@@ -152,10 +163,11 @@ class FrameLoader:
         depth_stamps = np.array(sorted(depths)) if depths else np.zeros(0, dtype=np.int64)
         frames = []
         for stamp, msg in sorted(images, key=lambda x: x[0]):
-            T = poses.interpolate(stamp, tolerance_s=o.pose_tolerance_s)
-            if T is None:
-                self.drops["no_pose"] += 1
+            found = poses.lookup(stamp)
+            if found.status != "ok":
+                self.drops[f"no_pose_{found.status}"] += 1
                 continue
+            T = found.T_world_cam
             _, K, w, h = infos[int(np.abs(info_stamps - stamp).argmin())]
             try:
                 rgb = decode_color(msg)
@@ -175,7 +187,7 @@ class FrameLoader:
                     except MessageDecodeError:
                         self.drops["bad_gt_depth"] += 1
             if o.width and o.height:
-                gt = None if gt is None else resize_and_crop(gt, cam, o.width, o.height, nearest=True)[0]
+                gt = None if gt is None else resize_and_crop(gt, cam, o.width, o.height, interpolation=cv2.INTER_NEAREST)[0]
                 rgb, cam = resize_and_crop(rgb, cam, o.width, o.height)
             frames.append(Frame(stamp, rgb, cam, gt))
         return frames
@@ -295,7 +307,8 @@ def run_replay(opts: ReplayOptions) -> dict:
     if opts.context_gap is not None:
         windows = plan_windows(len(frames), opts.views, opts.context_gap, opts.window_stride)
     else:
-        windows = keyframe_windows(frames, opts.views, KeyframePolicy())
+        node = NodeConfig()
+        windows = keyframe_windows(frames, opts.views, node.keyframe_min_translation_m, node.keyframe_min_rotation_deg)
     if opts.max_windows is not None:
         windows = windows[: opts.max_windows]
     map_every = opts.map_every or opts.context_gap or 1
