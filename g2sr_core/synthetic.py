@@ -16,13 +16,12 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import torch
 
 ROOM_MIN = np.array([-3.0, -2.5, 0.0])
 ROOM_MAX = np.array([3.0, 2.5, 3.0])
 TEXEL = 0.005  # metres per texel
 START_NS = 1_000_000_000  # first stamp of a sequence: ROS treats time 0 as "unset"
-_RAY_CHUNK = 8_192  # rays per batch: keeps the [rays, quads] temporaries cache-sized
+_RAY_CHUNK = 8_192  # rays per batch: keeps the [quads, rays] temporaries cache-sized
 
 
 @dataclass
@@ -152,18 +151,19 @@ class SyntheticScene:
             textures.append(tex.reshape(-1, 3))
             offsets.append(offsets[-1] + h * w)
             sizes.append((w, h))
-        self._atlas = torch.from_numpy(np.concatenate(textures))  # [sum h*w, 3] uint8
-        self._tex_offset = torch.tensor(offsets[:-1], dtype=torch.long)  # [Q]
-        self._tex_size = torch.tensor(sizes, dtype=torch.float32)  # [Q, 2] (w, h)
-        centres = np.stack([q.centre for q in self.quads])  # [Q, 3]
-        normals = np.stack([np.cross(q.e1, q.e2) for q in self.quads])
+        self._atlas = np.concatenate(textures)  # [sum h*w, 3] uint8
+        self._tex_offset = np.array(offsets[:-1], dtype=np.int64)  # [Q]
+        self._tex_size = np.array(sizes, dtype=np.float32)  # [Q, 2] (w, h)
         halves = np.array([q.half for q in self.quads])  # [Q, 2]
-        # Axes scaled by 1/half so that |coordinate| <= 1 inside the quad.
-        self._centres = torch.tensor(centres, dtype=torch.float64)  # float64 for the origin offsets only
-        self._axes = torch.tensor(
-            np.concatenate([normals, np.stack([q.e1 for q in self.quads]) / halves[:, :1], np.stack([q.e2 for q in self.quads]) / halves[:, 1:]]).T,
-            dtype=torch.float64,
-        )  # [3, 3Q]: normals | e1/h1 | e2/h2
+        self._centres = np.stack([q.centre for q in self.quads])  # [Q, 3]
+        # [3 kinds, Q, 3]: normals, e1 / h1, e2 / h2 (scaled so that |coordinate| <= 1 inside the quad).
+        self._axes = np.stack(
+            [
+                np.stack([np.cross(q.e1, q.e2) for q in self.quads]),
+                np.stack([q.e1 for q in self.quads]) / halves[:, :1],
+                np.stack([q.e2 for q in self.quads]) / halves[:, 1:],
+            ]
+        )
 
     def raycast(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest hit of rays ``origin + t dirs`` (origin [3], dirs [R, 3] world, any length).
@@ -171,51 +171,55 @@ class SyntheticScene:
         -> t [R] (inf where nothing is hit; in units of |dirs|), face index [R] (-1 where none).
         """
         dirs = np.asarray(dirs, np.float64).reshape(-1, 3)
-        t, face, _, _ = self._cast(np.asarray(origin, np.float64), torch.from_numpy(dirs).float().T, np.eye(3))
-        return t.double().numpy(), face.numpy()
+        t, face, _, _ = self._cast(np.asarray(origin, np.float64), dirs.T.astype(np.float32), np.eye(3))
+        return t.astype(np.float64), face
 
-    def _cast(self, origin: np.ndarray, g: torch.Tensor, B: np.ndarray) -> tuple[torch.Tensor, ...]:
+    def _cast(self, origin: np.ndarray, g: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, ...]:
         """Rays ``origin + t B g`` for generators g [3, R] float32 (pixels (u, v, 1) with B = R K⁻¹).
 
-        -> t [R] float32, face [R] long, in-quad coordinates a, b [R] in [-1, 1]. Ray directions are
-        linear in g, so one [3Q, 3] matrix maps g straight to every quad's (normal, e1, e2) components.
+        -> t [R] float32, face [R] int64, in-quad coordinates a, b [R] in [-1, 1]. Ray directions are
+        linear in g, so one [3, Q, 3] map takes g straight to every quad's (normal, e1, e2) components.
+        Plain numpy: single-threaded elementwise work, no thread pool to contend for.
         """
-        rel = torch.as_tensor(origin, dtype=torch.float64) - self._centres  # [Q, 3]
-        Q = self._centres.shape[0]
+        rel = origin - self._centres  # [Q, 3]
         # Offsets in float64, per-ray work in float32 (1e-7 relative: 0.5 um at 5 m).
-        o_n, o_a, o_b = (rel @ self._axes).float().reshape(Q, 3, Q).diagonal(dim1=0, dim2=2)[..., None]  # [Q, 1] each
-        Mt = (torch.from_numpy(np.asarray(B, np.float64)).T @ self._axes).T.float()  # [3Q, 3]
+        o_n, o_a, o_b = (self._axes * rel).sum(-1).astype(np.float32)[..., None]  # [Q, 1] each
+        M = (self._axes @ B).astype(np.float32)  # [3, Q, 3]: component = M[k, q] · g
         ts, faces, aa, bb = [], [], [], []
         for r0 in range(0, g.shape[1], _RAY_CHUNK):
-            D = Mt @ g[:, r0 : r0 + _RAY_CHUNK]  # [3Q, r]: rows are contiguous per quad
-            dn, da, db = D[:Q], D[Q : 2 * Q], D[2 * Q :]
-            t = -o_n / dn  # [Q, r]; inf / nan for rays parallel to a plane, masked below
-            a = torch.addcmul(o_a, t, da)
-            b = torch.addcmul(o_b, t, db)
-            hit = (t > 1e-6) & (torch.maximum(a.abs(), b.abs()) <= 1.0)
-            tmin, face = torch.where(hit, t, math.inf).min(dim=0)  # [r]
+            g0, g1, g2 = g[:, r0 : r0 + _RAY_CHUNK]  # [r] each
+            dn, da, db = (M[k, :, :1] * g0 + M[k, :, 1:2] * g1 + M[k, :, 2:] * g2 for k in range(3))  # [Q, r]
+            with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a plane: inf / nan, masked
+                t = -o_n / dn
+                a = o_a + t * da
+                b = o_b + t * db
+                hit = (t > 1e-6) & (np.maximum(np.abs(a), np.abs(b)) <= 1.0)
+            t = np.where(hit, t, np.inf)
+            face = t.argmin(0)  # [r]
+            tmin = np.take_along_axis(t, face[None], 0)[0]
             ts.append(tmin)
-            faces.append(torch.where(torch.isfinite(tmin), face, -1))
-            aa.append(a.gather(0, face[None])[0])
-            bb.append(b.gather(0, face[None])[0])
-        return torch.cat(ts), torch.cat(faces), torch.cat(aa), torch.cat(bb)
+            faces.append(np.where(np.isfinite(tmin), face, -1))
+            aa.append(np.take_along_axis(a, face[None], 0)[0])
+            bb.append(np.take_along_axis(b, face[None], 0)[0])
+        return np.concatenate(ts), np.concatenate(faces), np.concatenate(aa), np.concatenate(bb)
 
-    def _shade(self, face: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    def _shade(self, face: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Bilinear texture lookup -> rgb [R, 3] float32 in [0, 255] (0 where face == -1)."""
-        f = face.clamp_min(0)
-        wh = self._tex_size[f]  # [R, 2]
-        x = ((a + 1) * 0.5 * wh[:, 0] - 0.5).clamp(min=0).minimum(wh[:, 0] - 1)
-        y = ((b + 1) * 0.5 * wh[:, 1] - 0.5).clamp(min=0).minimum(wh[:, 1] - 1)
-        x0 = x.floor().minimum(wh[:, 0] - 2)
-        y0 = y.floor().minimum(wh[:, 1] - 2)
+        f = np.maximum(face, 0)
+        w, h = self._tex_size[f, 0], self._tex_size[f, 1]  # [R]
+        x = np.clip((a + 1) * 0.5 * w - 0.5, 0, w - 1)
+        y = np.clip((b + 1) * 0.5 * h - 0.5, 0, h - 1)
+        x0 = np.minimum(np.floor(x), w - 2)
+        y0 = np.minimum(np.floor(y), h - 2)
         fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-        w = wh[:, 0].long()
-        idx = self._tex_offset[f] + y0.long() * w + x0.long()  # [R]
+        wi = w.astype(np.int64)
+        idx = self._tex_offset[f] + y0.astype(np.int64) * wi + x0.astype(np.int64)  # [R]
         at = self._atlas
-        c00, c01 = at[idx].float(), at[idx + 1].float()
-        c10, c11 = at[idx + w].float(), at[idx + w + 1].float()
-        rgb = (c00 * (1 - fx) + c01 * fx) * (1 - fy) + (c10 * (1 - fx) + c11 * fx) * fy
-        return torch.where((face >= 0)[:, None], rgb, torch.zeros_like(rgb))
+        top = at[idx] * (1 - fx) + at[idx + 1] * fx
+        bottom = at[idx + wi] * (1 - fx) + at[idx + wi + 1] * fx
+        rgb = top * (1 - fy) + bottom * fy
+        rgb[face < 0] = 0
+        return rgb.astype(np.float32)
 
     def render(self, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """-> rgb [H, W, 3] uint8, depth [H, W] float32 metres (camera z of the hit, NaN where none)."""
@@ -226,20 +230,20 @@ class SyntheticScene:
         if K.shape != (3, 3) or T.shape != (4, 4):
             raise ValueError(f"K must be 3x3 and T_world_cam 4x4, got {K.shape} and {T.shape}")
         B = T[:3, :3] @ np.linalg.inv(K)  # pixel (u, v, 1) -> world ray with camera z = 1
-        v, u = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij")
+        v, u = np.mgrid[0:height, 0:width].reshape(2, -1).astype(np.float32)  # [H*W] each
 
-        def pixels(du: float, dv: float) -> torch.Tensor:  # [3, H*W]
-            return torch.stack([u.reshape(-1) + du, v.reshape(-1) + dv, torch.ones(height * width)])
+        def pixels(du: float, dv: float) -> np.ndarray:  # [3, H*W]
+            return np.stack([u + du, v + dv, np.ones_like(u)])
 
         t, _, _, _ = self._cast(T[:3, 3], pixels(0.0, 0.0), B)
-        depth = torch.where(torch.isfinite(t), t, math.nan).reshape(height, width)
-        rgb = torch.zeros(height * width, 3)
+        depth = np.where(np.isfinite(t), t, np.nan).reshape(height, width).astype(np.float32)
+        rgb = np.zeros((height * width, 3), np.float32)
         for du in (-0.25, 0.25):
             for dv in (-0.25, 0.25):
                 _, face, a, b = self._cast(T[:3, 3], pixels(du, dv), B)
                 rgb += self._shade(face, a, b)
-        rgb = (rgb * 0.25).round().clamp(0, 255).to(torch.uint8).reshape(height, width, 3)
-        return rgb.numpy(), depth.numpy().astype(np.float32)
+        rgb = np.clip(np.rint(rgb * 0.25), 0, 255).astype(np.uint8).reshape(height, width, 3)
+        return rgb, depth
 
 
 def default_intrinsics(width: int, height: int) -> np.ndarray:

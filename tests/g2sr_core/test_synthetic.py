@@ -62,10 +62,13 @@ def test_same_seed_gives_identical_arrays(scene):
     rgb_c, depth_c = SyntheticScene(seed=1).render(K, T, W, H)
     assert not np.array_equal(rgb_a, rgb_c)  # the seed selects textures...
     assert np.array_equal(depth_a, depth_c, equal_nan=True)  # ...not geometry
-    seq_a, seq_b = make_sequence(3, 48, 32, seed=2), make_sequence(3, 48, 32, seed=2)
-    for fa, fb in zip(seq_a, seq_b):
-        assert np.array_equal(fa.rgb, fb.rgb) and np.array_equal(fa.T_world_cam, fb.T_world_cam)
-        assert fa.stamp_ns == fb.stamp_ns
+    assert all(np.array_equal(p, q) for p, q in zip(camera_trajectory(5, seed=3), camera_trajectory(5, seed=3)))
+    assert not np.allclose(camera_trajectory(2, seed=3)[1], camera_trajectory(2, seed=4)[1])
+    # A sequence is the seed's scene rendered along the seed's trajectory.
+    for frame, T in zip(make_sequence(3, 48, 32, seed=0), camera_trajectory(3, seed=0)):
+        assert np.array_equal(frame.T_world_cam, T)
+        rgb, depth = scene.render(default_intrinsics(48, 32), T, 48, 32)
+        assert np.array_equal(frame.rgb, rgb) and np.array_equal(frame.depth, depth, equal_nan=True)
 
 
 def test_head_on_wall_depth_is_analytic(scene):
@@ -158,7 +161,7 @@ def test_intrinsics_and_sequence_metadata():
     K = default_intrinsics(512, 384)
     assert math.degrees(2 * math.atan(256 / K[0, 0])) == pytest.approx(60.0)
     assert K[0, 0] == K[1, 1] and (K[0, 2], K[1, 2]) == (255.5, 191.5)
-    frames = make_sequence(num_frames=3, width=40, height=30, fps=20.0, seed=0)
+    frames = make_sequence(num_frames=3, width=40, height=30, fps=20.0, seed=5)
     assert all(isinstance(f, SyntheticFrame) for f in frames)
     assert [f.stamp_ns for f in frames] == [START_NS, START_NS + 50_000_000, START_NS + 100_000_000]
     assert frames[0].rgb.shape == (30, 40, 3) and frames[0].depth.shape == (30, 40)
