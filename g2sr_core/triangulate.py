@@ -36,7 +36,7 @@ class TriangulationConfig:
     damping: float = 1e-3  # initial LM lambda (adapted per splat)
     min_parallax_deg: float = 0.5  # rays closer to parallel than this -> invalid
     max_objective: float = 0.5  # final summed squared-Hellinger above this -> invalid
-    ftol: float = 1e-3  # relative cost gain (achieved or predicted) below which a splat has converged
+    ftol: float = 0.1  # step gain (achieved or predicted) below this fraction of the cost: converged, the rest is noise
     cost_tol: float = 1e-14  # surrogate cost below this: converged (exact data)
     max_damping: float = 1e8  # lambda beyond this: no step improves, the splat sits at its minimum
     min_depth: float = 1e-6  # metres; a mean closer to (or behind) a valid camera plane is invalid
@@ -277,7 +277,7 @@ def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True)
         ],
         -2,
     )  # [n, K, 3 (S00, S11, S01), 3 (x, y, z)]
-    Jraw[..., 2:, :3] = dx @ Rc
+    Jraw[..., 2:, :3] = torch.einsum("nkej,kji->nkei", dx, Rc[0])  # one bmm per view, not per splat
 
     # rotation: dŜ/dδ_i = c_i (h_a h_bᵀ + h_b h_aᵀ), h = columns of J R_cw R
     m0 = torch.stack([JP0[..., 0], JP1[..., 0]], -1)  # [n, K, 2] columns of M
@@ -308,21 +308,23 @@ def _normal_equations(r: Tensor, Jr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return JfT @ Jf, (JfT @ rf)[..., 0], (rf * rf).sum((1, 2))
 
 
-def _levenberg_marquardt(
-    views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, active: Tensor, cfg: TriangulationConfig
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Damped Gauss–Newton with a per-splat accept/reject and lambda; splats that have converged
-    drop out of the working set, so late iterations only pay for the stragglers.
+def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, active: Tensor, cfg: TriangulationConfig):
+    """Damped Gauss–Newton with a per-splat accept/reject and lambda. Splats that have converged
+    leave the working set, so late iterations only pay for the stragglers.
 
-    mu [N, 3], R [N, 3, 3], log_s [N, 2], active [N] -> refined (mu, R, log_s), converged [N].
+    mu [N, 3], R [N, 3, 3], log_s [N, 2], active [N] -> refined (mu, R, log_s), converged [N],
+    and at the returned state: z [N, K], uv [N, K, 2], Ŝ [N, K, 3] as (00, 11, 01).
     """
     dev = mu.device
+    N, K = views.m.shape[:2]
     mu, R, log_s = mu.clone(), R.clone(), log_s.clone()
     converged = torch.zeros_like(active)
+    z, uv, S_hat = (torch.zeros(N, K, *d, dtype=_F, device=dev) for d in ((), (2,), (3,)))
     idx = active.nonzero()[:, 0]
     v = views.take(idx)
     w_mu, w_R, w_ls = mu[idx], R[idx], log_s[idx]
-    H, g, cost = _normal_equations(*_evaluate(v, w_mu, w_R, w_ls)[:2])
+    r, Jr, w_z, w_uv, w_Sh = _evaluate(v, w_mu, w_R, w_ls)
+    H, g, cost = _normal_equations(r, Jr)
     lam = torch.full_like(cost, cfg.damping)
     act = ~(cost < cfg.cost_tol)
     conv = ~act
@@ -330,16 +332,11 @@ def _levenberg_marquardt(
 
     def write_back():
         mu[idx], R[idx], log_s[idx], converged[idx] = w_mu, w_R, w_ls, conv
+        z[idx], uv[idx], S_hat[idx] = w_z, w_uv, w_Sh
 
     for _ in range(cfg.max_iters):
-        n_act = int(act.sum())
-        if n_act == 0:
+        if not bool(act.any()):
             break
-        if n_act < 0.6 * idx.numel():  # shrink the working set to the splats still moving
-            write_back()
-            keep = act.nonzero()[:, 0]
-            idx, v = idx[keep], v.take(keep)
-            w_mu, w_R, w_ls, H, g, cost, lam, act, conv = (t[keep] for t in (w_mu, w_R, w_ls, H, g, cost, lam, act, conv))
         diag = torch.diagonal(H, dim1=-2, dim2=-1)
         diag = torch.maximum(diag, 1e-9 * diag.amax(-1, keepdim=True) + 1e-300)  # no zero rows (isotropic splats)
         Hd = torch.where(act[:, None, None], H + lam[:, None, None] * torch.diag_embed(diag), eye8)
@@ -347,34 +344,44 @@ def _levenberg_marquardt(
         step = torch.cholesky_solve(-g[..., None], L)[..., 0] * cfg.step_size  # [n, 8]
         solved = act & (info == 0) & torch.isfinite(step).all(-1)
         step = torch.where(solved[:, None], step, torch.zeros_like(step))
+        # near the Gauss–Newton regime, a predicted gain below ftol means converged: skip the trial
+        flat = solved & (lam <= cfg.damping) & (-(g * step).sum(-1) <= cfg.ftol * cost)
+        conv, act = conv | flat, act & ~flat
+        n_act = int(act.sum())
+        if n_act == 0:
+            break
+        if n_act < 0.9 * idx.numel():  # shrink the working set to the splats still moving
+            write_back()
+            keep = act.nonzero()[:, 0]
+            idx, v = idx[keep], v.take(keep)
+            w_mu, w_R, w_ls, w_z, w_uv, w_Sh, H, g, cost, lam, act, conv, step, solved = (
+                t[keep] for t in (w_mu, w_R, w_ls, w_z, w_uv, w_Sh, H, g, cost, lam, act, conv, step, solved)
+            )
         mu_t, R_t, ls_t = w_mu + step[:, :3], w_R @ so3_exp(step[:, 3:6]), w_ls + step[:, 6:]
-        r_t, J_t, z_t, _, _ = _evaluate(v, mu_t, R_t, ls_t)
+        r_t, J_t, z_t, uv_t, Sh_t = _evaluate(v, mu_t, R_t, ls_t)
         H_t, g_t, cost_t = _normal_equations(r_t, J_t)
         in_front = ~(v.used & ~(z_t > cfg.min_depth)).any(1)
-        accept = solved & in_front & torch.isfinite(cost_t) & (cost_t < cost)
-        # converged: an accepted step gained little, or the model predicts no real gain left
-        small = ((cost - cost_t) <= cfg.ftol * cost) | (-(g * step).sum(-1) <= cfg.ftol * cost)
-        w_mu = torch.where(accept[:, None], mu_t, w_mu)
-        w_R = torch.where(accept[:, None, None], R_t, w_R)
-        w_ls = torch.where(accept[:, None], ls_t, w_ls)
-        H = torch.where(accept[:, None, None], H_t, H)
-        g = torch.where(accept[:, None], g_t, g)
-        cost = torch.where(accept, cost_t, cost)
+        accept = act & solved & in_front & torch.isfinite(cost_t) & (cost_t < cost)
+        small = accept & ((cost - cost_t) <= cfg.ftol * cost)
+        a1, a2, a3 = accept[:, None], accept[:, None, None], accept[:, None, None, None]
+        w_mu, w_R, w_ls = torch.where(a1, mu_t, w_mu), torch.where(a2, R_t, w_R), torch.where(a1, ls_t, w_ls)
+        w_z, w_uv, w_Sh = torch.where(a1, z_t, w_z), torch.where(a2, uv_t, w_uv), torch.where(a2, Sh_t, w_Sh)
+        H, g, cost = torch.where(a2, H_t, H), torch.where(a1, g_t, g), torch.where(accept, cost_t, cost)
         lam = torch.where(accept, (lam * (1 / 3)).clamp_min(1e-12), lam * 8)
         done = act & (small | (cost < cfg.cost_tol) | (lam > cfg.max_damping))
-        conv = conv | done
-        act = act & ~done
+        conv, act = conv | done, act & ~done
     write_back()
-    return mu, R, log_s, converged
+    return mu, R, log_s, converged, z, uv, S_hat
 
 
 def _hellinger2(mu_a: Tensor, S_a: Tensor, mu_b: Tensor, S_b: Tensor) -> Tensor:
-    """Squared Hellinger distance between 2D Gaussians: [..., 2], [..., 2, 2] (twice) -> [...]."""
+    """Squared Hellinger distance between 2D Gaussians, covariances as (00, 11, 01):
+    [..., 2], [..., 3] (twice) -> [...]."""
+    det = lambda S: S[..., 0] * S[..., 1] - S[..., 2] * S[..., 2]  # noqa: E731
     Sm = 0.5 * (S_a + S_b)
-    da, db, dm = _det2(S_a).clamp_min(0), _det2(S_b).clamp_min(0), _det2(Sm)
-    d = mu_a - mu_b
-    quad = (d[..., 0] * (Sm[..., 1, 1] * d[..., 0] - Sm[..., 0, 1] * d[..., 1]) + d[..., 1] * (Sm[..., 0, 0] * d[..., 1] - Sm[..., 1, 0] * d[..., 0])) / dm
-    bc = (da * db).pow(0.25) / dm.sqrt() * torch.exp(-quad / 8)
+    d0, d1 = (mu_a - mu_b).unbind(-1)
+    quad = (d0 * d0 * Sm[..., 1] - 2 * d0 * d1 * Sm[..., 2] + d1 * d1 * Sm[..., 0]) / det(Sm)
+    bc = (det(S_a).clamp_min(0) * det(S_b).clamp_min(0)).pow(0.25) / det(Sm).sqrt() * torch.exp(-quad / 8)
     return 1 - bc
 
 
@@ -456,14 +463,11 @@ def triangulate_surfels(
     S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1)  # [K, N, 3]
     tr = lambda t: t.transpose(0, 1).contiguous()  # noqa: E731  [K, N, ...] -> [N, K, ...]
     views = _Views(Rcw[None], tcw[None], f[None], c[None], tr(m), tr(S3), tr(_whitening(S, vis)), tr(vis))
-    mu, R, log_s, converged = _levenberg_marquardt(views, mu, R, log_s, ok, config)
+    mu, R, log_s, converged, z, uv, S_hat = _levenberg_marquardt(views, mu, R, log_s, ok, config)
 
     # ---- exact objective and final validity ----------------------------------------------------
-    _, _, z, uv, S_hat = _evaluate(views, mu, R, log_s, jac=False)
-    z, uv = z.T, uv.transpose(0, 1)  # back to [K, N, ...]
-    S_hat = torch.stack([S_hat[..., 0], S_hat[..., 2], S_hat[..., 2], S_hat[..., 1]], -1).reshape(N, K, 2, 2).transpose(0, 1)
-    dh2 = _hellinger2(uv, S_hat, m, S)  # [K, N]
-    objective = (dh2 * vis).sum(0)
+    objective = (_hellinger2(uv, S_hat, views.m, views.S) * views.used).sum(1)  # [N]
+    z = z.T
     point_rays = _normalize(mu[None] - centres[:, None])  # [K, N, 3]
     valid_out = (
         ok
