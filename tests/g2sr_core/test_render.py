@@ -180,3 +180,49 @@ def test_rejects_bad_config():
         render_surfels(_camera(), Surfels.empty(), RenderConfig(sigma_cutoff=0.0))
     with pytest.raises(ValueError):
         render_surfels(Camera(torch.eye(3), torch.eye(4), 0, 10), Surfels.empty())
+
+
+def test_surfels_from_synthetic_ground_truth_render_a_new_view():
+    """Surfels on the synthetic room's true surfaces, rendered at a non-context view, match its depth."""
+    import numpy as np
+
+    from g2sr_core.synthetic import SyntheticScene, camera_trajectory, default_intrinsics
+
+    scene = SyntheticScene(seed=0)
+    w, h, step = 160, 120, 2
+    K = default_intrinsics(w, h)
+    poses = camera_trajectory(8, seed=0)
+    ref, target = poses[0], poses[7]
+    _, depth_ref = scene.render(K, ref, w, h)
+    _, depth_t = scene.render(K, target, w, h)
+    v, u = np.mgrid[0:h:step, 0:w:step].reshape(2, -1).astype(np.float64)
+    rays = (ref[:3, :3] @ (np.linalg.inv(K) @ np.stack([u, v, np.ones_like(u)]))).T  # [N, 3], camera z = 1
+    t, face = scene.raycast(ref[:3, 3], rays)
+    assert np.allclose(t, depth_ref[v.astype(int), u.astype(int)], rtol=1e-5)
+    X = ref[:3, 3] + t[:, None] * rays
+    n = np.stack([np.cross(scene.quads[f].e1, scene.quads[f].e2) for f in face])  # [N, 3]
+    helper = np.where(np.abs(n[:, 2:]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    tu = np.cross(helper, n)
+    tu /= np.linalg.norm(tu, axis=1, keepdims=True)
+    R = np.stack([tu, np.cross(n, tu), n], -1)  # [N, 3, 3] columns t_u, t_v, n
+    cos = np.abs((n * rays).sum(1)) / np.linalg.norm(rays, axis=1)
+    sigma = step * t / K[0, 0] / np.maximum(cos, 0.3)  # ~one grid step per std-dev on the surface
+    N = len(t)
+    surfels = Surfels(
+        torch.tensor(X, dtype=torch.float32),
+        rotmat_to_quat(torch.tensor(R, dtype=torch.float32)),
+        torch.tensor(sigma, dtype=torch.float32)[:, None].expand(N, 2).contiguous(),
+        torch.full((N, 3), 0.5),
+        torch.full((N,), 0.9),
+    )
+    cam = Camera(torch.tensor(K, dtype=torch.float32), torch.tensor(target, dtype=torch.float32), w, h)
+    out = render_surfels(cam, surfels)
+    pred, gt = out.depth.numpy(), depth_t
+    valid = (gt > 0.5) & (out.opacity.numpy() >= 0.5)
+    coverage = valid.sum() / (gt > 0.5).sum()
+    abs_rel = np.mean(np.abs(gt - pred)[valid] / gt[valid])  # the evaluation protocol's metrics
+    delta1 = np.mean(np.maximum(gt / pred, pred / gt)[valid] < 1.25)
+    rel = np.abs(gt - pred)[valid] / gt[valid]
+    # Exact on surfaces; the error sits in the ~3-sigma spill across occlusion edges and creases.
+    assert np.median(rel) < 1e-4 and np.percentile(rel, 75) < 2e-3
+    assert coverage > 0.85 and abs_rel < 0.015 and delta1 > 0.98, (coverage, abs_rel, delta1)
