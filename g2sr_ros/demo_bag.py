@@ -1,10 +1,13 @@
 """The demo bag: a synthetic posed RGB-D sequence written as the four topics every G2SR tool reads.
 
-``python -m g2sr_ros.demo_bag OUT [--frames 40] [--width 512] [--height 384] [--seed 0] [--overwrite]``
+``python -m g2sr_ros.demo_bag OUT [--frames 40] [--width 512] [--height 384] [--seed 0] [--raw] [--overwrite]``
 
-Deterministic (the generator is seeded; stamps come from the frames). Colour is raw ``rgb8`` and
-depth raw ``16UC1`` millimetres; the bag stays small because MCAP chunks are zstd-compressed.
-``write_frames_to_bag`` is the one writer shared with ``g2sr-make-bag``.
+Deterministic (the generator is seeded; stamps come from the frames). Size: the procedural textures
+do not compress, so raw rgb8 costs 0.56 MB a frame (22 MB for 40 frames at 512x384); the demo
+therefore stores colour as JPEG (quality 90) sensor_msgs/CompressedImage on /camera/color/image_raw,
+0.09 MB a frame with depth (3.6 MB for 40 frames). Depth stays raw 16UC1 millimetres (34 KB a frame
+thanks to zstd MCAP chunks). Feed it to the node with ``image_transport:=compressed``, or write
+raw rgb8 with ``--raw``. ``write_frames_to_bag`` is the one writer shared with ``g2sr-make-bag``.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ DEPTH_TOPIC = "/camera/depth/image_raw"
 CAMERA_FRAME = "camera_color_optical_frame"
 WORLD_FRAME = "map"
 DEMO_FPS = 10.0
+DEMO_JPEG_QUALITY = 90
 
 
 @dataclass
@@ -76,15 +80,17 @@ def _tensor_free(frame) -> BagFrame:
 
 
 def write_demo_bag(
-    out: str | Path, frames: int = 40, width: int = 512, height: int = 384, seed: int = 0, overwrite: bool = False
+    out: str | Path, frames: int = 40, width: int = 512, height: int = 384, seed: int = 0, overwrite: bool = False,
+    compressed: bool = True,
 ) -> Path:
-    """Generate the synthetic sequence and write it to ``out``. Returns the bag path."""
+    """Generate the synthetic sequence and write it to ``out`` (JPEG colour unless ``compressed=False``). Returns the bag path."""
     if frames < 1 or width < 8 or height < 8:
         raise ValueError(f"demo bag needs frames >= 1 and an image of at least 8x8, got {frames} frames {width}x{height}")
     from g2sr_core.synthetic import make_sequence  # heavy (scene rendering): only when a demo bag is made
 
     seq = make_sequence(num_frames=frames, width=width, height=height, fps=DEMO_FPS, seed=seed)
-    write_frames_to_bag((_tensor_free(f) for f in seq), out, compressed=False, overwrite=overwrite)
+    write_frames_to_bag((_tensor_free(f) for f in seq), out, compressed=compressed, overwrite=overwrite,
+                        jpeg_quality=DEMO_JPEG_QUALITY)
     return Path(out)
 
 
@@ -95,10 +101,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--height", type=int, default=384)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--raw", action="store_true", help="colour as raw rgb8 sensor_msgs/Image (about 6x larger)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
     a = p.parse_args(argv)
     try:
-        path = write_demo_bag(a.out, a.frames, a.width, a.height, a.seed, a.overwrite)
+        path = write_demo_bag(a.out, a.frames, a.width, a.height, a.seed, a.overwrite, compressed=not a.raw)
     except (FileExistsError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

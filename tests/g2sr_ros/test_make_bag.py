@@ -196,7 +196,10 @@ def test_write_demo_bag_through_the_generator_api(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "g2sr_core.synthetic", fake)
     assert demo_main([str(tmp_path / "demo"), "--frames", "2", "--width", "32", "--height", "24", "--seed", "3"]) == 0
     assert calls == [(2, 32, 24, 10.0, 3)]
-    assert len(read_bag(tmp_path / "demo")[TOPICS[0]]) == 2
+    demo = read_bag(tmp_path / "demo")
+    assert len(demo[TOPICS[0]]) == 2 and demo[TOPICS[0]][0][1].format.startswith("rgb8; jpeg")  # the demo stores JPEG colour
+    assert demo_main([str(tmp_path / "raw"), "--frames", "1", "--width", "32", "--height", "24", "--raw"]) == 0
+    assert read_bag(tmp_path / "raw")[TOPICS[0]][0][1].encoding == "rgb8"
     assert demo_main([str(tmp_path / "demo"), "--frames", "2"]) == 2  # exists
     with pytest.raises(ValueError, match="frames"):
         write_demo_bag(tmp_path / "x", frames=0)
