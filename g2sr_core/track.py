@@ -42,16 +42,13 @@ def sample_flow(flow: Tensor, points: Tensor) -> Tensor:
         raise ValueError(f"sample_flow: points must be [..., 2], got shape {tuple(points.shape)}")
     H, W = flow.shape[:2]
     inside = _inside(points, W, H)  # [...]
-    p = torch.where(inside[..., None], points, torch.zeros_like(points))
-    # Clamp the lower corner so u = W-1 interpolates with weight 1 on the last column.
-    u0 = p[..., 0].floor().clamp(0, max(W - 2, 0))
-    v0 = p[..., 1].floor().clamp(0, max(H - 2, 0))
-    fu, fv = (p[..., 0] - u0)[..., None], (p[..., 1] - v0)[..., None]
-    i0, j0 = u0.long(), v0.long()
-    i1, j1 = (i0 + 1).clamp(max=W - 1), (j0 + 1).clamp(max=H - 1)
-    f = flow.reshape(-1, 2).to(points.dtype)
-    g = lambda j, i: f[j * W + i]  # noqa: E731  [..., 2]
-    out = (g(j0, i0) * (1 - fu) + g(j0, i1) * fu) * (1 - fv) + (g(j1, i0) * (1 - fu) + g(j1, i1) * fu) * fv
+    p = torch.where(inside[..., None], points, torch.zeros_like(points)).reshape(1, 1, -1, 2)
+    # align_corners=True: normalised -1/+1 are the centres of the first/last pixel (pixel-centre convention).
+    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], dtype=p.dtype, device=p.device)
+    grid = p * scale - 1.0
+    image = flow.to(points.dtype).permute(2, 0, 1)[None]  # [1, 2, H, W]
+    out = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    out = out[0, :, 0].T.reshape(points.shape)  # [..., 2]
     return torch.where(inside[..., None], out, torch.full_like(out, float("nan")))
 
 

@@ -1,5 +1,6 @@
 """Affine splat tracking: exact maths on analytic flows, then DIS on rendered homography pairs."""
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -231,3 +232,49 @@ def test_occluded_region_is_rejected():
     far = (x1[:, 0] < x0 - 24) | (x1[:, 0] > x0 + w + 24) | (x1[:, 1] < y0 - 24) | (x1[:, 1] > y0 + h + 24)
     far &= np.all((x1 > 12) & (x1 < np.array([W - 13, H - 13])), 1)
     assert res.valid.numpy()[far].mean() > 0.95
+
+
+# ---------------------------------------------------------------- real pair against depth-derived flow
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def _depth_flow(K: np.ndarray, T_i: np.ndarray, T_j: np.ndarray, D_i: np.ndarray, D_j: np.ndarray) -> torch.Tensor:
+    """True flow i -> j from depth and poses, NaN where depth is missing or the point is hidden in j."""
+    h, w = D_i.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    X = np.stack([(u - K[0, 2]) / K[0, 0] * D_i, (v - K[1, 2]) / K[1, 1] * D_i, D_i], -1)
+    T = np.linalg.inv(T_j) @ T_i
+    Xj = X @ T[:3, :3].T + T[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uj, vj = K[0, 0] * Xj[..., 0] / Xj[..., 2] + K[0, 2], K[1, 1] * Xj[..., 1] / Xj[..., 2] + K[1, 2]
+    seen = cv2.remap(D_j.astype(np.float32), uj.astype(np.float32), vj.astype(np.float32), cv2.INTER_NEAREST, borderValue=0)
+    ok = (D_i > 0) & (seen > 0) & (np.abs(seen - Xj[..., 2]) < 0.05 * Xj[..., 2])
+    flow = np.stack([uj - u, vj - v], -1)
+    flow[~ok] = np.nan
+    return torch.tensor(flow, dtype=torch.float32)
+
+
+@pytest.mark.skipif(not (DATA / "7scenes-0000-0499").is_dir(), reason="needs ../shared/data (development data)")
+def test_real_pair_affines_match_depth_derived_flow():
+    root = DATA / "7scenes-0000-0499"
+    K = np.loadtxt(root / "intrinsics.txt")
+    poses = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
+    i, j = 0, 10
+    rgb = [cv2.cvtColor(cv2.imread(str(root / "color" / f"{k:06d}.jpg")), cv2.COLOR_BGR2RGB) for k in (i, j)]
+    depth = [cv2.imread(str(root / "depth" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0 for k in (i, j)]
+    depth = [np.where(d > 60.0, 0.0, d) for d in depth]  # 65535 = invalid
+    gt_fwd, gt_bwd = _depth_flow(K, poses[i], poses[j], *depth), _depth_flow(K, poses[j], poses[i], depth[1], depth[0])
+    h, w = depth[0].shape
+    us, vs = np.meshgrid(np.arange(4, w, 8), np.arange(4, h, 8))
+    rng = np.random.default_rng(1)
+    n = us.size
+    sp = _splats(np.stack([us.ravel(), vs.ravel()], 1).astype(np.float64), rng.uniform(2, 4, n), rng.uniform(2, 4, n), rng.uniform(0, math.pi, n))
+    truth = track_splats(sp, gt_fwd, gt_bwd, fb_threshold_px=1.0)
+    fwd, bwd = flow_forward_backward(build_flow(FlowConfig()), to_rgb_float(rgb[0]), to_rgb_float(rgb[1]))
+    res = track_splats(sp, fwd, bwd)
+    both = res.valid & truth.valid
+    assert res.valid.float().mean() > 0.8 and both.sum() > 2000
+    rel = (res.affines - truth.affines).flatten(1).norm(dim=-1) / truth.affines.flatten(1).norm(dim=-1)
+    # Measured 0.009 median, 95 % within 5 % (stock DIS smoothness: 0.013 / 84 %).
+    assert rel[both].median() < 0.015 and (rel[both] < 0.05).float().mean() > 0.9
