@@ -5,8 +5,8 @@ in image1.
 
 Splat tracking differentiates the flow over a few pixels (sigma points at ±√2·σ), so what matters is
 the flow's local *gradient*, not only its end-point error. Stock DIS (smoothness weight 20) is noisy
-at that scale; a strong weight (200) halves the affine error on real pairs (7-Scenes, HoloLens,
-against depth-derived flow) and on rendered homographies. A smooth flow also bridges occlusions
+at that scale; a strong weight (200) cuts the median affine error by about a third on real pairs
+(7-Scenes, against depth-derived flow: 1.3 -> 0.9 %) and 2.5x on rendered homographies. A smooth flow also bridges occlusions
 consistently in both directions, so the forward-backward check alone misses them; a photometric
 check (``PhotometricCheck``) marks pixels whose warped neighbourhood does not match as NaN.
 """
