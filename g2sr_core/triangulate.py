@@ -54,11 +54,11 @@ class _Views:
     c: Tensor  # [1, K, 2] (cx, cy)
     m: Tensor  # [n, K, 2] observed centres
     S: Tensor  # [n, K, 3] observed covariances as (S00, S11, S01)
-    om: Tensor  # [n, K, 9] non-zeros of the whitening Ω (zero for unused views), see _whitening
+    W: Tensor  # [n, K, 3] (w00, w10, w11) of W = L⁻¹, S̄ = L Lᵀ (lower triangular)
     used: Tensor  # [n, K] bool
 
     def take(self, idx: Tensor) -> "_Views":
-        return _Views(self.Rcw, self.tcw, self.f, self.c, self.m[idx], self.S[idx], self.om[idx], self.used[idx])
+        return _Views(self.Rcw, self.tcw, self.f, self.c, self.m[idx], self.S[idx], self.W[idx], self.used[idx])
 
 
 def _check_shapes(cameras: Sequence[Camera], means2d, covs2d, affines, valid, colors, opacities) -> None:
@@ -108,11 +108,11 @@ def _camera_stack(cameras: Sequence[Camera], device) -> tuple[Tensor, Tensor, Te
     return Rcw, tcw, f, c, centres
 
 
-def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> Tensor:
+def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
     """Inhomogeneous DLT (X = (p, 1)) over the valid views.
 
     xn [K, N, 2] normalised image coords, Rcw [K, 3, 3], tcw [K, 3], w [K, N] view weights,
-    ok [N] splats with a well-posed system -> p [N, 3] (zeros where not ok).
+    ok [N] splats with a well-posed system -> p [N, 3] (zeros where not ok), ok [N] (solved).
     """
     R3 = Rcw[:, None, 2, :]  # [K, 1, 3]
     rows = torch.stack(
@@ -195,52 +195,25 @@ def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tens
     return R, torch.where(ok[:, None], log_s, torch.zeros_like(log_s)), ok
 
 
-def _whitening(S: Tensor, vis: Tensor) -> Tensor:
-    """Non-zeros of Ω with r = Ω ρ for the raw residual ρ = (Δu, Δv, ΔS00, ΔS11, ΔS01).
-
-    With S̄ = L Lᵀ and W = L⁻¹ (closed form): r_mean = W Δμ / √8 and r_cov = D vec(W ΔS Wᵀ),
-    D = diag(1, 1, √2) / 4. S [..., 2, 2] (positive definite where vis), vis [...] bool ->
-    [..., 9] = (Ω00, Ω10, Ω11, Ω22, Ω32, Ω33, Ω34, Ω42, Ω44).
-    """
+def _whitening(S: Tensor) -> Tensor:
+    """Closed-form W = L⁻¹ with S = L Lᵀ: S [..., 2, 2] (positive definite) -> (w00, w10, w11) [..., 3]."""
     l00 = S[..., 0, 0].clamp_min(1e-300).sqrt()
     l10 = S[..., 1, 0] / l00
     l11 = (S[..., 1, 1] - l10 * l10).clamp_min(1e-300).sqrt()
-    w00, w10, w11 = 1 / l00, -l10 / (l00 * l11), 1 / l11
-    i8, q, q2 = 1 / math.sqrt(8.0), 0.25, 0.25 * math.sqrt(2.0)
-    om = torch.stack(
-        [w00 * i8, w10 * i8, w11 * i8, q * w00 * w00, q * w10 * w10, q * w11 * w11, 2 * q * w10 * w11, q2 * w00 * w10, q2 * w00 * w11],
-        -1,
-    )
-    return om * vis[..., None].to(om.dtype)
-
-
-def _whiten(om: Tensor, x: Tensor) -> Tensor:
-    """Ω x for x [n, K, 5, ...] (rows are residual components) -> [n, K, 5, ...]."""
-    o = om.unbind(-1)
-    e = (slice(None), slice(None)) + (None,) * (x.ndim - 3)
-    x0, x1, x2, x3, x4 = x.unbind(2)
-    return torch.stack(
-        [
-            o[0][e] * x0,
-            o[1][e] * x0 + o[2][e] * x1,
-            o[3][e] * x2,
-            o[4][e] * x2 + o[5][e] * x3 + o[6][e] * x4,
-            o[7][e] * x2 + o[8][e] * x4,
-        ],
-        2,
-    )
+    return torch.stack([1 / l00, -l10 / (l00 * l11), 1 / l11], -1)
 
 
 def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True):
-    """Whitened residuals (and Jacobians) in every view.
+    """Whitened residuals (and Jacobians) in every view, computed directly in whitened space:
+    N = W M (M = J R_cw R diag(s_u, s_v, ε), so Ŝ = M Mᵀ) and E = N Nᵀ − I.
 
     mu [n, 3], R [n, 3, 3], log_s [n, 2] -> r [n, K, 5], Jr [n, K, 5, 8] or None (columns: μ,
     δ of R <- R Exp(δ), log-scales), z [n, K], uv [n, K, 2], Ŝ [n, K, 3] as (00, 11, 01).
     """
+    n, K = mu.shape[0], v.Rcw.shape[1]
     s = torch.exp(log_s)  # [n, 2]
     eps = SURFEL_EPS_RATIO * s.max(-1).values  # same ε convention as geometry.project_surfels
     s3 = torch.cat([s, eps[:, None]], -1)  # [n, 3]
-    n, K = mu.shape[0], v.Rcw.shape[1]
     RcwT = v.Rcw[0].permute(2, 0, 1).reshape(3, 3 * K)  # [3 (j), K*3 (k, i)]: GEMMs beat tiny bmm
     xc = (mu @ RcwT).reshape(n, K, 3) + v.tcw  # [n, K, 3]
     z = xc[..., 2]
@@ -252,37 +225,50 @@ def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True)
     P = RcR * s3[:, None, None, :]  # R_cw R diag(s_u, s_v, ε)
     a, b = fx * iz, fy * iz  # [n, K]
     Q = P[..., 2, :]  # [n, K, 3]
-    JP0 = a[..., None] * (P[..., 0, :] - xi[..., None] * Q)  # rows of M = J R_cw R diag(s, ε)
-    JP1 = b[..., None] * (P[..., 1, :] - yi[..., None] * Q)
-    s00, s11, s01 = (JP0 * JP0).sum(-1), (JP1 * JP1).sum(-1), (JP0 * JP1).sum(-1)
-    S_hat = torch.stack([s00, s11, s01], -1)  # [n, K, 3]
-    r = _whiten(v.om, torch.cat([uv - v.m, S_hat - v.S], -1)[..., None])[..., 0]  # [n, K, 5]
+    M0 = a[..., None] * (P[..., 0, :] - xi[..., None] * Q)  # rows of M
+    M1 = b[..., None] * (P[..., 1, :] - yi[..., None] * Q)
+    S_hat = torch.stack([(M0 * M0).sum(-1), (M1 * M1).sum(-1), (M0 * M1).sum(-1)], -1)  # [n, K, 3]
+    w00, w10, w11 = v.W.unbind(-1)  # [n, K]
+    N0 = w00[..., None] * M0  # rows of N = W M
+    N1 = w10[..., None] * M0 + w11[..., None] * M1
+    used = v.used.to(_F)
+    cm, cc = used / math.sqrt(8.0), 0.25 * used  # row weights: d_H² ≈ |W Δ|²/8 + |E|²_F/16
+    cx = math.sqrt(2.0) * cc
+    du, dv = (uv - v.m).unbind(-1)
+    r = torch.stack(
+        [cm * w00 * du, cm * (w10 * du + w11 * dv), cc * ((N0 * N0).sum(-1) - 1), cc * ((N1 * N1).sum(-1) - 1), cx * (N0 * N1).sum(-1)], -1
+    )  # [n, K, 5]
     if not jac:
         return r, None, z, uv, S_hat
 
-    Jraw = torch.zeros(r.shape + (8,), dtype=_F, device=mu.device)
+    # mean rows: W J R_cw / √8
     Rc = v.Rcw  # [1, K, 3, 3]
-    Jraw[..., 0, :3] = a[..., None] * (Rc[..., 0, :] - xi[..., None] * Rc[..., 2, :])  # d(uv)/dμ = J R_cw
-    Jraw[..., 1, :3] = b[..., None] * (Rc[..., 1, :] - yi[..., None] * Rc[..., 2, :])
+    J0 = a[..., None] * (Rc[..., 0, :] - xi[..., None] * Rc[..., 2, :])  # [n, K, 3]
+    J1 = b[..., None] * (Rc[..., 1, :] - yi[..., None] * Rc[..., 2, :])
+    Jm = torch.stack([(cm * w00)[..., None] * J0, (cm * w10)[..., None] * J0 + (cm * w11)[..., None] * J1], -2)  # [n, K, 2, 3]
 
-    # covariance wrt the camera-frame mean (J depends on x_c), with τ_r = Q·M_r; then chain R_cw
-    t0, t1 = (Q * JP0).sum(-1), (Q * JP1).sum(-1)
+    # E wrt the camera-frame mean (J depends on x_c): N_r·dM0_j and N_r·dM1_j from dot products
+    al0, al1 = (N0 * Q).sum(-1), (N1 * Q).sum(-1)
+    b00, b01, b10, b11 = (N0 * M0).sum(-1), (N0 * M1).sum(-1), (N1 * M0).sum(-1), (N1 * M1).sum(-1)
     ai, bi = a * iz, b * iz
     zero = torch.zeros_like(z)
-    dx = torch.stack(
-        [
-            torch.stack([-2 * ai * t0, zero, 2 * (xi * ai * t0 - iz * s00)], -1),
-            torch.stack([zero, -2 * bi * t1, 2 * (yi * bi * t1 - iz * s11)], -1),
-            torch.stack([-ai * t1, -bi * t0, xi * ai * t1 + yi * bi * t0 - 2 * iz * s01], -1),
-        ],
-        -2,
-    )  # [n, K, 3 (S00, S11, S01), 3 (x, y, z)]
-    Jraw[..., 2:, :3] = torch.einsum("nkej,kji->nkei", dx, Rc[0])  # one bmm per view, not per splat
 
-    # rotation: dŜ/dδ_i = c_i (h_a h_bᵀ + h_b h_aᵀ), h = columns of J R_cw R
-    m0 = torch.stack([JP0[..., 0], JP1[..., 0]], -1)  # [n, K, 2] columns of M
-    m1 = torch.stack([JP0[..., 1], JP1[..., 1]], -1)
-    m2 = torch.stack([JP0[..., 2], JP1[..., 2]], -1)
+    def dots(al, be0, be1):  # (N_r·dM0_j, N_r·dM1_j) for j = x, y, z
+        return (
+            torch.stack([-ai * al, zero, xi * ai * al - iz * be0], -1),
+            torch.stack([zero, -bi * al, yi * bi * al - iz * be1], -1),
+        )
+
+    p00, p01 = dots(al0, b00, b01)  # N0·dM0_j, N0·dM1_j   [n, K, 3]
+    p10, p11 = dots(al1, b10, b11)  # N1·dM0_j, N1·dM1_j
+    W0, W1, W2 = w00[..., None], w10[..., None], w11[..., None]
+    dEx = torch.stack([2 * W0 * p00, 2 * (W1 * p10 + W2 * p11), W0 * p10 + W1 * p00 + W2 * p01], -2)  # [n, K, 3 (E), 3 (j)]
+    dE_mu = torch.einsum("nkej,kji->nkei", dEx, Rc[0])  # chain x_c = R_cw μ: one bmm per view
+
+    # rotation R <- R Exp(δ): dE/dδ_i = c_i (g_a g_bᵀ + g_b g_aᵀ), g = columns of W J R_cw R
+    g0 = torch.stack([N0[..., 0], N1[..., 0]], -1)  # [n, K, 2] columns of N
+    g1 = torch.stack([N0[..., 1], N1[..., 1]], -1)
+    g2 = torch.stack([N0[..., 2], N1[..., 2]], -1)
 
     def sym(x, y):  # (00, 11, 01) of x yᵀ + y xᵀ
         return torch.stack([2 * x[..., 0] * y[..., 0], 2 * x[..., 1] * y[..., 1], x[..., 0] * y[..., 1] + x[..., 1] * y[..., 0]], -1)
@@ -291,12 +277,11 @@ def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True)
     c0 = ((sv * sv - ep * ep) / (sv * ep))[:, None, None]
     c1 = ((ep * ep - su * su) / (ep * su))[:, None, None]
     c2 = ((su * su - sv * sv) / (su * sv))[:, None, None]
-    Jraw[..., 2:, 3:6] = torch.stack([c0 * sym(m2, m1), c1 * sym(m2, m0), c2 * sym(m1, m0)], -1)
-
-    # log-scales: dŜ/dℓ_i = 2 m_i m_iᵀ (ε's dependence on the scales is negligible)
-    Jraw[..., 2:, 6] = sym(m0, m0)
-    Jraw[..., 2:, 7] = sym(m1, m1)
-    return r, _whiten(v.om, Jraw), z, uv, S_hat
+    dE_rot = torch.stack([c0 * sym(g2, g1), c1 * sym(g2, g0), c2 * sym(g1, g0), sym(g0, g0), sym(g1, g1)], -1)  # + log-scales:
+    # dE/dℓ_i = 2 n_i n_iᵀ (ε's dependence on the scales is negligible)
+    Jc = torch.cat([dE_mu, dE_rot], -1) * torch.stack([cc, cc, cx], -1)[..., None]  # [n, K, 3, 8]
+    Jr = torch.cat([torch.cat([Jm, torch.zeros(n, K, 2, 5, dtype=_F, device=mu.device)], -1), Jc], -2)  # [n, K, 5, 8]
+    return r, Jr, z, uv, S_hat
 
 
 def _normal_equations(r: Tensor, Jr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -462,7 +447,7 @@ def triangulate_surfels(
     # ---- Levenberg–Marquardt on the whitened 5-vector residual per view ---------------------
     S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1)  # [K, N, 3]
     tr = lambda t: t.transpose(0, 1).contiguous()  # noqa: E731  [K, N, ...] -> [N, K, ...]
-    views = _Views(Rcw[None], tcw[None], f[None], c[None], tr(m), tr(S3), tr(_whitening(S, vis)), tr(vis))
+    views = _Views(Rcw[None], tcw[None], f[None], c[None], tr(m), tr(S3), tr(_whitening(S)), tr(vis))
     mu, R, log_s, converged, z, uv, S_hat = _levenberg_marquardt(views, mu, R, log_s, ok, config)
 
     # ---- exact objective and final validity ----------------------------------------------------
