@@ -95,11 +95,14 @@ def fit_to_multiple(image: Tensor, cam: Camera, multiple: int) -> tuple[Tensor, 
     return image[:, top : top + H2, left : left + W2], cam.cropped(left, top, W2, H2)
 
 
-def resize_and_crop(image: np.ndarray, cam: Camera, width: int, height: int) -> tuple[np.ndarray, Camera]:
+def resize_and_crop(
+    image: np.ndarray, cam: Camera, width: int, height: int, interpolation: int | None = None
+) -> tuple[np.ndarray, Camera]:
     """Resize an HxW[xC] image keeping its aspect so it covers (width, height), then centre-crop.
 
     The per-axis scale is the exact ratio of integer sizes cv2.resize uses, so K stays exact.
-    INTER_AREA when shrinking (no aliasing), INTER_LINEAR when enlarging.
+    Default INTER_AREA when shrinking (no aliasing), INTER_LINEAR when enlarging; depth maps pass
+    ``cv2.INTER_NEAREST`` so no depth is blended across an edge (or with NaN).
     """
     if width < 1 or height < 1:
         raise ValueError(f"resize_and_crop: target size must be positive, got {width}x{height}")
@@ -111,7 +114,7 @@ def resize_and_crop(image: np.ndarray, cam: Camera, width: int, height: int) -> 
     # Round, but never below the target (float error could leave one pixel short).
     W1, H1 = max(width, round(W * s)), max(height, round(H * s))
     if (W1, H1) != (W, H):
-        interp = cv2.INTER_AREA if s < 1.0 else cv2.INTER_LINEAR
+        interp = interpolation if interpolation is not None else (cv2.INTER_AREA if s < 1.0 else cv2.INTER_LINEAR)
         resized = cv2.resize(image, (W1, H1), interpolation=interp)
         if image.ndim == 3 and resized.ndim == 2:  # cv2 drops a trailing singleton channel
             resized = resized[..., None]

@@ -1,4 +1,5 @@
 """Image preparation: conversion of any camera image, crops and resizes that keep K exact."""
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -149,3 +150,14 @@ def test_resize_and_crop_grey_keeps_rank_and_rejects_bad_input():
         resize_and_crop(grey, _camera(41, 30), 20, 20)
     with pytest.raises(ValueError):
         resize_and_crop(grey, cam, 0, 20)
+
+
+def test_resize_and_crop_nearest_keeps_depth_values_unblended():
+    depth = np.full((60, 80), 2.0, np.float32)
+    depth[:, 40:] = 4.0
+    depth[10, 10] = np.nan
+    cam = Camera(torch.tensor([[70.0, 0, 39.5], [0, 70.0, 29.5], [0, 0, 1]]), torch.eye(4), 80, 60)
+    out, cam2 = resize_and_crop(depth, cam, 40, 40, interpolation=cv2.INTER_NEAREST)
+    finite = out[np.isfinite(out)]
+    assert out.shape == (40, 40) and (cam2.width, cam2.height) == (40, 40)
+    assert set(np.unique(finite).tolist()) <= {2.0, 4.0}

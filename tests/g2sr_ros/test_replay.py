@@ -1,0 +1,105 @@
+"""g2sr-replay on small generated bags: windows, metrics, outputs, and bad input."""
+import json
+
+import numpy as np
+import pytest
+
+from g2sr_core.ply import read_splat_ply
+from g2sr_core.synthetic import make_sequence
+from g2sr_ros.bagio import BagReader, BagWriter
+from g2sr_ros.demo_bag import BagFrame, write_frames_to_bag
+from g2sr_ros.replay import ReplayOptions, main, plan_windows, run_replay
+from g2sr_core.pipeline import ReconstructorConfig
+from msg_adapters.camera_info import camera_info_msg
+from msg_adapters.image import color_to_image_msg
+
+W, H = 192, 144
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    return make_sequence(num_frames=9, width=W, height=H, fps=10.0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory, sequence):
+    path = tmp_path_factory.mktemp("bags") / "synthetic"
+    write_frames_to_bag(sequence, path)
+    return path
+
+
+def grid_opts(bag, out, **kw) -> ReplayOptions:
+    return ReplayOptions(bag=bag, out=out, context_gap=4, progress=False,
+                         reconstructor=ReconstructorConfig(detector="grid"), **kw)
+
+
+def test_plan_windows_targets_are_never_context_frames():
+    wins = plan_windows(20, views=3, gap=4)
+    assert len(wins) == 12  # i + 8 < 20
+    for w in wins:
+        assert w.context == [w.context[0], w.context[0] + 4, w.context[0] + 8]
+        assert w.targets == [w.context[0] + 2, w.context[0] + 6]
+        assert not set(w.targets) & set(w.context)
+    assert plan_windows(5, views=2, gap=4, stride=1)[-1].context == [0, 4]
+    with pytest.raises(ValueError, match="gap"):
+        plan_windows(10, views=2, gap=1)
+
+
+def test_replay_scores_the_synthetic_bag_and_writes_every_output(bag, sequence, tmp_path):
+    out = tmp_path / "run"
+    summary = run_replay(grid_opts(bag, out))
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("windows", "abs_diff_m", "abs_rel", "delta_125", "coverage", "rps", "peak_mem_mb", "per_stage_ms"):
+        assert key in metrics
+    assert metrics["windows"] == 5 and metrics["windows_scored"] == 5
+    assert metrics["abs_rel"] < 0.05, metrics
+    assert metrics["delta_125"] > 0.9 and metrics["coverage"] > 0.5
+    assert set(metrics["per_stage_ms"]) >= {"detect", "flow", "track", "triangulate", "render"}
+    assert summary["windows"] == metrics["windows"]
+    splats = read_splat_ply(out / "splats.ply")
+    assert len(splats) > 100
+    # map splats lie inside the synthetic room seen by the sequence
+    assert np.isfinite(splats.means.numpy()).all()
+    assert (out / "mesh.ply").stat().st_size > 1000
+    with BagReader(out / "output") as r:
+        topics = r.topics()
+    assert topics["/g2sr/splats"] == "sensor_msgs/msg/PointCloud2"
+    assert topics["/g2sr/depth"] == "sensor_msgs/msg/Image"
+    assert topics["/g2sr/mesh"] == "visualization_msgs/msg/MarkerArray"
+
+
+def test_dense_baseline_runs_on_the_same_windows(bag, tmp_path):
+    summary = run_replay(grid_opts(bag, tmp_path / "dense", method="dense", write_bag=False))
+    assert summary["windows"] == 5
+    assert summary["method"] == "dense"
+    assert summary["abs_rel"] < 0.2
+
+
+def test_missing_topic_names_the_topics_the_bag_has(bag, tmp_path, capsys):
+    rc = main([str(bag), "--out", str(tmp_path / "x"), "--pose-topic", "/odom", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "/odom" in err and "/camera/pose [geometry_msgs/msg/PoseStamped]" in err
+
+
+def test_bad_messages_are_counted_not_fatal(sequence, tmp_path):
+    path = tmp_path / "bad"
+    frames = [BagFrame(f.rgb, f.depth, f.K, f.T_world_cam, f.stamp_ns) for f in sequence]
+    write_frames_to_bag(frames, path)
+    # a second bag with extra broken images: wrong size for camera_info, and frames after the last pose
+    extra = tmp_path / "bad2"
+    with BagReader(path) as r, BagWriter(extra) as w:
+        for topic, msgtype, t, raw in r.raw_messages():
+            w.write_raw(topic, msgtype, raw, t)
+        last = sequence[-1].stamp_ns
+        small = np.zeros((H // 2, W // 2, 3), np.uint8)
+        w.write("/camera/color/image_raw", color_to_image_msg(small, sequence[2].stamp_ns + 1000, "cam"), sequence[2].stamp_ns + 1000)
+        late = last + 2_000_000_000
+        w.write("/camera/color/camera_info", camera_info_msg(sequence[0].K, W, H, late, "cam"), late)
+        w.write("/camera/color/image_raw", color_to_image_msg(sequence[0].rgb, late, "cam"), late)
+    summary = run_replay(grid_opts(extra, tmp_path / "out", write_bag=False))
+    dropped = summary["dropped"]
+    assert dropped.get("image_size_mismatch") == 1
+    assert sum(v for k, v in dropped.items() if k.startswith("no_pose")) == 1
+    assert summary["frames"] == len(sequence)
+    assert summary["windows"] == 5
