@@ -28,10 +28,11 @@ class RenderConfig:
     sigma_cutoff: float = 3.0  # footprint radius in std-devs
     near: float = 0.05  # surfels whose centre is nearer than this (metres, camera z) are dropped
     blur_px2: float = 0.3  # isotropic pixel-space variance added to every footprint (3DGS low-pass)
-    max_alpha: float = 0.99  # per-pair alpha cap, keeps log(1 - α) finite
-    min_alpha: float = 1.0 / 255.0  # pairs fainter than this are skipped
+    max_alpha: float = 0.99  # alpha = min(opacity, max_alpha) exp(-q/2): one surfel never hides all behind it
+    min_alpha: float = 1.0 / 255.0  # (surfel, pixel) pairs fainter than this are skipped
     tile: int = 8  # tile side in pixels: smaller tiles waste less on surfel boxes, larger ones batch better
-    chunk_pairs: int = 65_536  # (surfel slot, pixel) elements per dense batch: cache-sized temporaries, bounded memory
+    chunk_pairs: int = 65_536  # (surfel slot, pixel) elements per dense batch: cache-sized temporaries
+    group_pairs: int = 2_000_000  # (surfel, tile) pairs per depth-ordered surfel group: bounds memory
 
 
 @dataclass
@@ -53,8 +54,10 @@ def render_surfels(cam: Camera, surfels: Surfels, config: RenderConfig = RenderC
     """Render ``surfels`` at ``cam``; CPU or CUDA, following the device and float dtype of ``surfels.means``."""
     if cam.width <= 0 or cam.height <= 0:
         raise ValueError(f"camera size must be positive, got {cam.width}x{cam.height}")
-    if config.sigma_cutoff <= 0 or config.tile <= 0 or config.chunk_pairs <= 0 or not 0 < config.max_alpha < 1:
-        raise ValueError("RenderConfig needs sigma_cutoff > 0, tile > 0, chunk_pairs > 0 and 0 < max_alpha < 1")
+    if config.sigma_cutoff <= 0 or min(config.tile, config.chunk_pairs, config.group_pairs) <= 0:
+        raise ValueError("RenderConfig needs sigma_cutoff > 0 and tile, chunk_pairs, group_pairs > 0")
+    if not 0 < config.min_alpha <= config.max_alpha < 1:
+        raise ValueError("RenderConfig needs 0 < min_alpha <= max_alpha < 1")
     W, H = cam.width, cam.height
     device = surfels.means.device
     dtype = surfels.means.dtype if surfels.means.dtype.is_floating_point else torch.float32
@@ -139,39 +142,62 @@ def _composite(proj: _Projected, W: int, H: int, config: RenderConfig) -> tuple[
     """Blend all surfels tile by tile -> transmittance [H*W], depth and colour sums [H*W], [H*W, 3]."""
     device, dtype = proj.params.device, proj.params.dtype
     ts = config.tile
-    ntx, nty = -(-W // ts), -(-H // ts)
-    n_tiles, n_px = ntx * nty, ts * ts
-    M = proj.params.shape[1] - 1  # index of the padding surfel
-
-    # (surfel, tile) pairs, surfel-major in depth order; a stable sort by tile keeps that order per tile.
+    ntx = -(-W // ts)
+    n_tiles, n_px = ntx * -(-H // ts), ts * ts
     tx0, ty0 = proj.box[:, 0] // ts, proj.box[:, 1] // ts
     tw = (proj.box[:, 0] + proj.box[:, 2] - 1) // ts - tx0 + 1
     th = (proj.box[:, 1] + proj.box[:, 3] - 1) // ts - ty0 + 1
-    counts = tw * th  # [M]
-    n_pairs = int(counts.sum())
-    sid = torch.repeat_interleave(torch.arange(M, device=device), counts, output_size=n_pairs)  # [Q]
-    local = torch.arange(n_pairs, device=device) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts, output_size=n_pairs)
-    tw_p = tw[sid]
-    tile = (ty0[sid] + local // tw_p) * ntx + tx0[sid] + local % tw_p  # [Q]
-    tile, perm = torch.sort(tile, stable=True)
-    sid = sid[perm]
-    per_tile = torch.bincount(tile, minlength=n_tiles)  # [T]
-    slot = torch.arange(n_pairs, device=device) - (torch.cumsum(per_tile, 0) - per_tile)[tile]  # [Q]
+    counts = tw * th  # [M] tiles touched per surfel
+    # Depth-ordered groups of surfels with at most ~group_pairs (surfel, tile) pairs each bound the
+    # memory for huge surfels; transmittance carries from group to group, so the blend stays exact.
+    group = torch.div(torch.cumsum(counts, 0) - counts, config.group_pairs, rounding_mode="floor")
+    bounds = [0] + torch.cumsum(torch.bincount(group), 0).tolist()
+    acc = (
+        torch.ones(n_tiles, n_px, dtype=dtype, device=device),  # transmittance
+        torch.zeros(n_tiles, n_px, dtype=dtype, device=device),  # depth sum
+        torch.zeros(n_tiles, n_px, 3, dtype=dtype, device=device),  # colour sum
+    )
+    for s0, s1 in zip(bounds[:-1], bounds[1:]):
+        if s1 > s0:
+            _composite_group(proj, s0, s1, (tx0, ty0, tw, counts), ntx, config, acc)
 
-    # Tiles sorted by list length and cut into batches of similar length bound the padding waste;
-    # a batch holds about chunk_pairs (slot, pixel) elements so its temporaries stay cache-sized.
+    def to_image(x: Tensor) -> Tensor:  # [T, ts*ts, ...] -> [H*W, ...]; tiles may overhang right and bottom
+        x = x.reshape(-1, ntx, ts, ts, *x.shape[2:]).transpose(1, 2).reshape(-1, ntx * ts, *x.shape[2:])
+        return x[:H, :W].reshape(H * W, *x.shape[2:])
+
+    return tuple(to_image(x) for x in acc)
+
+
+def _composite_group(
+    proj: _Projected, s0: int, s1: int, tiling: tuple[Tensor, ...], ntx: int, config: RenderConfig, acc: tuple[Tensor, Tensor, Tensor]
+) -> None:
+    """Blend surfels s0:s1 (depth order) into the per-tile accumulators ``acc`` (updated in place)."""
+    device, dtype = proj.params.device, proj.params.dtype
+    ts, n_px = config.tile, config.tile * config.tile
+    M = proj.params.shape[1] - 1  # index of the padding surfel
+    tx0, ty0, tw, counts = (x[s0:s1] for x in tiling)
+    trans, acc_depth, acc_color = acc
+
+    # (surfel, tile) pairs, surfel-major in depth order.
+    n_pairs = int(counts.sum())
+    sid = torch.repeat_interleave(torch.arange(s0, s1, device=device), counts, output_size=n_pairs)  # [Q]
+    local = torch.arange(n_pairs, device=device) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts, output_size=n_pairs)
+    j = sid - s0
+    tile = (ty0[j] + local // tw[j]) * ntx + tx0[j] + local % tw[j]  # [Q]
+    per_tile = torch.bincount(tile, minlength=trans.shape[0])  # [T]
+    # Tiles ordered by list length, cut into batches of similar length, bound the padding waste; a stable
+    # sort of the pairs by that order groups them per tile and keeps the depth order inside each tile.
     tile_order = torch.argsort(per_tile, descending=True)
     tile_order = tile_order[: int((per_tile > 0).sum())]
-    lengths = per_tile[tile_order].tolist()  # one host copy; the batching below walks tiles, not pixels
-    rank = torch.empty(n_tiles, dtype=torch.long, device=device)
+    lengths = per_tile[tile_order]
+    starts = torch.cumsum(lengths, 0) - lengths
+    rank = torch.empty_like(per_tile)
     rank[tile_order] = torch.arange(tile_order.numel(), device=device)
-    kmax = lengths[0] if lengths else 0
-    table = torch.full((tile_order.numel(), kmax), M, dtype=torch.long, device=device)  # [T', K] surfel ids
-    table[rank[tile], slot] = sid
+    pair_rank, perm = torch.sort(rank[tile], stable=True)
+    sid = sid[perm]
+    slot = torch.arange(n_pairs, device=device) - starts[pair_rank]  # [Q] position in its tile's list
+    lengths, starts = lengths.tolist(), starts.tolist()  # host copies: the loop below walks batches of tiles
 
-    trans = torch.ones(n_tiles, n_px, dtype=dtype, device=device)
-    acc_depth = torch.zeros(n_tiles, n_px, dtype=dtype, device=device)
-    acc_color = torch.zeros(n_tiles, n_px, 3, dtype=dtype, device=device)
     off = torch.arange(ts, device=device, dtype=dtype)
     k_step = max(1, config.chunk_pairs // n_px)
     log_max_alpha = math.log(config.max_alpha)
@@ -179,25 +205,18 @@ def _composite(proj: _Projected, W: int, H: int, config: RenderConfig) -> tuple[
     while r0 < len(lengths):
         k = lengths[r0]
         r1 = min(len(lengths), r0 + max(1, config.chunk_pairs // (min(k, k_step) * n_px)))
+        q0, q1 = starts[r0], starts[r1 - 1] + lengths[r1 - 1]
+        table = torch.full((r1 - r0, k), M, dtype=torch.long, device=device)  # [n, K] surfel ids, padded
+        table[pair_rank[q0:q1] - r0, slot[q0:q1]] = sid[q0:q1]
         tid = tile_order[r0:r1]  # [n]
         xs = ((tid % ntx) * ts).to(dtype)[:, None, None, None] + off  # [n, 1, 1, ts]
         ys = ((tid // ntx) * ts).to(dtype)[:, None, None, None] + off[:, None]  # [n, 1, ts, 1]
-        t_in = torch.ones(tid.numel(), n_px, dtype=dtype, device=device)
-        d_sum = torch.zeros_like(t_in)
-        c_sum = torch.zeros(tid.numel(), n_px, 3, dtype=dtype, device=device)
+        t_in, d_sum, c_sum = trans[tid], acc_depth[tid], acc_color[tid]
         for k0 in range(0, k, k_step):
-            prm = proj.params[:, table[r0:r1, k0 : min(k, k0 + k_step)]]  # [16, n, K]
-            d, c, t_in = _blend(prm, xs, ys, t_in, log_max_alpha)
-            d_sum += d
-            c_sum += c
+            d, c, t_out = _blend(proj.params[:, table[:, k0 : k0 + k_step]], xs, ys, t_in, log_max_alpha)
+            d_sum, c_sum, t_in = d_sum + d, c_sum + c, t_out
         trans[tid], acc_depth[tid], acc_color[tid] = t_in, d_sum, c_sum
         r0 = r1
-
-    def to_image(x: Tensor) -> Tensor:  # [T, ts*ts, ...] -> [H*W, ...]; tiles may overhang right and bottom
-        x = x.reshape(nty, ntx, ts, ts, *x.shape[2:]).transpose(1, 2).reshape(nty * ts, ntx * ts, *x.shape[2:])
-        return x[:H, :W].reshape(H * W, *x.shape[2:])
-
-    return to_image(trans), to_image(acc_depth), to_image(acc_color)
 
 
 def _blend(prm: Tensor, xs: Tensor, ys: Tensor, t_in: Tensor, log_max_alpha: float) -> tuple[Tensor, Tensor, Tensor]:

@@ -159,7 +159,8 @@ def test_chunking_does_not_change_the_result():
     cam = _camera()
     surfels, *_ = _plane_grid("cpu")
     ref = render_surfels(cam, surfels)
-    small = render_surfels(cam, surfels, RenderConfig(chunk_pairs=64 * 5, tile=8))
+    # Slot chunks of 40 surfels per tile (tiles here list ~100) and surfel groups of ~500 (surfel, tile) pairs.
+    small = render_surfels(cam, surfels, RenderConfig(chunk_pairs=64 * 40, tile=8, group_pairs=500))
     assert torch.allclose(small.opacity, ref.opacity, atol=1e-5)
     assert torch.allclose(small.color, ref.color, atol=1e-5)
     both = torch.isfinite(ref.depth)
