@@ -26,6 +26,8 @@ def to_rgb_float(image: np.ndarray | Tensor, device=None) -> Tensor:
     or channel counts raise ValueError.
     """
     if isinstance(image, np.ndarray):
+        if not image.flags.writeable:  # e.g. decoded from a message buffer; torch wants writable memory
+            image = image.copy()
         if image.dtype == np.uint16:
             # torch supports few uint16 ops; widen first, scale by the uint16 range below.
             t = torch.from_numpy(image.astype(np.int32))
