@@ -308,3 +308,20 @@ def test_hundred_thousand_splats_in_one_call():
     e_mean, e_normal, e_scale = _errors(out, sc)
     v = out.valid
     assert e_mean[v].quantile(0.99) < 1e-4 and e_normal[v].quantile(0.99) < 0.1 and e_scale[v].quantile(0.99) < 5e-3
+
+
+def test_wrong_matches_are_rejected_by_the_objective():
+    sc = make_scene(2000, 2, seed=90, baseline=(0.1, 0.3), lateral=True)
+    m, S = sc["means2d"].clone(), sc["covs2d"].clone()
+    g = torch.Generator().manual_seed(91)
+    wrong = torch.randperm(2000, generator=g)[:200]
+    shuffled = wrong[torch.randperm(200, generator=g)]
+    m[1, wrong], S[1, wrong] = m[1, shuffled], S[1, shuffled]  # view 1 tracked onto another splat
+    moved = (m[1] - sc["means2d"][1]).norm(dim=-1) > 20.0  # far enough to break the epipolar constraint
+    out = _run(sc, means2d=m.float(), covs2d=S.float())
+    _assert_clean(out, 2000)
+    right = torch.ones(2000, dtype=torch.bool)
+    right[wrong] = False
+    assert out.valid[right].double().mean() >= 0.99
+    assert (~out.valid[moved]).double().mean() >= 0.9
+    assert (out.residual[right & out.valid] < 1e-6).all()
