@@ -213,7 +213,9 @@ def _composite_group(
         ys = ((tid // ntx) * ts).to(dtype)[:, None, None, None] + off[:, None]  # [n, 1, ts, 1]
         t_in, d_sum, c_sum = trans[tid], acc_depth[tid], acc_color[tid]
         for k0 in range(0, k, k_step):
-            d, c, t_out = _blend(proj.params[:, table[:, k0 : k0 + k_step]], xs, ys, t_in, log_max_alpha)
+            ids = table[:, k0 : k0 + k_step]
+            prm = proj.params.index_select(1, ids.reshape(-1)).view(-1, *ids.shape)  # [16, n, K]
+            d, c, t_out = _blend(prm, xs, ys, t_in, log_max_alpha)
             d_sum, c_sum, t_in = d_sum + d, c_sum + c, t_out
         trans[tid], acc_depth[tid], acc_color[tid] = t_in, d_sum, c_sum
         r0 = r1
