@@ -31,7 +31,8 @@ class RenderConfig:
     max_alpha: float = 0.99  # alpha = min(opacity, max_alpha) exp(-q/2): one surfel never hides all behind it
     min_alpha: float = 1.0 / 255.0  # (surfel, pixel) pairs fainter than this are skipped
     tile: int = 8  # tile side in pixels: smaller tiles waste less on surfel boxes, larger ones batch better
-    chunk_pairs: int = 65_536  # (surfel slot, pixel) elements per dense batch: cache-sized temporaries
+    chunk_pairs: int = 65_536  # (surfel slot, pixel) elements per dense batch on CPU: cache-sized temporaries
+    chunk_pairs_cuda: int = 4_194_304  # the same on CUDA, where fewer, larger kernels win
     group_pairs: int = 2_000_000  # (surfel, tile) pairs per depth-ordered surfel group: bounds memory
 
 
@@ -54,8 +55,8 @@ def render_surfels(cam: Camera, surfels: Surfels, config: RenderConfig = RenderC
     """Render ``surfels`` at ``cam``; CPU or CUDA, following the device and float dtype of ``surfels.means``."""
     if cam.width <= 0 or cam.height <= 0:
         raise ValueError(f"camera size must be positive, got {cam.width}x{cam.height}")
-    if config.sigma_cutoff <= 0 or min(config.tile, config.chunk_pairs, config.group_pairs) <= 0:
-        raise ValueError("RenderConfig needs sigma_cutoff > 0 and tile, chunk_pairs, group_pairs > 0")
+    if config.sigma_cutoff <= 0 or min(config.tile, config.chunk_pairs, config.chunk_pairs_cuda, config.group_pairs) <= 0:
+        raise ValueError("RenderConfig needs sigma_cutoff > 0 and tile, chunk_pairs(_cuda), group_pairs > 0")
     if not 0 < config.min_alpha <= config.max_alpha < 1:
         raise ValueError("RenderConfig needs 0 < min_alpha <= max_alpha < 1")
     W, H = cam.width, cam.height
@@ -199,12 +200,13 @@ def _composite_group(
     lengths, starts = lengths.tolist(), starts.tolist()  # host copies: the loop below walks batches of tiles
 
     off = torch.arange(ts, device=device, dtype=dtype)
-    k_step = max(1, config.chunk_pairs // n_px)
+    chunk = config.chunk_pairs_cuda if device.type == "cuda" else config.chunk_pairs
+    k_step = max(1, chunk // n_px)
     log_max_alpha = math.log(config.max_alpha)
     r0 = 0
     while r0 < len(lengths):
         k = lengths[r0]
-        r1 = min(len(lengths), r0 + max(1, config.chunk_pairs // (min(k, k_step) * n_px)))
+        r1 = min(len(lengths), r0 + max(1, chunk // (min(k, k_step) * n_px)))
         q0, q1 = starts[r0], starts[r1 - 1] + lengths[r1 - 1]
         table = torch.full((r1 - r0, k), M, dtype=torch.long, device=device)  # [n, K] surfel ids, padded
         table[pair_rank[q0:q1] - r0, slot[q0:q1]] = sid[q0:q1]

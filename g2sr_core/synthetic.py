@@ -135,7 +135,11 @@ def _texture(rng: np.random.Generator, h: int, w: int, shade: float) -> np.ndarr
 
 
 class SyntheticScene:
-    """The procedural room; ``render`` returns ground-truth RGB and depth for any pinhole camera."""
+    """The procedural room; ``render`` returns ground-truth RGB and depth for any pinhole camera.
+
+    ``quads`` lists the faces (centre, unit axes e1, e2, half-lengths; normal e1 x e2) and ``raycast``
+    gives exact hits, so tests can derive any ground truth (normals, visibility) from the same geometry.
+    """
 
     def __init__(self, seed: int = 0):
         self.seed = seed
