@@ -153,13 +153,17 @@ class G2srNode(Node):
         self._rate_snapshot = (self._start_s, 0, 0)
         self._stop = False
         self._worker = threading.Thread(target=self._worker_loop, name="g2sr-worker", daemon=True)
-        self.get_logger().info(
-            f"g2sr ready: image '{self._sub_image.topic_name}' ({cfg.image_transport}), camera_info "
-            f"'{self._sub_info.topic_name}', pose '{self._sub_pose.topic_name}' ({cfg.pose_type}), "
-            f"window {cfg.window_size}, detector {cfg.detector} on {cfg.device}"
-        )
-        # last: a SIGINT during construction then leaves no thread holding a half-built node
-        self._worker.start()
+        try:
+            self._worker.start()
+        except BaseException:  # SIGINT while starting: leave no thread holding a half-built node
+            self._stop_worker()
+            raise
+
+    def describe(self) -> str:
+        cfg = self.config
+        return (f"image '{self._sub_image.topic_name}' ({cfg.image_transport}), camera_info '{self._sub_info.topic_name}', "
+                f"pose '{self._sub_pose.topic_name}' ({cfg.pose_type}), window {cfg.window_size}, "
+                f"detector {cfg.detector} on {cfg.device}")
 
     # ------------------------------------------------------------------ state and parameters
     def _build_state(self, cfg: NodeConfig) -> None:
@@ -223,9 +227,12 @@ class G2srNode(Node):
                 # time jumped far back (a bag restarted, sim time reset): start the stream over
                 self.get_logger().warning("image stamps jumped back: restarting synchronisation and keyframes")
                 self.counts["time_jumps"] += 1
-                self._sync.clear()
-                self._pending.clear()
-                self._poses.clear()
+                # forget the old timeline only: new-timeline poses / camera_infos may have arrived first (the
+                # pose buffer then already restarted itself); old unpaired messages in the sync time out, counted
+                cutoff = stamp + self._poses.history_ns
+                self._pending = [e for e in self._pending if e[0].stamp_ns <= cutoff]
+                if (self._poses.latest_stamp_ns or 0) > cutoff:
+                    self._poses.clear()
                 self._keyframes.reset()
             self._last_image_stamp = stamp
             self._pending.extend((p, now) for p in self._sync.add_image(stamp, msg, now))
@@ -482,12 +489,15 @@ class G2srNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         return msg
 
-    def destroy_node(self) -> None:
+    def _stop_worker(self) -> None:
         with self._cond:
             self._stop = True
             self._cond.notify_all()
         if self._worker.is_alive():
             self._worker.join(timeout=30.0)
+
+    def destroy_node(self) -> None:
+        self._stop_worker()
         with self._map_lock:
             # free Open3D's voxel blocks now: blocks still allocated at interpreter exit make it exit with status 1
             self._tsdf = None
@@ -505,6 +515,7 @@ def main(args: list[str] | None = None) -> int:
         except (ValueError, FileNotFoundError) as err:  # bad parameters, missing detector weights
             print(f"g2sr: invalid configuration: {err}", file=sys.stderr)
             return 2
+        node.get_logger().info(f"g2sr ready: {node.describe()}")  # after construction: SIGINT from here is clean
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

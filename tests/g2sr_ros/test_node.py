@@ -18,28 +18,31 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
 from rcl_interfaces.srv import SetParameters  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2  # noqa: E402
 from std_srvs.srv import SetBool, Trigger  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
 from g2sr_core.ply import read_splat_ply  # noqa: E402
 from g2sr_ros.node import G2srNode, build_reconstructor  # noqa: E402
+from g2sr_ros.node_config import NodeConfig  # noqa: E402
 from msg_adapters.camera_info import camera_info_msg  # noqa: E402
-from msg_adapters.image import color_to_image_msg  # noqa: E402
+from msg_adapters.image import color_to_compressed_msg, color_to_image_msg  # noqa: E402
 from msg_adapters.pointcloud import SPLAT_FIELDS, pointcloud2_to_array  # noqa: E402
-from msg_adapters.pose import matrix_to_pose_stamped  # noqa: E402
+from msg_adapters.pose import matrix_to_odometry, matrix_to_pose_stamped  # noqa: E402
 from msg_adapters.time import stamp_to_ns  # noqa: E402
 
-W, H, FPS = 128, 96, 10.0
+W, H, FPS = 256, 192, 10.0
 FAST = {  # small, cheap reconstruction: the grid detector with coarse blocks
-    "detector": "grid", "block_size": 16, "splats_per_block": 1, "input_qos": "reliable",
-    "keyframe_min_translation_m": 0.1, "keyframe_min_rotation_deg": 30.0, "mesh_period_s": 0.2, "map_period_s": 0.2,
+    "detector": "grid", "block_size": 8, "splats_per_block": 1, "input_qos": "reliable",
+    "keyframe_min_translation_m": 0.06, "keyframe_min_rotation_deg": 30.0, "mesh_period_s": 0.2, "map_period_s": 0.2,
+    "queue_size": 10,  # every window runs, however slow this machine is
 }
 
 
@@ -75,12 +78,15 @@ class Rig:
     def __init__(self, ctx: Context, params: dict, factory=build_reconstructor):
         overrides = [Parameter(k, value=v) for k, v in {**FAST, **params}.items()]
         self.node = G2srNode(context=ctx, parameter_overrides=overrides, reconstructor_factory=factory)
+        self.compressed = self.node.config.image_transport == "compressed"
+        self.odometry = self.node.config.pose_type == "odometry"
+        self.T_cam_pose = np.linalg.inv(self.node.config.T_pose_camera_matrix())
         self.peer = Node("g2sr_test_peer", context=ctx)
         q = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.pub_image = self.peer.create_publisher(Image, "image", q)
+        self.pub_image = self.peer.create_publisher(CompressedImage if self.compressed else Image, "image", q)
         self.pub_info = self.peer.create_publisher(CameraInfo, "camera_info", q)
-        self.pub_pose = self.peer.create_publisher(PoseStamped, "pose", q)
+        self.pub_pose = self.peer.create_publisher(Odometry if self.odometry else PoseStamped, "pose", q)
         self.got: dict[str, list] = {k: [] for k in ("splats", "depth", "depth_info", "mesh", "map", "diag")}
         self._lock = threading.Lock()
         for key, typ, topic, qos in (("splats", PointCloud2, "/g2sr/splats", q), ("depth", Image, "/g2sr/depth", q),
@@ -109,9 +115,16 @@ class Rig:
 
     def send(self, f: Frame, image: Image | None = None, info: CameraInfo | None = None, pose: PoseStamped | None = None,
              frame_id: str = "cam_optical"):
-        self.pub_pose.publish(pose or matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
+        T_world_pose = f.T_world_cam @ self.T_cam_pose  # what a robot's odometry reports: its body, not the camera
+        if pose is None:
+            pose = (matrix_to_odometry(T_world_pose, f.stamp_ns, "map", "base_link") if self.odometry
+                    else matrix_to_pose_stamped(T_world_pose, f.stamp_ns, "map"))
+        self.pub_pose.publish(pose)
         self.pub_info.publish(info or camera_info_msg(f.K, W, H, f.stamp_ns, frame_id))
-        self.pub_image.publish(image or color_to_image_msg(f.rgb, f.stamp_ns, frame_id))
+        if image is None:
+            image = (color_to_compressed_msg(f.rgb, f.stamp_ns, frame_id, quality=95) if self.compressed
+                     else color_to_image_msg(f.rgb, f.stamp_ns, frame_id))
+        self.pub_image.publish(image)
 
     def call(self, srv_type, name: str, request, timeout: float = 30.0):
         client = self.peer.create_client(srv_type, name)
@@ -155,6 +168,21 @@ def keyframe_subset(frames: list[Frame], step: float) -> list[Frame]:
     return out
 
 
+def assert_on_surface(pts: np.ndarray, ref: Frame) -> None:
+    """Splat centres (world) seen from the reference camera sit at its ground-truth depth."""
+    assert len(pts) > 20
+    X = np.stack([pts["x"], pts["y"], pts["z"]], -1).astype(np.float64)
+    Xc = (X - ref.T_world_cam[:3, 3]) @ ref.T_world_cam[:3, :3]  # world -> camera
+    uv = Xc[:, :2] / Xc[:, 2:] * ref.K[[0, 1], [0, 1]] + ref.K[:2, 2]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1) & (Xc[:, 2] > 0)
+    assert inside.mean() > 0.95
+    gt = ref.depth[np.round(uv[inside, 1]).astype(int), np.round(uv[inside, 0]).astype(int)]
+    assert np.isfinite(gt).mean() > 0.95
+    err = np.abs(Xc[inside, 2] - gt) / gt
+    err = err[np.isfinite(err)]
+    assert np.median(err) < 0.03 and np.mean(err < 0.1) > 0.9, (np.median(err), np.mean(err < 0.1))
+
+
 def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
     rig = rig_factory({"output_dir": str(tmp_path)})
     for f in frames:
@@ -172,22 +200,14 @@ def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
     assert cloud.header.frame_id == "map"
     assert [f.name for f in cloud.fields] == SPLAT_FIELDS
     pts = pointcloud2_to_array(cloud)
-    assert len(pts) > 20
-    X = np.stack([pts["x"], pts["y"], pts["z"]], -1).astype(np.float64)
-    Xc = X @ ref.T_world_cam[:3, :3] + (-ref.T_world_cam[:3, :3].T @ ref.T_world_cam[:3, 3])  # world -> camera
-    uv = Xc[:, :2] / Xc[:, 2:] * ref.K[[0, 1], [0, 1]] + ref.K[:2, 2]
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1) & (Xc[:, 2] > 0)
-    assert inside.mean() > 0.95
-    gt = ref.depth[np.round(uv[inside, 1]).astype(int), np.round(uv[inside, 0]).astype(int)]
-    err = np.abs(Xc[inside, 2] - gt) / gt
-    assert np.median(err) < 0.03 and np.mean(err < 0.1) > 0.9
+    assert_on_surface(pts, ref)
 
     # depth: 32FC1 at the reference keyframe's optical frame and stamp, metres, NaN where empty
     depth_msg = rig.got["depth"][0]
     assert depth_msg.encoding == "32FC1" and depth_msg.header.frame_id == "cam_optical"
     assert stamp_to_ns(depth_msg.header.stamp) == ref.stamp_ns and (depth_msg.width, depth_msg.height) == (W, H)
     depth = np.frombuffer(bytes(depth_msg.data), dtype="<f4").reshape(H, W)
-    ok = np.isfinite(depth)
+    ok = np.isfinite(depth) & np.isfinite(ref.depth)
     assert 0.2 < ok.mean() and np.median(np.abs(depth[ok] - ref.depth[ok]) / ref.depth[ok]) < 0.05
     assert rig.wait(lambda: len(rig.got["depth_info"]) >= 1, 5.0)
     info = rig.got["depth_info"][0]
@@ -202,11 +222,11 @@ def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
     assert markers and all(m.type == Marker.TRIANGLE_LIST and m.header.frame_id == "map" for m in markers)
     assert all(len(m.points) % 3 == 0 and len(m.points) == len(m.colors) for m in markers)
     corners = np.array([[p.x, p.y, p.z] for m in markers for p in m.points[:300]])
-    cc = corners @ ref.T_world_cam[:3, :3] + (-ref.T_world_cam[:3, :3].T @ ref.T_world_cam[:3, 3])
+    cc = (corners - ref.T_world_cam[:3, 3]) @ ref.T_world_cam[:3, :3]
     uvm = cc[:, :2] / cc[:, 2:] * ref.K[[0, 1], [0, 1]] + ref.K[:2, 2]
     vis = (uvm[:, 0] >= 0) & (uvm[:, 0] <= W - 1) & (uvm[:, 1] >= 0) & (uvm[:, 1] <= H - 1)
     gtm = ref.depth[np.round(uvm[vis, 1]).astype(int), np.round(uvm[vis, 0]).astype(int)]
-    assert vis.sum() > 10 and np.median(np.abs(cc[vis, 2] - gtm)) < 0.1
+    assert vis.sum() > 10 and np.nanmedian(np.abs(cc[vis, 2] - gtm)) < 0.1
     assert rig.wait(lambda: len(pointcloud2_to_array(rig.got["map"][-1])) >= len(pts), 10.0)
 
     d = rig.diag(lambda d: int(d["windows_reconstructed"]) == n_windows)
@@ -233,6 +253,26 @@ def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
     assert rig.wait(lambda: len(rig.got["mesh"]) > n_mesh, 5.0)
     assert all(m.action == Marker.DELETE for m in rig.got["mesh"][-1].markers)
     assert rig.wait(lambda: len(pointcloud2_to_array(rig.got["map"][-1])) == 0, 5.0)
+
+
+def test_compressed_images_odometry_of_the_body_and_a_restarted_stream(rig_factory, frames):
+    T_pose_camera = [0.1, 0.0, 0.2, -0.5, 0.5, -0.5, 0.5]  # optical frame in a body frame (x forward, z up)
+    rig = rig_factory({"image_transport": "compressed", "pose_type": "odometry", "T_pose_camera": T_pose_camera,
+                       "pose_history_s": 0.5, "mesh_enabled": False})
+    kfs = keyframe_subset(frames, FAST["keyframe_min_translation_m"])
+    for f in frames:
+        rig.send(f)
+        time.sleep(0.02)
+    assert rig.wait(lambda: len(rig.got["splats"]) >= len(kfs) - 1, 60.0)
+    assert_on_surface(pointcloud2_to_array(rig.got["splats"][0]), kfs[0])
+    # the stream starts over (a bag loops): stamps jump back further than pose_history_s
+    for f in frames:
+        rig.send(f)
+        time.sleep(0.02)
+    assert rig.wait(lambda: len(rig.got["splats"]) >= 2 * (len(kfs) - 1), 60.0)
+    assert rig.node.counts["time_jumps"] >= 1
+    stamps = [stamp_to_ns(c.header.stamp) for c in rig.got["splats"]]
+    assert stamps == 2 * [f.stamp_ns for f in kfs[:-1]], (stamps, rig.node.counts, rig.node.drops)
 
 
 def test_parameters_validated_at_runtime(rig_factory, frames):
@@ -345,8 +385,9 @@ def test_flood_faster_than_the_worker_is_bounded_and_counted(rig_factory, frames
         rig.send(Frame(base.rgb, base.depth, base.K, T, base.stamp_ns + k * 10_000_000))
         time.sleep(0.005)
     assert rig.wait(lambda: rig.node.counts["keyframes"] >= n // 2, 10.0)
-    windows = rig.node.counts["keyframes"] - 1
+    c, d = rig.node.counts, rig.node.drops
     # every window either ran or was dropped, and counted
-    assert rig.wait(lambda: rig.node.counts["windows"] + rig.node.drops["queue_overflow"] == windows, 20.0)
+    assert rig.wait(lambda: c["windows"] + d["queue_overflow"] == c["keyframes"] - 1
+                    and not rig.node._queue, 20.0), (c, d)
     assert rig.node.drops["queue_overflow"] > 0 and rig.node.counts["windows"] >= 1
     assert rig.node._worker.is_alive()
