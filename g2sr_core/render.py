@@ -134,8 +134,8 @@ def _project(cam: Camera, surfels: Surfels, config: RenderConfig, dtype: torch.d
     )
     pad = torch.zeros_like(params[:1])
     pad[0, 6], pad[0, 11], pad[0, 12] = float("inf"), 1.0, 1.0  # never passes the alpha threshold
-    # Field-major so that a gather by slot table yields one contiguous [n, K] tensor per field.
     box = torch.stack([x0[order], y0[order], x1[order] - x0[order] + 1, y1[order] - y0[order] + 1], -1).long()
+    # Field-major so that a gather by slot table yields one contiguous [n, K] tensor per field.
     return _Projected(torch.cat([params, pad]).T.contiguous(), box)
 
 
