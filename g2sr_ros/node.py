@@ -351,10 +351,11 @@ class G2srNode(Node):
             self.drops["reconstruction_error"] += 1
             self.get_logger().warning(f"window dropped: {err}", throttle_duration_sec=5.0)
             return
-        surfels: Surfels = recon.surfels.only_valid().to("cpu")
+        on_device: Surfels = recon.surfels.only_valid()
+        depth = render_surfels(cams[0], on_device).depth.cpu().numpy().astype(np.float32)  # [H, W] NaN where empty
+        surfels = on_device.to("cpu")
         ref, cfg = window[0], self.config
         self.pub_splats.publish(surfels_to_pointcloud2(surfels, ref.stamp_ns, cfg.world_frame))
-        depth = render_surfels(cams[0], surfels).depth.cpu().numpy().astype(np.float32)  # [H, W] NaN where empty
         if cfg.publish_depth:
             h, w = depth.shape
             self.pub_depth.publish(depth_to_image_msg(depth, ref.stamp_ns, ref.frame_id, "32FC1"))
