@@ -6,7 +6,7 @@ The rclpy layer only declares them from ``NodeConfig`` defaults and calls ``from
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping
 
 import numpy as np

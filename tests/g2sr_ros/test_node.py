@@ -31,7 +31,6 @@ from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
 from g2sr_core.ply import read_splat_ply  # noqa: E402
 from g2sr_ros.node import G2srNode, build_reconstructor  # noqa: E402
-from g2sr_ros.node_config import NodeConfig  # noqa: E402
 from msg_adapters.camera_info import camera_info_msg  # noqa: E402
 from msg_adapters.image import color_to_compressed_msg, color_to_image_msg  # noqa: E402
 from msg_adapters.pointcloud import SPLAT_FIELDS, pointcloud2_to_array  # noqa: E402
@@ -273,6 +272,18 @@ def test_compressed_images_odometry_of_the_body_and_a_restarted_stream(rig_facto
     assert rig.node.counts["time_jumps"] >= 1
     stamps = [stamp_to_ns(c.header.stamp) for c in rig.got["splats"]]
     assert stamps == 2 * [f.stamp_ns for f in kfs[:-1]], (stamps, rig.node.counts, rig.node.drops)
+
+
+def test_three_view_windows(rig_factory, frames):
+    rig = rig_factory({"window_size": 3, "mesh_enabled": False})
+    kfs = keyframe_subset(frames, FAST["keyframe_min_translation_m"])
+    assert len(kfs) >= 3
+    for f in frames:
+        rig.send(f)
+        time.sleep(0.02)
+    assert rig.wait(lambda: len(rig.got["splats"]) >= len(kfs) - 2, 60.0)
+    assert [stamp_to_ns(c.header.stamp) for c in rig.got["splats"]] == [f.stamp_ns for f in kfs[:-2]]
+    assert_on_surface(pointcloud2_to_array(rig.got["splats"][0]), kfs[0])
 
 
 def test_parameters_validated_at_runtime(rig_factory, frames):
