@@ -16,9 +16,10 @@ os.environ["ROS_DOMAIN_ID"] = str(101 + os.getpid() % 100)  # no cross-talk with
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import rclpy  # noqa: E402
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
+from rcl_interfaces.msg import Log  # noqa: E402
 from rcl_interfaces.srv import SetParameters  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
@@ -369,6 +370,23 @@ def test_bad_input_is_counted_and_the_node_survives(rig_factory, frames):
     d = rig.diag(lambda d: d.get("drop_stamp_backwards") == "1")
     assert int(d["drops_total"]) >= 6 and d["drop_pose_invalid"] == "2"
     assert rig.node._worker.is_alive()
+
+
+def test_stalled_sync_warns_naming_topics_and_counts(rig_factory, frames):
+    rig = rig_factory({"sync_warn_after_s": 0.5, "diagnostics_period_s": 0.2})
+    logs: list[str] = []
+    rig.peer.create_subscription(Log, "/rosout", lambda m: logs.append(m.msg),
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    f = frames[0]
+    for k in range(3):  # images and poses but no camera_info at all
+        rig.pub_pose.publish(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns + k, "map"))
+        rig.pub_image.publish(color_to_image_msg(f.rgb, f.stamp_ns + k, "cam_optical"))
+    assert rig.wait(lambda: any("no synchronized frame" in m and "received 3 on '/image', 0 on '/camera_info'" in m
+                                for m in logs), 10.0), logs
+    d = rig.diag(lambda d: int(d["images_received"]) == 3)
+    status = rig.got["diag"][-1].status[0]
+    assert status.message == "no synchronized frames" and status.level == DiagnosticStatus.WARN
+    assert d["camera_infos_received"] == "0" and d["frames_synced"] == "0"
 
 
 class SlowReconstructor:
