@@ -383,9 +383,11 @@ def test_stalled_sync_warns_naming_topics_and_counts(rig_factory, frames):
         rig.pub_image.publish(color_to_image_msg(f.rgb, f.stamp_ns + k, "cam_optical"))
     assert rig.wait(lambda: any("no synchronized frame" in m and "received 3 on '/image', 0 on '/camera_info'" in m
                                 for m in logs), 10.0), logs
+    # the warning and the WARN diagnostics come from the same tick, but /rosout may arrive first
+    stalled = lambda: rig.got["diag"] and rig.got["diag"][-1].status[0].message == "no synchronized frames"  # noqa: E731
+    assert rig.wait(stalled, 5.0), rig.got["diag"][-1].status[0].message
     d = rig.diag(lambda d: int(d["images_received"]) == 3)
-    status = rig.got["diag"][-1].status[0]
-    assert status.message == "no synchronized frames" and status.level == DiagnosticStatus.WARN
+    assert rig.got["diag"][-1].status[0].level == DiagnosticStatus.WARN
     assert d["camera_infos_received"] == "0" and d["frames_synced"] == "0"
 
 
