@@ -76,13 +76,14 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         d1 = time.perf_counter()
         render_points_depth(tgt, dp.points)
         d2 = time.perf_counter()
+        # The first (cold) call shows the step's real working set: later calls reuse allocator caches.
+        peaks.append(pm.peak_mb)
         if i < warmup:
             continue
         for k, v in out.timings_ms.items():
             add(k, v)
         add("render", 1e3 * (t1 - t0))
         add("tsdf", 1e3 * (t2 - t1))
-        peaks.append(pm.peak_mb)
         counts.append(len(out.surfels))
         dense_ms.append(1e3 * (d1 - d0))
         dense_render_ms.append(1e3 * (d2 - d1))
@@ -100,7 +101,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         "rps": 1e3 / total,
         "per_stage_ms": {k: _median(v) for k, v in stages.items()},
         "peak_mem_mb": max(peaks),
-        "peak_mem_mb_median": _median(peaks),
+        "peak_mem_mb_warm_median": _median(peaks[warmup:]),
         "weights_mb": wpath.stat().st_size / 2**20 if detector == "learned" and wpath.exists() else 0.0,
         "splats_per_window": n_tri,
         "triangulated_surfels_per_s": n_tri / (_median(stages["triangulate"]) / 1e3),
@@ -116,7 +117,7 @@ def print_report(r: dict, out=sys.stdout) -> None:
         print(f"{k:<24}{v:>12.2f}", file=out)
     rows = [
         ("RPS (detect-track-triangulate)", f"{r['rps']:.2f}"),
-        ("peak memory [MB] (max / median)", f"{r['peak_mem_mb']:.1f} / {r['peak_mem_mb_median']:.1f}"),
+        ("peak memory [MB] (cold / warm median)", f"{r['peak_mem_mb']:.1f} / {r['peak_mem_mb_warm_median']:.1f}"),
         ("weights [MB]", f"{r['weights_mb']:.2f}"),
         ("surfels per window", f"{r['splats_per_window']:.0f}"),
         ("triangulated surfels / s", f"{r['triangulated_surfels_per_s']:.0f}"),

@@ -14,6 +14,10 @@ Stamps are t0 + i/fps over the frames kept by --stride/--max-frames (fps default
 divided by the stride, so motion keeps its real speed). Frames with a missing/unreadable colour
 image or a missing/non-finite pose are skipped and counted; depth is resized (nearest) to the colour
 size when the two differ.
+
+Depth not registered to colour (Kinect v1, e.g. the 7-Scenes data): give the colour camera with
+--intrinsics and the depth camera with --depth-intrinsics; the depth image is resampled into the
+colour camera (same optical centre assumed: the few-cm colour-depth offset is ignored).
 """
 from __future__ import annotations
 
@@ -61,6 +65,19 @@ class Source:
     depth_scale: float  # raw units per metre
     depth_invalid: tuple[int, ...]
     fps: float
+    depth_K: Optional[np.ndarray] = None  # [3, 3] depth camera, when it differs from the colour camera
+
+
+def register_depth(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resample a depth image into a colour camera with the same optical centre: [h, w] -> [height, width].
+
+    Without a baseline the pixel map is affine and independent of depth; nearest sampling keeps depth
+    values unblended, pixels outside the depth image get 0 (invalid).
+    """
+    sx, sy = depth_K[0, 0] / color_K[0, 0], depth_K[1, 1] / color_K[1, 1]
+    colour_to_depth = np.array([[sx, 0.0, depth_K[0, 2] - sx * color_K[0, 2]], [0.0, sy, depth_K[1, 2] - sy * color_K[1, 2]]])
+    return cv2.warpAffine(raw, colour_to_depth, (width, height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def _K_from_values(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -166,7 +183,9 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
         depth = None
         raw = cv2.imread(str(spec.depth), cv2.IMREAD_UNCHANGED) if spec.depth is not None else None
         if raw is not None and raw.ndim == 2 and raw.dtype == np.uint16:
-            if raw.shape != rgb.shape[:2]:
+            if src.depth_K is not None:
+                raw = register_depth(raw, src.depth_K, src.K, rgb.shape[1], rgb.shape[0])
+            elif raw.shape != rgb.shape[:2]:
                 raw = cv2.resize(raw, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
             depth = raw.astype(np.float32) / np.float32(src.depth_scale)
             depth[np.isin(raw, src.depth_invalid)] = np.nan
@@ -205,7 +224,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=None, help="output frame rate (default: source fps / stride)")
     p.add_argument("--t0", type=float, default=DEFAULT_T0_S, help="stamp of the first frame, seconds since the epoch")
     p.add_argument("--layout", choices=("auto", "g2sr", "tum"), default="auto")
-    p.add_argument("--intrinsics", type=_intrinsics_arg, default=None, help="TUM only: fx,fy,cx,cy")
+    p.add_argument("--intrinsics", type=_intrinsics_arg, default=None,
+                   help="colour camera fx,fy,cx,cy (default: intrinsics.txt, or the TUM calibration)")
+    p.add_argument("--depth-intrinsics", type=_intrinsics_arg, default=None,
+                   help="depth camera fx,fy,cx,cy when depth is not registered to colour (it is resampled into the colour camera)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
     return p
 
@@ -217,6 +239,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise FileNotFoundError(f"{a.folder}: no such folder")
         layout = detect_layout(a.folder) if a.layout == "auto" else a.layout
         src = load_tum(a.folder, a.intrinsics) if layout == "tum" else load_g2sr(a.folder)
+        if a.intrinsics is not None:
+            src.K = _K_from_values(*a.intrinsics)
+        if a.depth_intrinsics is not None:
+            src.depth_K = _K_from_values(*a.depth_intrinsics)
         specs = src.frames[:: a.stride][: a.max_frames]
         fps = a.fps if a.fps is not None else src.fps / a.stride
         if not fps > 0:

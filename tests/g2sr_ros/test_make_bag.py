@@ -215,3 +215,23 @@ def test_real_demo_bag_is_deterministic(tmp_path):
         assert ta == tb and np.array_equal(decode_color(ma), decode_color(mb))
     d = decode_depth(ba[TOPICS[3]][0][1])
     assert d.shape == (48, 64) and np.isfinite(d).mean() > 0.5
+
+
+def test_unregistered_depth_is_resampled_into_the_colour_camera(g2sr_folder, tmp_path):
+    # The fixture's depth is half resolution: its own camera. The colour camera has a different focal
+    # length and the same optical centre, so colour pixel u_c sees depth pixel cx_d + (u_c - cx_c) fx_d / fx_c.
+    Kd = (15.0, 15.5, 7.5, 5.5)
+    Kc = (27.0, 27.9, 15.5, 11.5)
+    out = tmp_path / "reg"
+    assert main([str(g2sr_folder), str(out), "--intrinsics", ",".join(map(str, Kc)),
+                 "--depth-intrinsics", ",".join(map(str, Kd))]) == 0
+    bag = read_bag(out)
+    Ki, _, _ = intrinsics_from_camera_info(bag["/camera/color/camera_info"][0][1])
+    assert Ki[0, 0] == pytest.approx(27.0)
+    depth = decode_depth(bag["/camera/depth/image_raw"][0][1])
+    assert depth.shape == (H, W)
+    raw = depth_mm(0)[::2, ::2].astype(np.float32) / 1000.0
+    v_d = int(round(5.5 + (12 - 11.5) * 15.5 / 27.9))
+    for u_c in (5, 15, 25):
+        u_d = int(round(7.5 + (u_c - 15.5) * 15.0 / 27.0))
+        assert depth[12, u_c] == pytest.approx(raw[v_d, u_d], abs=1e-6)
