@@ -1,0 +1,174 @@
+"""End-to-end check across processes: g2sr-node in one, g2sr-play of a bag in another, this one receives.
+
+    python -m g2sr_ros.e2e [--bag BAG] [--rate R] [-p key:=value ...]
+
+Counts ~/splats and ~/depth messages against the windows the node reports on /diagnostics, and
+prints per-window latency (the node's, from the window's last keyframe entering the queue to its
+outputs being published) and the input rate the node sustained (images received per second of
+stream, and whether any window was dropped for overload).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+NODE_TOPIC_REMAPS = ["-r", "image:=/camera/color/image_raw", "-r", "camera_info:=/camera/color/camera_info",
+                     "-r", "pose:=/camera/pose"]
+
+
+@dataclass
+class E2EResult:
+    rate: float
+    splats_msgs: int = 0
+    depth_msgs: int = 0
+    splats_stamps: list[int] = field(default_factory=list)
+    depth_stamps: list[int] = field(default_factory=list)
+    receive_gaps_s: list[float] = field(default_factory=list)
+    diagnostics: dict[str, str] = field(default_factory=dict)
+    node_returncode: int | None = None
+    play_returncode: int | None = None
+    play_output: str = ""
+
+    @property
+    def windows(self) -> int:
+        return int(self.diagnostics.get("windows_reconstructed", 0))
+
+    @property
+    def overload_drops(self) -> int:
+        return sum(int(v) for k, v in self.diagnostics.items() if k.startswith("drop_queue"))
+
+
+def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id: int | None = None,
+            settle_s: float = 60.0, startup_timeout_s: float = 60.0) -> E2EResult:
+    """Start the node and the player as subprocesses on one ROS domain and receive here."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image, PointCloud2
+
+    env = dict(os.environ)
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+        os.environ["ROS_DOMAIN_ID"] = str(domain_id)
+    result = E2EResult(rate)
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node_cmd = [sys.executable, "-m", "g2sr_ros.node", "--ros-args", *NODE_TOPIC_REMAPS, *sum((["-p", p] for p in params), [])]
+    node_proc = subprocess.Popen(node_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    play_proc = None
+    try:
+        peer = rclpy.create_node("g2sr_e2e_receiver", context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(peer)
+        reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        last_rx = [None]
+
+        def on_splats(msg: PointCloud2) -> None:
+            now = time.monotonic()
+            if last_rx[0] is not None:
+                result.receive_gaps_s.append(now - last_rx[0])
+            last_rx[0] = now
+            result.splats_msgs += 1
+            result.splats_stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+
+        def on_depth(msg: Image) -> None:
+            result.depth_msgs += 1
+            result.depth_stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+
+        def on_diag(msg: DiagnosticArray) -> None:
+            for st in msg.status:
+                if st.name.startswith("g2sr"):
+                    result.diagnostics = {kv.key: kv.value for kv in st.values}
+
+        peer.create_subscription(PointCloud2, "/g2sr/splats", on_splats, reliable)
+        peer.create_subscription(Image, "/g2sr/depth", on_depth, reliable)
+        peer.create_subscription(DiagnosticArray, "/diagnostics", on_diag, reliable)
+        deadline = time.monotonic() + startup_timeout_s
+        while not result.diagnostics and time.monotonic() < deadline:  # node up and publishing diagnostics
+            if node_proc.poll() is not None:
+                raise RuntimeError(f"g2sr-node exited with {node_proc.returncode}:\n{node_proc.stdout.read()}")
+            ex.spin_once(timeout_sec=0.1)
+        if not result.diagnostics:
+            raise RuntimeError("g2sr-node published no diagnostics within the start-up timeout")
+        play_cmd = [sys.executable, "-m", "g2sr_ros.play", str(bag), "--rate", str(rate), "--start-delay", "1.0"]
+        play_proc = subprocess.Popen(play_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        while play_proc.poll() is None:
+            ex.spin_once(timeout_sec=0.05)
+        result.play_returncode = play_proc.returncode
+        result.play_output = play_proc.stdout.read()
+        # the worker finishes its queue; done when every reconstructed window has been received
+        deadline = time.monotonic() + settle_s
+        while time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)
+            queue_empty = result.diagnostics.get("queue_depth") == "0"
+            if queue_empty and result.windows and result.splats_msgs >= result.windows and result.depth_msgs >= result.windows:
+                break
+        t_end = time.monotonic() + 1.5  # one more diagnostics period for the final counts
+        while time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.1)
+        peer.destroy_node()
+    finally:
+        for proc in (play_proc, node_proc):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        result.node_returncode = node_proc.returncode
+        rclpy.shutdown(context=ctx)
+    return result
+
+
+def print_result(r: E2EResult, out=sys.stdout) -> None:
+    d = r.diagnostics
+    gaps = np.array(r.receive_gaps_s) if r.receive_gaps_s else np.array([np.nan])
+    rows = [
+        ("playback rate", f"{r.rate:g}x"),
+        ("images received by the node", d.get("images_received", "?")),
+        ("keyframes / windows reconstructed", f"{d.get('keyframes', '?')} / {r.windows}"),
+        ("~/splats, ~/depth received here", f"{r.splats_msgs}, {r.depth_msgs}"),
+        ("window latency p50 / p95 [ms] (node)", f"{d.get('latency_ms_p50', '?')} / {d.get('latency_ms_p95', '?')}"),
+        ("median gap between windows here [s]", f"{np.median(gaps):.2f}"),
+        ("windows dropped for overload", str(r.overload_drops)),
+        ("drops (all reasons)", d.get("drops_total", "?")),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}", file=out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m g2sr_ros.e2e", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bag", type=Path, default=None, help="bag to play (default: the demo bag)")
+    p.add_argument("--rate", type=float, nargs="+", default=[1.0], help="playback rates to try, one run each")
+    p.add_argument("-p", dest="params", action="append", default=[], help="node parameter key:=value")
+    p.add_argument("--domain-id", type=int, default=None)
+    a = p.parse_args(argv)
+    if a.bag is None:
+        from g2sr_ros.demo import ensure_demo_bag
+
+        a.bag = ensure_demo_bag()
+        a.params = ["image_transport:=compressed", *a.params]  # the demo bag's colour is JPEG
+    ok = True
+    for rate in a.rate:
+        r = run_e2e(a.bag, rate, a.params, a.domain_id)
+        print_result(r)
+        print()
+        ok &= r.windows > 0 and r.splats_msgs >= r.windows and r.depth_msgs >= r.windows
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,28 @@
+"""Across processes: g2sr-node, g2sr-play of a bag, and this test receiving splats and depth."""
+import os
+
+import pytest
+
+from g2sr_core.synthetic import make_sequence
+from g2sr_ros.demo_bag import write_frames_to_bag
+from g2sr_ros.e2e import run_e2e
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("e2e") / "bag"
+    write_frames_to_bag(make_sequence(num_frames=16, width=192, height=144, fps=10.0, seed=5), path, compressed=True)
+    return path
+
+
+def test_node_and_player_in_other_processes_deliver_every_window(small_bag):
+    r = run_e2e(small_bag, rate=1.0, domain_id=140 + os.getpid() % 90,
+                params=["image_transport:=compressed", "detector:=grid", "keyframe_min_translation_m:=0.08",
+                        "mesh_period_s:=0.5", "diagnostics_period_s:=0.5"])
+    assert r.play_returncode == 0, r.play_output
+    assert int(r.diagnostics["images_received"]) == 16
+    assert r.windows >= 3
+    assert r.splats_msgs == r.windows and r.depth_msgs == r.windows
+    assert sorted(set(r.splats_stamps)) == sorted(set(r.depth_stamps))  # one depth per window, same stamp
+    assert float(r.diagnostics["latency_ms_p95"]) > 0
+    assert r.node_returncode == 0
