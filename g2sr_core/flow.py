@@ -12,6 +12,8 @@ check (``PhotometricCheck``) marks pixels whose warped neighbourhood does not ma
 """
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Optional, Protocol
 
@@ -65,7 +67,20 @@ def _grey(image: Tensor) -> Tensor:
 
 
 def _to_grey_u8(image: Tensor) -> np.ndarray:
+    if image.device.type == "cpu":
+        return _grey_u8_np(_grey_np(image))
     return (_grey(image) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+def _grey_np(image: Tensor) -> np.ndarray:
+    """_grey of a CPU image as float32 numpy [H, W] (about 10x faster than the torch path on CPU)."""
+    a = image.detach().to(torch.float32).numpy()
+    a = np.fmin(np.fmax(a, 0.0), 1.0)  # fmax/fmin drop NaN: same as nan_to_num(0).clamp(0, 1)
+    return (np.float32(0.299) * a[0] + np.float32(0.587) * a[1] + np.float32(0.114) * a[2]).astype(np.float32, copy=False)
+
+
+def _grey_u8_np(grey: np.ndarray) -> np.ndarray:
+    return (grey * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
 
 
 def _gaussian_blur_torch(maps: Tensor, sigma: float) -> Tensor:
@@ -116,12 +131,58 @@ def photometric_residual(image0: Tensor, image1: Tensor, flow: Tensor, sigma: fl
     Gaussian window of std ``sigma``. Zero-mean, so a local brightness offset costs nothing; ~0 where
     the flow matches, ~1 where two unrelated textures meet (an occlusion or a wrong match).
     """
+    if image0.device.type == "cpu" and flow.device.type == "cpu":
+        rho = _photometric_residual_np(_grey_np(image0), _grey_np(image1), flow.detach().to(torch.float32).numpy(), sigma)
+        return torch.from_numpy(rho).to(flow.dtype)
     g0, g1 = _grey(image0), _grey(image1)
     w1 = warp_backward(g1[None], flow)[0]
     e = w1 - g0
     m = _gaussian_blur(torch.stack([e, e * e, g0, g0 * g0, w1, w1 * w1]), sigma)
     var = lambda i: (m[i + 1] - m[i] ** 2).clamp_min(0.0)  # noqa: E731
     return var(0) / (var(2) + var(4) + _PHOTOMETRIC_VAR_FLOOR)
+
+
+_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cached float32 (u, v) pixel coordinates [H, W] each (read-only)."""
+    g = _GRIDS.get((h, w))
+    if g is None:
+        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        u.setflags(write=False)
+        v.setflags(write=False)
+        g = _GRIDS[(h, w)] = (u, v)
+    return g
+
+
+def _photometric_residual_np(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, sigma: float) -> np.ndarray:
+    """photometric_residual on grey float32 numpy images [H, W] and flow [H, W, 2] (CPU, OpenCV).
+
+    Same maths; the warp is cv2.remap (bilinear, replicated borders, 1/32 px interpolation grid)."""
+    h, w = g0.shape
+    u, v = _pixel_grid(h, w)
+    mx, my = u + flow[..., 0], v + flow[..., 1]
+    bad = ~(np.isfinite(mx) & np.isfinite(my))
+    if bad.any():  # as warp_backward: a non-finite target samples the image centre
+        mx[bad], my[bad] = 0.5 * (w - 1), 0.5 * (h - 1)
+    w1 = cv2.remap(g1, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    e = w1 - g0
+    r = max(1, int(3.0 * sigma))
+    blur = lambda m: cv2.GaussianBlur(m, (2 * r + 1, 2 * r + 1), sigma, borderType=cv2.BORDER_REPLICATE)  # noqa: E731
+
+    def var(x: np.ndarray) -> np.ndarray:
+        mean = blur(x)
+        out = blur(x * x)
+        out -= mean * mean
+        return np.maximum(out, 0.0, out=out)
+
+    den = var(g0)
+    den += var(w1)
+    den += np.float32(_PHOTOMETRIC_VAR_FLOOR)
+    num = var(e)
+    num /= den
+    return num
 
 
 class PhotometricCheck:
@@ -137,6 +198,12 @@ class PhotometricCheck:
         rho = photometric_residual(image0.to(flow.dtype), image1.to(flow.dtype), flow, self.sigma)
         return torch.where((rho > self.max_residual)[..., None], torch.full_like(flow, float("nan")), flow)
 
+    def check_np(self, g0: np.ndarray, g1: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        """The check on grey float32 numpy images [H, W] and a float32 flow [H, W, 2] (modified in place)."""
+        rho = _photometric_residual_np(g0, g1, flow, self.sigma)
+        flow[rho > self.max_residual] = np.nan
+        return flow
+
 
 class DISFlow:
     """OpenCV DIS (Kroeger et al. 2016) on grey uint8 images of any size."""
@@ -148,14 +215,28 @@ class DISFlow:
             raise ValueError(f"DISFlow: finest_scale must be >= 0, got {finest_scale}")
         if not variational_alpha > 0:
             raise ValueError(f"DISFlow: variational_alpha must be > 0, got {variational_alpha}")
-        self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
-        if finest_scale is not None:
-            self._dis.setFinestScale(finest_scale)
-        self._dis.setVariationalRefinementAlpha(float(variational_alpha))
+        self._args = (preset, finest_scale, float(variational_alpha))
+        self._local = threading.local()  # one cv2 DIS object per thread: calc() is not re-entrant
+        self._dis = self._instance()
+
+    def _instance(self):
+        dis = getattr(self._local, "dis", None)
+        if dis is None:
+            preset, finest_scale, alpha = self._args
+            dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
+            if finest_scale is not None:
+                dis.setFinestScale(finest_scale)
+            dis.setVariationalRefinementAlpha(alpha)
+            self._local.dis = dis
+        return dis
+
+    def calc_grey(self, grey0: np.ndarray, grey1: np.ndarray) -> np.ndarray:
+        """Flow between grey uint8 numpy images [H, W] -> [H, W, 2] float32 numpy (thread-safe)."""
+        return self._instance().calc(grey0, grey1, None)
 
     def __call__(self, image0: Tensor, image1: Tensor) -> Tensor:
         check_pair(image0, image1, "DISFlow")
-        flow = self._dis.calc(_to_grey_u8(image0), _to_grey_u8(image1), None)  # [H, W, 2] float32
+        flow = self.calc_grey(_to_grey_u8(image0), _to_grey_u8(image1))  # [H, W, 2] float32
         return torch.from_numpy(flow).to(image0.device)
 
 
@@ -177,7 +258,53 @@ def build_flow(config: FlowConfig) -> FlowEstimator:
     return PhotometricCheck(estimator, config.photometric_max, config.photometric_sigma)
 
 
+_POOL: Optional[ThreadPoolExecutor] = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="g2sr-flow")
+        return _POOL
+
+
+def _fast_parts(estimator: FlowEstimator) -> Optional[tuple[DISFlow, Optional[PhotometricCheck]]]:
+    """(DIS, optional check) when the estimator is DIS, bare or photometrically checked."""
+    if isinstance(estimator, DISFlow):
+        return estimator, None
+    if isinstance(estimator, PhotometricCheck) and isinstance(estimator.estimator, DISFlow):
+        return estimator.estimator, estimator
+    return None
+
+
+# Run the two directions of DIS concurrently (cv2 releases the GIL). Off: sequential, same results.
+PARALLEL_FORWARD_BACKWARD = True
+
+
 def flow_forward_backward(estimator: FlowEstimator, image0: Tensor, image1: Tensor) -> tuple[Tensor, Tensor]:
-    """(fwd [H, W, 2]: image0 -> image1, bwd [H, W, 2]: image1 -> image0), one estimate per direction."""
+    """(fwd [H, W, 2]: image0 -> image1, bwd [H, W, 2]: image1 -> image0), one estimate per direction.
+
+    For DIS (bare or photometrically checked) on CPU tensors the grey images are made once and the
+    two directions run concurrently on a small thread pool; other estimators are called twice.
+    """
     check_pair(image0, image1, "flow_forward_backward")
-    return estimator(image0, image1), estimator(image1, image0)
+    parts = _fast_parts(estimator)
+    if parts is None or image0.device.type != "cpu" or image1.device.type != "cpu":
+        return estimator(image0, image1), estimator(image1, image0)
+    dis, check = parts
+    g0, g1 = _grey_np(image0), _grey_np(image1)
+    u0, u1 = _grey_u8_np(g0), _grey_u8_np(g1)
+
+    def one(a: np.ndarray, b: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> Tensor:
+        flow = dis.calc_grey(ua, ub)
+        if check is not None:
+            flow = check.check_np(a, b, flow)
+        return torch.from_numpy(flow)
+
+    if PARALLEL_FORWARD_BACKWARD:
+        bwd = _pool().submit(one, g1, g0, u1, u0)
+        fwd = one(g0, g1, u0, u1)
+        return fwd, bwd.result()
+    return one(g0, g1, u0, u1), one(g1, g0, u1, u0)
