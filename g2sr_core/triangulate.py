@@ -203,85 +203,99 @@ def _whitening(S: Tensor) -> Tensor:
     return torch.stack([1 / l00, -l10 / (l00 * l11), 1 / l11], -1)
 
 
+def _dot3(x: Tensor, y: Tensor) -> Tensor:
+    """Dot product over the leading axis of component-major [3, ...] tensors (3 fused adds: a
+    reduction over a short innermost axis is several times slower on CPU)."""
+    return torch.addcmul(torch.addcmul(x[0] * y[0], x[1], y[1]), x[2], y[2])
+
+
 def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True):
     """Whitened residuals (and Jacobians) in every view, computed directly in whitened space:
     N = W M (M = J R_cw R diag(s_u, s_v, ε), so Ŝ = M Mᵀ) and E = N Nᵀ − I.
 
     mu [n, 3], R [n, 3, 3], log_s [n, 2] -> r [n, K, 5], Jr [n, K, 5, 8] or None (columns: μ,
     δ of R <- R Exp(δ), log-scales), z [n, K], uv [n, K, 2], Ŝ [n, K, 3] as (00, 11, 01).
+
+    Internally component-major: every per-view scalar is an [n, K] tensor and vectors are stacked
+    on a leading axis ([3, n, K]), so each op is one contiguous elementwise pass (the op count, not
+    the arithmetic, is what costs on CPU).
     """
     n, K = mu.shape[0], v.Rcw.shape[1]
+    Rcw = v.Rcw[0]  # [K, 3, 3]
     s = torch.exp(log_s)  # [n, 2]
     eps = SURFEL_EPS_RATIO * s.max(-1).values  # same ε convention as geometry.project_surfels
     s3 = torch.cat([s, eps[:, None]], -1)  # [n, 3]
-    RcwT = v.Rcw[0].permute(2, 0, 1).reshape(3, 3 * K)  # [3 (j), K*3 (k, i)]: GEMMs beat tiny bmm
-    xc = (mu @ RcwT).reshape(n, K, 3) + v.tcw  # [n, K, 3]
-    z = xc[..., 2]
+    RcwT = Rcw.permute(2, 1, 0).reshape(3, 3 * K)  # [3 (j), 3 (i) * K]
+    xc = (mu @ RcwT).view(n, 3, K).permute(1, 0, 2) + v.tcw[0].T[:, None, :]  # [3, n, K] camera-frame mean
+    z = xc[2]
     iz = 1.0 / torch.where(z.abs() < 1e-300, torch.full_like(z, 1e-300), z)
-    xi, yi = xc[..., 0] * iz, xc[..., 1] * iz  # [n, K]
-    fx, fy = v.f[..., 0], v.f[..., 1]  # [1, K]
-    uv = torch.stack([fx * xi, fy * yi], -1) + v.c  # [n, K, 2]
-    RcR = (R.transpose(1, 2).reshape(3 * n, 3) @ RcwT).reshape(n, 3, K, 3).permute(0, 2, 3, 1)  # [n, K, 3, 3] = R_cw R
-    P = RcR * s3[:, None, None, :]  # R_cw R diag(s_u, s_v, ε)
+    xi, yi = xc[0] * iz, xc[1] * iz  # [n, K]
+    fx, fy = v.f[0, :, 0], v.f[0, :, 1]  # [K]
+    u_hat, v_hat = fx * xi + v.c[0, :, 0], fy * yi + v.c[0, :, 1]  # [n, K]
+    # R_cw R diag(s): [3 (i), 3 (a), n, K]; row i of R_cw R is the i-th camera axis in the surfel frame
+    RcR = (R.transpose(1, 2).reshape(3 * n, 3) @ RcwT).view(n, 3, 3, K)  # [n, a, i, K]
+    P = (RcR * s3[:, :, None, None]).permute(2, 1, 0, 3)  # [i, a, n, K]
     a, b = fx * iz, fy * iz  # [n, K]
-    Q = P[..., 2, :]  # [n, K, 3]
-    M0 = a[..., None] * (P[..., 0, :] - xi[..., None] * Q)  # rows of M
-    M1 = b[..., None] * (P[..., 1, :] - yi[..., None] * Q)
-    S_hat = torch.stack([(M0 * M0).sum(-1), (M1 * M1).sum(-1), (M0 * M1).sum(-1)], -1)  # [n, K, 3]
-    w00, w10, w11 = v.W.unbind(-1)  # [n, K]
-    N0 = w00[..., None] * M0  # rows of N = W M
-    N1 = w10[..., None] * M0 + w11[..., None] * M1
+    Q = P[2]  # [3 (a), n, K]
+    M0 = a * (P[0] - xi * Q)  # rows of M, component-major [3 (a), n, K]
+    M1 = b * (P[1] - yi * Q)
+    w00, w10, w11 = v.W[..., 0], v.W[..., 1], v.W[..., 2]  # [n, K]
+    N0 = w00 * M0  # rows of N = W M
+    N1 = torch.addcmul(w10 * M0, w11, M1)
     used = v.used.to(_F)
-    cm, cc = used / math.sqrt(8.0), 0.25 * used  # row weights: d_H² ≈ |W Δ|²/8 + |E|²_F/16
+    cm, cc = used * (1 / math.sqrt(8.0)), 0.25 * used  # row weights: d_H² ≈ |W Δ|²/8 + |E|²_F/16
     cx = math.sqrt(2.0) * cc
-    du, dv = (uv - v.m).unbind(-1)
-    r = torch.stack(
-        [cm * w00 * du, cm * (w10 * du + w11 * dv), cc * ((N0 * N0).sum(-1) - 1), cc * ((N1 * N1).sum(-1) - 1), cx * (N0 * N1).sum(-1)], -1
-    )  # [n, K, 5]
+    du, dv = u_hat - v.m[..., 0], v_hat - v.m[..., 1]
+    cmw00, cmw10, cmw11 = cm * w00, cm * w10, cm * w11
+    n00, n11, n01 = _dot3(N0, N0), _dot3(N1, N1), _dot3(N0, N1)
+    r = torch.stack([cmw00 * du, torch.addcmul(cmw10 * du, cmw11, dv), cc * (n00 - 1), cc * (n11 - 1), cx * n01], -1)  # [n, K, 5]
+    z_out, uv = z.contiguous(), torch.stack([u_hat, v_hat], -1)
+    S_hat = torch.stack([_dot3(M0, M0), _dot3(M1, M1), _dot3(M0, M1)], -1)  # [n, K, 3]
     if not jac:
-        return r, None, z, uv, S_hat
+        return r, None, z_out, uv, S_hat
 
+    Rc = Rcw.permute(1, 2, 0)[:, :, None, :]  # [3 (i), 3 (j), 1, K]: Rc[i, j] = R_cw[k, i, j]
     # mean rows: W J R_cw / √8
-    Rc = v.Rcw  # [1, K, 3, 3]
-    J0 = a[..., None] * (Rc[..., 0, :] - xi[..., None] * Rc[..., 2, :])  # [n, K, 3]
-    J1 = b[..., None] * (Rc[..., 1, :] - yi[..., None] * Rc[..., 2, :])
-    Jm = torch.stack([(cm * w00)[..., None] * J0, (cm * w10)[..., None] * J0 + (cm * w11)[..., None] * J1], -2)  # [n, K, 2, 3]
+    J0 = a * (Rc[0] - xi * Rc[2])  # [3 (j), n, K]
+    J1 = b * (Rc[1] - yi * Rc[2])
+    Jm = torch.stack([cmw00 * J0, torch.addcmul(cmw10 * J0, cmw11, J1)])  # [2, 3, n, K]
 
     # E wrt the camera-frame mean (J depends on x_c): N_r·dM0_j and N_r·dM1_j from dot products
-    al0, al1 = (N0 * Q).sum(-1), (N1 * Q).sum(-1)
-    b00, b01, b10, b11 = (N0 * M0).sum(-1), (N0 * M1).sum(-1), (N1 * M0).sum(-1), (N1 * M1).sum(-1)
+    al0, al1 = _dot3(N0, Q), _dot3(N1, Q)
+    b00, b01, b10, b11 = _dot3(N0, M0), _dot3(N0, M1), _dot3(N1, M0), _dot3(N1, M1)
     ai, bi = a * iz, b * iz
-    zero = torch.zeros_like(z)
+    # nonzero components of N_r·dM0_j (j = x, z) and N_r·dM1_j (j = y, z)
+    p00x, p00z = -ai * al0, torch.addcmul(-iz * b00, xi * ai, al0)
+    p01y, p01z = -bi * al0, torch.addcmul(-iz * b01, yi * bi, al0)
+    p10x, p10z = -ai * al1, torch.addcmul(-iz * b10, xi * ai, al1)
+    p11y, p11z = -bi * al1, torch.addcmul(-iz * b11, yi * bi, al1)
+    zero = torch.zeros_like(z_out)
+    w00x2, w10x2, w11x2 = 2 * w00, 2 * w10, 2 * w11
+    dEx = torch.stack(
+        [
+            torch.stack([w00x2 * p00x, zero, w00x2 * p00z]),
+            torch.stack([w10x2 * p10x, w11x2 * p11y, torch.addcmul(w10x2 * p10z, w11x2, p11z)]),
+            torch.stack([torch.addcmul(w00 * p10x, w10, p00x), w11 * p01y, torch.addcmul(torch.addcmul(w00 * p10z, w10, p00z), w11, p01z)]),
+        ]
+    )  # [3 (E), 3 (j), n, K]
+    # chain x_c = R_cw μ: dE/dμ_i = Σ_j dE/dx_j R_cw[j, i]
+    dE_mu = dEx[:, 0, None] * Rc[0] + dEx[:, 1, None] * Rc[1] + dEx[:, 2, None] * Rc[2]  # [3 (E), 3 (i), n, K]
 
-    def dots(al, be0, be1):  # (N_r·dM0_j, N_r·dM1_j) for j = x, y, z
-        return (
-            torch.stack([-ai * al, zero, xi * ai * al - iz * be0], -1),
-            torch.stack([zero, -bi * al, yi * bi * al - iz * be1], -1),
-        )
-
-    p00, p01 = dots(al0, b00, b01)  # N0·dM0_j, N0·dM1_j   [n, K, 3]
-    p10, p11 = dots(al1, b10, b11)  # N1·dM0_j, N1·dM1_j
-    W0, W1, W2 = w00[..., None], w10[..., None], w11[..., None]
-    dEx = torch.stack([2 * W0 * p00, 2 * (W1 * p10 + W2 * p11), W0 * p10 + W1 * p00 + W2 * p01], -2)  # [n, K, 3 (E), 3 (j)]
-    dE_mu = torch.einsum("nkej,kji->nkei", dEx, Rc[0])  # chain x_c = R_cw μ: one bmm per view
-
-    # rotation R <- R Exp(δ): dE/dδ_i = c_i (g_a g_bᵀ + g_b g_aᵀ), g = columns of W J R_cw R
-    g0 = torch.stack([N0[..., 0], N1[..., 0]], -1)  # [n, K, 2] columns of N
-    g1 = torch.stack([N0[..., 1], N1[..., 1]], -1)
-    g2 = torch.stack([N0[..., 2], N1[..., 2]], -1)
-
-    def sym(x, y):  # (00, 11, 01) of x yᵀ + y xᵀ
-        return torch.stack([2 * x[..., 0] * y[..., 0], 2 * x[..., 1] * y[..., 1], x[..., 0] * y[..., 1] + x[..., 1] * y[..., 0]], -1)
-
+    # rotation R <- R Exp(δ): dE/dδ_i = c_i (g_a g_bᵀ + g_b g_aᵀ), g = columns of N = W J R_cw R;
+    # log-scales: dE/dℓ_i = 2 g_i g_iᵀ (ε's dependence on the scales is negligible)
+    ia, ib = [2, 2, 1, 0, 1], [1, 0, 0, 0, 1]
+    X0, X1, Y0, Y1 = N0[ia], N1[ia], N0[ib], N1[ib]  # [5, n, K]
     su, sv, ep = s3.unbind(-1)  # [n]
-    c0 = ((sv * sv - ep * ep) / (sv * ep))[:, None, None]
-    c1 = ((ep * ep - su * su) / (ep * su))[:, None, None]
-    c2 = ((su * su - sv * sv) / (su * sv))[:, None, None]
-    dE_rot = torch.stack([c0 * sym(g2, g1), c1 * sym(g2, g0), c2 * sym(g1, g0), sym(g0, g0), sym(g1, g1)], -1)  # + log-scales:
-    # dE/dℓ_i = 2 n_i n_iᵀ (ε's dependence on the scales is negligible)
-    Jc = torch.cat([dE_mu, dE_rot], -1) * torch.stack([cc, cc, cx], -1)[..., None]  # [n, K, 3, 8]
-    Jr = torch.cat([torch.cat([Jm, torch.zeros(n, K, 2, 5, dtype=_F, device=mu.device)], -1), Jc], -2)  # [n, K, 5, 8]
-    return r, Jr, z, uv, S_hat
+    coef = torch.stack(
+        [(sv * sv - ep * ep) / (sv * ep), (ep * ep - su * su) / (ep * su), (su * su - sv * sv) / (su * sv), torch.ones_like(su), torch.ones_like(su)]
+    )[:, :, None]  # [5, n, 1]
+    X0c, X1c = X0 * coef, X1 * coef
+    dE_rot = torch.stack([2 * X0c * Y0, 2 * X1c * Y1, torch.addcmul(X0c * Y1, X1c, Y0)])  # [3 (E), 5, n, K]
+    rows_c = torch.stack([cc, cc, cx])[:, None]  # [3 (E), 1, n, K]
+    Jc = torch.cat([dE_mu, dE_rot], 1) * rows_c  # [3 (E), 8, n, K]
+    Jm = torch.cat([Jm, torch.zeros(2, 5, n, K, dtype=_F, device=mu.device)], 1)  # [2, 8, n, K]
+    Jr = torch.cat([Jm, Jc], 0).permute(2, 3, 0, 1).contiguous()  # [n, K, 5, 8]
+    return r, Jr, z_out, uv, S_hat
 
 
 def _normal_equations(r: Tensor, Jr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -431,6 +445,12 @@ def triangulate_surfels(
 
     ok &= parallax_ok(rays)
 
+    # ---- from here on only the splats that can still be valid are solved (scattered back at the end)
+    sel = ok.nonzero()[:, 0]  # [n]
+    N_all, N = N, int(sel.numel())
+    xn, m, S, A, vis, w = xn[:, sel], m[:, sel], S[:, sel], A[:, sel], vis[:, sel], w[:, sel]
+    ok = torch.ones(N, dtype=torch.bool, device=dev)
+
     # ---- initialisation: DLT mean, affine normal, back-projected in-plane frame -----------------
     mu, ok = _dlt(xn, Rcw, tcw, w * ok, ok)
     Jw, z0 = _project_jacobians(mu, Rcw, tcw, f)
@@ -466,14 +486,20 @@ def triangulate_surfels(
     )
     quats = rotmat_to_quat(R)
     scales = torch.exp(log_s)
-    zero = lambda t: torch.where(valid_out.view((-1,) + (1,) * (t.ndim - 1)), t, torch.zeros_like(t))  # noqa: E731
-    identity_q = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=_F, device=dev).expand(N, 4)
+
+    def full(t: Tensor) -> Tensor:  # [n, ...] solved rows -> [N_all, ...]: zeros where invalid
+        out = torch.zeros((N_all,) + tuple(t.shape[1:]), dtype=t.dtype, device=dev)
+        out[sel] = torch.where(valid_out.view((-1,) + (1,) * (t.ndim - 1)), t, torch.zeros_like(t))
+        return out.to(out_dtype) if t.is_floating_point() else out
+
+    quats = full(quats)
+    quats[:, 0] = torch.where(full(valid_out), quats[:, 0], torch.ones_like(quats[:, 0]))  # invalid: identity (1, 0, 0, 0)
     return Surfels(
-        means=zero(mu).to(out_dtype),
-        quats=torch.where(valid_out[:, None], quats, identity_q).to(out_dtype),
-        scales=zero(scales).to(out_dtype),
-        colors=zero(colors.to(dev, _F)).to(out_dtype),
-        opacities=zero(opacities.to(dev, _F)).to(out_dtype),
-        valid=valid_out,
-        residual=zero(objective).to(out_dtype),
+        means=full(mu),
+        quats=quats,
+        scales=full(scales),
+        colors=full(colors.to(dev, _F)[sel]),
+        opacities=full(opacities.to(dev, _F)[sel]),
+        valid=full(valid_out),
+        residual=full(objective),
     )
