@@ -39,6 +39,10 @@ class TriangulationConfig:
     ftol: float = 0.1  # step gain (achieved or predicted) below this fraction of the cost: converged, the rest is noise
     cost_tol: float = 1e-14  # surrogate cost below this: converged (exact data)
     max_damping: float = 1e8  # lambda beyond this: no step improves, the splat sits at its minimum
+    # Stop once at most this fraction of the splats entering the solver is still moving (those few
+    # stragglers count as not converged): late iterations cost a fixed ~2 ms each on CPU whatever
+    # their size. 0 = iterate to max_iters.
+    straggler_fraction: float = 0.005
     min_depth: float = 1e-6  # metres; a mean closer to (or behind) a valid camera plane is invalid
     min_cov_det_ratio: float = 1e-10  # det(S) / (tr(S)/2)² below this: singular covariance
 
@@ -56,9 +60,18 @@ class _Views:
     S: Tensor  # [n, K, 3] observed covariances as (S00, S11, S01)
     W: Tensor  # [n, K, 3] (w00, w10, w11) of W = L⁻¹, S̄ = L Lᵀ (lower triangular)
     used: Tensor  # [n, K] bool
+    # the same, component-major for the residual evaluation (splats innermost: long vector loops)
+    obs: Tensor | None = None  # [5, K, n]: (m0, m1, w00, w10, w11)
+    usedf: Tensor | None = None  # [K, n] float
+
+    def __post_init__(self):
+        if self.obs is None:
+            self.obs = torch.cat([self.m, self.W], -1).permute(2, 1, 0).contiguous()
+            self.usedf = self.used.T.to(self.m.dtype).contiguous()
 
     def take(self, idx: Tensor) -> "_Views":
-        return _Views(self.Rcw, self.tcw, self.f, self.c, self.m[idx], self.S[idx], self.W[idx], self.used[idx])
+        return _Views(self.Rcw, self.tcw, self.f, self.c, self.m[idx], self.S[idx], self.W[idx], self.used[idx],
+                      self.obs[..., idx], self.usedf[:, idx])
 
 
 def _check_shapes(cameras: Sequence[Camera], means2d, covs2d, affines, valid, colors, opacities) -> None:
@@ -216,49 +229,54 @@ def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True)
     mu [n, 3], R [n, 3, 3], log_s [n, 2] -> r [n, K, 5], Jr [n, K, 5, 8] or None (columns: μ,
     δ of R <- R Exp(δ), log-scales), z [n, K], uv [n, K, 2], Ŝ [n, K, 3] as (00, 11, 01).
 
-    Internally component-major: every per-view scalar is an [n, K] tensor and vectors are stacked
-    on a leading axis ([3, n, K]), so each op is one contiguous elementwise pass (the op count, not
-    the arithmetic, is what costs on CPU).
+    Internally component-major with the splats innermost: every per-view scalar is a contiguous
+    [K, n] tensor and vectors are stacked on leading axes ([3, K, n]), so each op is one long
+    vectorised loop (with [n, K] layouts the inner loops are K = 2..3 long and every op is slow).
     """
     n, K = mu.shape[0], v.Rcw.shape[1]
     Rcw = v.Rcw[0]  # [K, 3, 3]
     s = torch.exp(log_s)  # [n, 2]
     eps = SURFEL_EPS_RATIO * s.max(-1).values  # same ε convention as geometry.project_surfels
     s3 = torch.cat([s, eps[:, None]], -1)  # [n, 3]
-    RcwT = Rcw.permute(2, 1, 0).reshape(3, 3 * K)  # [3 (j), 3 (i) * K]
-    xc = (mu @ RcwT).view(n, 3, K).permute(1, 0, 2) + v.tcw[0].T[:, None, :]  # [3, n, K] camera-frame mean
+    RcwA = Rcw.transpose(0, 1).reshape(3 * K, 3)  # [(i, k), j]
+    xc = (RcwA @ mu.T).view(3, K, n) + v.tcw[0].T[:, :, None]  # [3, K, n] camera-frame mean
     z = xc[2]
     iz = 1.0 / torch.where(z.abs() < 1e-300, torch.full_like(z, 1e-300), z)
-    xi, yi = xc[0] * iz, xc[1] * iz  # [n, K]
-    fx, fy = v.f[0, :, 0], v.f[0, :, 1]  # [K]
-    u_hat, v_hat = fx * xi + v.c[0, :, 0], fy * yi + v.c[0, :, 1]  # [n, K]
-    # R_cw R diag(s): [3 (i), 3 (a), n, K]; row i of R_cw R is the i-th camera axis in the surfel frame
-    RcR = (R.transpose(1, 2).reshape(3 * n, 3) @ RcwT).view(n, 3, 3, K)  # [n, a, i, K]
-    P = (RcR * s3[:, :, None, None]).permute(2, 1, 0, 3)  # [i, a, n, K]
-    a, b = fx * iz, fy * iz  # [n, K]
-    Q = P[2]  # [3 (a), n, K]
-    M0 = a * (P[0] - xi * Q)  # rows of M, component-major [3 (a), n, K]
+    xi, yi = xc[0] * iz, xc[1] * iz  # [K, n]
+    fx, fy = v.f[0, :, 0, None], v.f[0, :, 1, None]  # [K, 1]
+    u_hat, v_hat = fx * xi + v.c[0, :, 0, None], fy * yi + v.c[0, :, 1, None]  # [K, n]
+    # R_cw R diag(s) as [3 (i), 3 (a), K, n]: P[i, a] = (R_cw R)_ia s_a
+    RcR = (RcwA @ R.permute(1, 2, 0).reshape(3, 3 * n)).view(3, K, 3, n)  # [i, k, a, n]
+    P = (RcR * s3.T).transpose(1, 2)  # [i, a, K, n]
+    a, b = fx * iz, fy * iz  # [K, n]
+    Q = P[2]  # [3 (a), K, n]
+    M0 = a * (P[0] - xi * Q)  # rows of M, [3 (a), K, n]
     M1 = b * (P[1] - yi * Q)
-    w00, w10, w11 = v.W[..., 0], v.W[..., 1], v.W[..., 2]  # [n, K]
+    m0, m1, w00, w10, w11 = v.obs  # [K, n] each
     N0 = w00 * M0  # rows of N = W M
     N1 = torch.addcmul(w10 * M0, w11, M1)
-    used = v.used.to(_F)
+    used = v.usedf
     cm, cc = used * (1 / math.sqrt(8.0)), 0.25 * used  # row weights: d_H² ≈ |W Δ|²/8 + |E|²_F/16
     cx = math.sqrt(2.0) * cc
-    du, dv = u_hat - v.m[..., 0], v_hat - v.m[..., 1]
+    du, dv = u_hat - m0, v_hat - m1
     cmw00, cmw10, cmw11 = cm * w00, cm * w10, cm * w11
     n00, n11, n01 = _dot3(N0, N0), _dot3(N1, N1), _dot3(N0, N1)
-    r = torch.stack([cmw00 * du, torch.addcmul(cmw10 * du, cmw11, dv), cc * (n00 - 1), cc * (n11 - 1), cx * n01], -1)  # [n, K, 5]
-    z_out, uv = z.contiguous(), torch.stack([u_hat, v_hat], -1)
-    S_hat = torch.stack([_dot3(M0, M0), _dot3(M1, M1), _dot3(M0, M1)], -1)  # [n, K, 3]
+    r = torch.stack([cmw00 * du, torch.addcmul(cmw10 * du, cmw11, dv), cc * (n00 - 1), cc * (n11 - 1), cx * n01], -1)  # [K, n, 5]
+    r = r.transpose(0, 1).contiguous()  # [n, K, 5]
+    z_out, uv = z.T.contiguous(), torch.stack([u_hat.T, v_hat.T], -1)
+    S_hat = torch.stack([_dot3(M0, M0).T, _dot3(M1, M1).T, _dot3(M0, M1).T], -1)  # [n, K, 3]
     if not jac:
         return r, None, z_out, uv, S_hat
 
-    Rc = Rcw.permute(1, 2, 0)[:, :, None, :]  # [3 (i), 3 (j), 1, K]: Rc[i, j] = R_cw[k, i, j]
+    # Jr built component-major ([5 (row), 8 (col), K, n], written in place), then one transpose.
+    JT = torch.empty(5, 8, K, n, dtype=_F, device=mu.device)
+    Rc = Rcw.permute(1, 2, 0)[..., None]  # [3 (i), 3 (j), K, 1]: Rc[i, j] = R_cw[k, i, j]
     # mean rows: W J R_cw / √8
-    J0 = a * (Rc[0] - xi * Rc[2])  # [3 (j), n, K]
+    J0 = a * (Rc[0] - xi * Rc[2])  # [3 (j), K, n]
     J1 = b * (Rc[1] - yi * Rc[2])
-    Jm = torch.stack([cmw00 * J0, torch.addcmul(cmw10 * J0, cmw11, J1)])  # [2, 3, n, K]
+    torch.mul(cmw00, J0, out=JT[0, :3])
+    torch.addcmul(cmw10 * J0, cmw11, J1, out=JT[1, :3])
+    JT[:2, 3:] = 0.0
 
     # E wrt the camera-frame mean (J depends on x_c): N_r·dM0_j and N_r·dM1_j from dot products
     al0, al1 = _dot3(N0, Q), _dot3(N1, Q)
@@ -269,32 +287,28 @@ def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True)
     p01y, p01z = -bi * al0, torch.addcmul(-iz * b01, yi * bi, al0)
     p10x, p10z = -ai * al1, torch.addcmul(-iz * b10, xi * ai, al1)
     p11y, p11z = -bi * al1, torch.addcmul(-iz * b11, yi * bi, al1)
-    zero = torch.zeros_like(z_out)
-    w00x2, w10x2, w11x2 = 2 * w00, 2 * w10, 2 * w11
-    dEx = torch.stack(
-        [
-            torch.stack([w00x2 * p00x, zero, w00x2 * p00z]),
-            torch.stack([w10x2 * p10x, w11x2 * p11y, torch.addcmul(w10x2 * p10z, w11x2, p11z)]),
-            torch.stack([torch.addcmul(w00 * p10x, w10, p00x), w11 * p01y, torch.addcmul(torch.addcmul(w00 * p10z, w10, p00z), w11, p01z)]),
-        ]
-    )  # [3 (E), 3 (j), n, K]
-    # chain x_c = R_cw μ: dE/dμ_i = Σ_j dE/dx_j R_cw[j, i]
-    dE_mu = dEx[:, 0, None] * Rc[0] + dEx[:, 1, None] * Rc[1] + dEx[:, 2, None] * Rc[2]  # [3 (E), 3 (i), n, K]
+    c0, c1, c2 = 2 * cc * w00, 2 * cc * w10, 2 * cc * w11  # row weights folded in: E00, E11 rows x cc
+    e0, e1, e2 = cx * w00, cx * w10, cx * w11  # E01 row x cx
+    # dE/dx_c rows (x, y, z components; zeros omitted), then chain x_c = R_cw μ: dE/dμ_i = Σ_j dE/dx_j R_cw[j, i]
+    torch.addcmul((c0 * p00x) * Rc[0], c0 * p00z, Rc[2], out=JT[2, :3])
+    torch.addcmul(torch.addcmul((c1 * p10x) * Rc[0], c2 * p11y, Rc[1]), torch.addcmul(c1 * p10z, c2, p11z), Rc[2], out=JT[3, :3])
+    ex = torch.addcmul(e0 * p10x, e1, p00x)
+    ez = torch.addcmul(torch.addcmul(e0 * p10z, e1, p00z), e2, p01z)
+    torch.addcmul(torch.addcmul(ex * Rc[0], e2 * p01y, Rc[1]), ez, Rc[2], out=JT[4, :3])
 
     # rotation R <- R Exp(δ): dE/dδ_i = c_i (g_a g_bᵀ + g_b g_aᵀ), g = columns of N = W J R_cw R;
     # log-scales: dE/dℓ_i = 2 g_i g_iᵀ (ε's dependence on the scales is negligible)
     ia, ib = [2, 2, 1, 0, 1], [1, 0, 0, 0, 1]
-    X0, X1, Y0, Y1 = N0[ia], N1[ia], N0[ib], N1[ib]  # [5, n, K]
+    X0, X1, Y0, Y1 = N0[ia], N1[ia], N0[ib], N1[ib]  # [5, K, n]
     su, sv, ep = s3.unbind(-1)  # [n]
     coef = torch.stack(
         [(sv * sv - ep * ep) / (sv * ep), (ep * ep - su * su) / (ep * su), (su * su - sv * sv) / (su * sv), torch.ones_like(su), torch.ones_like(su)]
-    )[:, :, None]  # [5, n, 1]
+    )[:, None, :]  # [5, 1, n]
     X0c, X1c = X0 * coef, X1 * coef
-    dE_rot = torch.stack([2 * X0c * Y0, 2 * X1c * Y1, torch.addcmul(X0c * Y1, X1c, Y0)])  # [3 (E), 5, n, K]
-    rows_c = torch.stack([cc, cc, cx])[:, None]  # [3 (E), 1, n, K]
-    Jc = torch.cat([dE_mu, dE_rot], 1) * rows_c  # [3 (E), 8, n, K]
-    Jm = torch.cat([Jm, torch.zeros(2, 5, n, K, dtype=_F, device=mu.device)], 1)  # [2, 8, n, K]
-    Jr = torch.cat([Jm, Jc], 0).permute(2, 3, 0, 1).contiguous()  # [n, K, 5, 8]
+    torch.mul(X0c * Y0, 2 * cc, out=JT[2, 3:])
+    torch.mul(X1c * Y1, 2 * cc, out=JT[3, 3:])
+    torch.mul(torch.addcmul(X0c * Y1, X1c, Y0), cx, out=JT[4, 3:])
+    Jr = JT.permute(3, 2, 0, 1).contiguous()  # [n, K, 5, 8]
     return r, Jr, z_out, uv, S_hat
 
 
@@ -333,6 +347,7 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
         mu[idx], R[idx], log_s[idx], converged[idx] = w_mu, w_R, w_ls, conv
         z[idx], uv[idx], S_hat[idx] = w_z, w_uv, w_Sh
 
+    n_stragglers = int(cfg.straggler_fraction * idx.numel())
     for _ in range(cfg.max_iters):
         if not bool(act.any()):
             break
@@ -347,7 +362,7 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
         flat = solved & (lam <= cfg.damping) & (-(g * step).sum(-1) <= cfg.ftol * cost)
         conv, act = conv | flat, act & ~flat
         n_act = int(act.sum())
-        if n_act == 0:
+        if n_act <= n_stragglers:
             break
         if n_act < 0.9 * idx.numel():  # shrink the working set to the splats still moving
             write_back()
