@@ -26,12 +26,6 @@ def _check_flow(flow: Tensor, name: str) -> None:
         raise ValueError(f"{name} must be [H, W, 2], got shape {tuple(flow.shape)}")
 
 
-def _inside(points: Tensor, width: int, height: int) -> Tensor:
-    """points [..., 2] -> [...] bool: within the pixel-centre extent [0, W-1] x [0, H-1] (NaN -> False)."""
-    u, v = points[..., 0], points[..., 1]
-    return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
-
-
 def sample_flow(flow: Tensor, points: Tensor) -> Tensor:
     """Bilinear flow lookup: flow [H, W, 2], points [..., 2] (u, v) -> [..., 2] in the points' dtype.
 
@@ -40,40 +34,23 @@ def sample_flow(flow: Tensor, points: Tensor) -> Tensor:
     _check_flow(flow, "sample_flow: flow")
     if points.shape[-1] != 2:
         raise ValueError(f"sample_flow: points must be [..., 2], got shape {tuple(points.shape)}")
+    fu, fv = _sample_uv(flow, points[..., 0], points[..., 1])
+    return torch.stack([fu, fv], -1)
+
+
+def _sample_uv(flow: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+    """sample_flow on separate coordinate tensors u, v [...] -> (flow_u, flow_v) [...] each."""
     H, W = flow.shape[:2]
-    inside = _inside(points, W, H)  # [...]
-    p = torch.where(inside[..., None], points, torch.zeros_like(points)).reshape(1, 1, -1, 2)
+    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)  # [...] (NaN -> False)
     # align_corners=True: normalised -1/+1 are the centres of the first/last pixel (pixel-centre convention).
-    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], dtype=p.dtype, device=p.device)
-    grid = p * scale - 1.0
-    image = flow.to(points.dtype).permute(2, 0, 1)[None]  # [1, 2, H, W]
-    out = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)
-    out = out[0, :, 0].T.reshape(points.shape)  # [..., 2]
-    return torch.where(inside[..., None], out, torch.full_like(out, float("nan")))
-
-
-def _sqrt_factor(S: Tensor) -> tuple[Tensor, Tensor]:
-    """Closed-form eigen square root of SPD 2x2 covariances: S [N, 2, 2] -> (L [N, 2, 2], ok [N]).
-
-    Columns of L are the principal axes scaled by their standard deviations, S = L Lᵀ — i.e.
-    R(θ) diag(su, sv). ok is False for non-finite or not positive-definite S (L is then zeros).
-    """
-    a, b, c = S[:, 0, 0], 0.5 * (S[:, 0, 1] + S[:, 1, 0]), S[:, 1, 1]
-    half_tr, r = 0.5 * (a + c), torch.sqrt((0.5 * (a - c)) ** 2 + b * b)
-    lam1, lam2 = half_tr + r, half_tr - r  # [N] lam1 >= lam2
-    ok = torch.isfinite(S).flatten(1).all(1) & (lam2 > 0)
-    theta = 0.5 * torch.atan2(2 * b, a - c)  # direction of the major axis
-    cos, sin = torch.cos(theta), torch.sin(theta)
-    s1, s2 = lam1.clamp_min(0).sqrt(), lam2.clamp_min(0).sqrt()
-    L = torch.stack([torch.stack([cos * s1, -sin * s2], -1), torch.stack([sin * s1, cos * s2], -1)], -2)
-    return torch.where(ok[:, None, None], L, torch.zeros_like(L)), ok
-
-
-def _inv2(M: Tensor) -> tuple[Tensor, Tensor]:
-    """Closed-form inverse of [N, 2, 2] -> (inverse, det)."""
-    det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] * M[:, 1, 0]
-    adj = torch.stack([torch.stack([M[:, 1, 1], -M[:, 0, 1]], -1), torch.stack([-M[:, 1, 0], M[:, 0, 0]], -1)], -2)
-    return adj / torch.where(det == 0, torch.ones_like(det), det)[:, None, None], det
+    # Points outside are masked below; non-finite ones must not reach grid_sample.
+    gx = u.nan_to_num(0.0, 0.0, 0.0).clamp(-1.0, W) * (2.0 / max(W - 1, 1)) - 1.0
+    gy = v.nan_to_num(0.0, 0.0, 0.0).clamp(-1.0, H) * (2.0 / max(H - 1, 1)) - 1.0
+    grid = torch.stack([gx.reshape(-1), gy.reshape(-1)], -1)[None, None]  # [1, 1, M, 2]
+    image = flow.to(u.dtype).permute(2, 0, 1)[None]  # [1, 2, H, W]
+    out = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)[0, :, 0]  # [2, M]
+    nan = torch.full_like(u, float("nan"))
+    return torch.where(inside, out[0].view(u.shape), nan), torch.where(inside, out[1].view(u.shape), nan)
 
 
 def track_splats(splats: Splats2D, flow_fwd: Tensor, flow_bwd: Tensor, fb_threshold_px: float = 3.0) -> TrackResult:
@@ -89,33 +66,51 @@ def track_splats(splats: Splats2D, flow_fwd: Tensor, flow_bwd: Tensor, fb_thresh
         raise ValueError(f"track_splats: flows differ in size: {tuple(flow_fwd.shape)} vs {tuple(flow_bwd.shape)}")
     H, W = flow_fwd.shape[:2]
     mu, S = splats.means, splats.covs  # [N, 2], [N, 2, 2]
+    # Component-wise on [N] vectors (ops on [N, 2, 2] with 2-long inner loops are several times slower).
+    a, b, c = S[:, 0, 0], 0.5 * (S[:, 0, 1] + S[:, 1, 0]), S[:, 1, 1]
+    half_tr, rad = 0.5 * (a + c), torch.sqrt((0.5 * (a - c)) ** 2 + b * b)
+    lam1, lam2 = half_tr + rad, half_tr - rad  # [N] lam1 >= lam2
+    ok = torch.isfinite(S).flatten(1).all(1) & (lam2 > 0)
+    theta = 0.5 * torch.atan2(2 * b, a - c)  # direction of the major axis
+    cos, sin = torch.cos(theta), torch.sin(theta)
+    s1, s2 = lam1.clamp_min(0).sqrt(), lam2.clamp_min(0).sqrt()
+    # L = R(θ) diag(s1, s2) = [[L00, L01], [L10, L11]], columns L1 = (L00, L10), L2 = (L01, L11)
+    zero = torch.zeros_like(s1)
+    L00, L01, L10, L11 = (torch.where(ok, x, zero) for x in (cos * s1, -sin * s2, sin * s1, cos * s2))
+    # Sigma points mu + X_l, X = (0, ±√2·L1, ±√2·L2), per coordinate: [5, N]
+    r2 = math.sqrt(2.0)
+    mu_u, mu_v = mu[:, 0], mu[:, 1]
+    Pu = mu_u + r2 * torch.stack([zero, L00, -L00, L01, -L01])
+    Pv = mu_v + r2 * torch.stack([zero, L10, -L10, L11, -L11])
+    Fu, Fv = _sample_uv(flow_fwd, Pu, Pv)  # [5, N], NaN where a sigma point leaves the reference image
+    Wu, Wv = Pu + Fu, Pv + Fv  # [5, N] warped sigma points
+    # A = Y Xᵀ (X Xᵀ)⁻¹ with X Xᵀ = 4 L Lᵀ and Y Xᵀ = √2 (D1 L1ᵀ + D2 L2ᵀ), D1 = Wp1 − Wp2, D2 = Wp3 − Wp4
+    # (the centre's own warp cancels): A = [D1 D2] L⁻¹ / (2√2).
+    D1u, D1v, D2u, D2v = Wu[1] - Wu[2], Wv[1] - Wv[2], Wu[3] - Wu[4], Wv[3] - Wv[4]  # [N]
+    detL = L00 * L11 - L01 * L10  # = s1 s2
+    det = 16.0 * detL * detL  # det(X Xᵀ)
+    k = (1.0 / (2.0 * r2)) / torch.where(detL == 0, torch.ones_like(detL), detL)
+    A00, A01 = k * (D1u * L11 - D2u * L10), k * (D2u * L00 - D1u * L01)
+    A10, A11 = k * (D1v * L11 - D2v * L10), k * (D2v * L00 - D1v * L01)
+    A = torch.stack([torch.stack([A00, A01], -1), torch.stack([A10, A11], -1)], -2)  # [N, 2, 2]
 
-    L, ok = _sqrt_factor(S)  # [N, 2, 2]
-    # Sigma offsets X (rows): 0, ±√2·L1, ±√2·L2 (L_i = columns of L).
-    Lc = math.sqrt(2.0) * L.transpose(1, 2)  # [N, 2 axes, 2]
-    X = torch.cat([torch.zeros_like(Lc[:, :1]), Lc[:, :1], -Lc[:, :1], Lc[:, 1:], -Lc[:, 1:]], 1)  # [N, 5, 2]
-    P = mu[:, None, :] + X  # [N, 5, 2] sigma points in the reference image
-    Fp = sample_flow(flow_fwd, P)  # [N, 5, 2], NaN where a sigma point leaves the reference image
-    Wp = P + Fp  # [N, 5, 2] warped sigma points
-    t = Fp[:, 0]  # [N, 2]
-    Y = Wp - Wp[:, :1]  # [N, 5, 2] warped offsets (row 0 is zero)
-    # A = Y Xᵀ (X Xᵀ)⁻¹ with offsets as columns; here rows, so Yᵀ X (Xᵀ X)⁻¹; Xᵀ X = 4·S2.
-    XtX_inv, det = _inv2(X.transpose(1, 2) @ X)
-    A = (Y.transpose(1, 2) @ X) @ XtX_inv  # [N, 2, 2]
-
-    mu1 = mu + t  # [N, 2]
-    S1 = A @ S @ A.transpose(1, 2)
-    S1 = 0.5 * (S1 + S1.transpose(1, 2))
-    back = sample_flow(flow_bwd, mu1)  # [N, 2]
-    fb_err = (mu1 + back - mu).norm(dim=-1)  # [N], NaN if the centre left the image
+    mu1u, mu1v = mu_u + Fu[0], mu_v + Fv[0]  # [N] tracked centre
+    mu1 = torch.stack([mu1u, mu1v], -1)  # [N, 2]
+    # S1 = A S Aᵀ (symmetric by construction; S's own asymmetry averages out as in ½(A S Aᵀ + A Sᵀ Aᵀ))
+    r0a, r0b = A00 * a + A01 * b, A00 * b + A01 * c  # row 0 of A S
+    r1a, r1b = A10 * a + A11 * b, A10 * b + A11 * c
+    S00, S01, S11 = r0a * A00 + r0b * A01, r0a * A10 + r0b * A11, r1a * A10 + r1b * A11
+    S1 = torch.stack([torch.stack([S00, S01], -1), torch.stack([S01, S11], -1)], -2)  # [N, 2, 2]
+    bu, bv = _sample_uv(flow_bwd, mu1u, mu1v)  # [N]
+    fb_err = torch.hypot(mu1u + bu - mu_u, mu1v + bv - mu_v)  # [N], NaN if the centre left the image
 
     valid = (
         ok
         & (det > 0)
-        & _inside(Wp, W, H).all(1)
+        & ((Wu >= 0) & (Wu <= W - 1) & (Wv >= 0) & (Wv <= H - 1)).all(0)
         & (fb_err <= fb_threshold_px)
-        & torch.isfinite(A).flatten(1).all(1)
-        & torch.isfinite(S1).flatten(1).all(1)
+        & torch.isfinite(A00 + A01 + A10 + A11)
+        & torch.isfinite(S00 + S01 + S11)
     )  # NaN comparisons are False, so a NaN anywhere above leaves valid False
     v2, v3 = valid[:, None], valid[:, None, None]
     tracked = Splats2D(
