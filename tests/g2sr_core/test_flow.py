@@ -170,3 +170,41 @@ def test_registry_is_pluggable(monkeypatch):
     est = build_flow(FlowConfig(method="constant", photometric_max=None))
     fwd, bwd = flow_forward_backward(est, torch.rand(3, 8, 9), torch.rand(3, 8, 9))
     assert calls == ["constant", "constant"] and fwd.shape == (8, 9, 2)
+
+
+def test_fast_forward_backward_matches_two_estimator_calls(monkeypatch):
+    """The CPU fast path (greys made once, both directions on the pool) gives the estimator's own flows."""
+    a, b = _shifted_pair(3.0, -2.0, seed=8)
+    b = b.clone()
+    b[:, 40:90, 50:120] = to_rgb_float(_texture(50, 70, 97))  # some NaN from the photometric check
+    for config in (FlowConfig(), FlowConfig(photometric_max=None), FlowConfig(dis_preset="fast")):
+        est = build_flow(config)
+        ref = est(a, b), est(b, a)
+        for parallel in (True, False):
+            monkeypatch.setattr(flow_mod, "PARALLEL_FORWARD_BACKWARD", parallel)
+            fwd, bwd = flow_forward_backward(est, a, b)
+            assert fwd.dtype == torch.float32 and fwd.shape == (120, 160, 2)
+            torch.testing.assert_close(fwd, ref[0], equal_nan=True, rtol=0, atol=0)
+            torch.testing.assert_close(bwd, ref[1], equal_nan=True, rtol=0, atol=0)
+        if config.photometric_max is not None:
+            assert torch.isnan(fwd).any()
+
+
+def test_photometric_residual_cpu_path_matches_torch_maths():
+    """The OpenCV path equals the torch formulation (warp_backward + Gaussian blur) up to remap's 1/32 px grid."""
+    from g2sr_core.flow import _PHOTOMETRIC_VAR_FLOOR, _gaussian_blur_torch, _grey
+
+    a, b = _shifted_pair(2.25, -1.5, seed=9)
+    g = torch.Generator().manual_seed(0)
+    flow = torch.empty(120, 160, 2)
+    flow[..., 0], flow[..., 1] = 2.25, -1.5
+    flow += 0.3 * torch.randn(120, 160, 2, generator=g)  # sub-pixel, non-uniform
+    g0, g1 = _grey(a), _grey(b)
+    w1 = warp_backward(g1[None], flow)[0]
+    e = w1 - g0
+    m = _gaussian_blur_torch(torch.stack([e, e * e, g0, g0 * g0, w1, w1 * w1]), 5.0)
+    var = lambda i: (m[i + 1] - m[i] ** 2).clamp_min(0.0)  # noqa: E731
+    expected = var(0) / (var(2) + var(4) + _PHOTOMETRIC_VAR_FLOOR)
+    rho = photometric_residual(a, b, flow, 5.0)
+    assert rho.shape == (120, 160) and rho.dtype == torch.float32
+    assert (rho - expected).abs().max() < 0.02 and (rho - expected).abs().mean() < 2e-3

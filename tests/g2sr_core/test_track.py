@@ -278,3 +278,26 @@ def test_real_pair_affines_match_depth_derived_flow():
     rel = (res.affines - truth.affines).flatten(1).norm(dim=-1) / truth.affines.flatten(1).norm(dim=-1)
     # Measured 0.009 median, 95 % within 5 % (stock DIS smoothness: 0.013 / 84 %).
     assert rel[both].median() < 0.015 and (rel[both] < 0.05).float().mean() > 0.9
+
+
+def test_curved_flow_matches_explicit_sigma_point_least_squares():
+    """On a non-affine flow the closed-form tracker equals the textbook A = Y Xᵀ (X Xᵀ)⁻¹ over the five sigma points."""
+    h, w = 60, 80
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    flow_np = np.stack([2.0 + 0.002 * (u - 40) ** 2 + 0.01 * v, -1.0 + 0.03 * u - 0.001 * (v - 30) ** 2], -1)
+    fwd = torch.tensor(flow_np, dtype=torch.float32)
+    bwd = -fwd  # only the forward-backward error uses it: keep it within threshold of a 3 px
+    sp = _splats(np.array([[20.0, 20.0], [41.3, 30.7], [55.0, 38.0]]), np.array([2.0, 3.0, 1.5]), np.array([1.0, 2.0, 1.5]), np.array([0.4, 2.2, 0.0]))
+    res = track_splats(sp, fwd, bwd, fb_threshold_px=100.0)
+    assert res.valid.all()
+    mu, S = sp.means.double(), sp.covs.double()
+    evals, evecs = torch.linalg.eigh(S)
+    L = evecs * evals.sqrt()[:, None, :]  # columns: principal axes x std
+    X = torch.cat([torch.zeros(3, 1, 2, dtype=torch.float64), math.sqrt(2) * L.transpose(1, 2), -math.sqrt(2) * L.transpose(1, 2)], 1)  # [N, 5, 2]
+    P = mu[:, None] + X
+    Wp = P + sample_flow(fwd.double(), P)
+    Y = Wp - Wp[:, :1]
+    A = (Y.transpose(1, 2) @ X) @ torch.linalg.inv(X.transpose(1, 2) @ X)
+    torch.testing.assert_close(res.affines.double(), A, atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(res.splats.means.double(), Wp[:, 0], atol=1e-4, rtol=0)
+    torch.testing.assert_close(res.splats.covs.double(), A @ S @ A.transpose(1, 2), atol=1e-4, rtol=1e-5)

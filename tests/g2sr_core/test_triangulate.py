@@ -325,3 +325,36 @@ def test_wrong_matches_are_rejected_by_the_objective():
     assert out.valid[right].double().mean() >= 0.99
     assert (~out.valid[moved]).double().mean() >= 0.9
     assert (out.residual[right & out.valid] < 1e-6).all()
+
+
+def test_residual_jacobian_matches_finite_differences():
+    """The analytic Jacobian of the whitened residual (mean, R <- R Exp(δ), log-scales) against central differences."""
+    import g2sr_core.triangulate as T
+    from g2sr_core.geometry import so3_exp
+
+    for K in (2, 3):
+        sc = make_scene(200, K, seed=100 + K)
+        g = torch.Generator().manual_seed(5)
+        noisy = sc["means2d"] + 0.7 * torch.randn(sc["means2d"].shape, generator=g, dtype=F64)  # away from the optimum
+        S = sc["covs2d"]
+        m = noisy.transpose(0, 1).contiguous()
+        S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1).transpose(0, 1).contiguous()
+        Rcw, tcw, f, c, _ = T._camera_stack(sc["cams"], "cpu")
+        used = torch.ones(200, K, dtype=torch.bool)
+        used[:50, 1] = False  # an unused view contributes nothing
+        views = T._Views(Rcw[None], tcw[None], f[None], c[None], m, S3, T._whitening(S).transpose(0, 1).contiguous(), used)
+        mu, R, ls = sc["means"], sc["R"], sc["scales"].log()
+        r, J, *_ = T._evaluate(views, mu, R, ls)
+        assert r.shape == (200, K, 5) and J.shape == (200, K, 5, 8)
+        assert (r[:50, 1] == 0).all() and (J[:50, 1] == 0).all()
+        h = 1e-6
+        for p in range(8):
+            d = torch.zeros(200, 8, dtype=F64)
+            d[:, p] = h
+            rs = []
+            for sgn in (1.0, -1.0):
+                x = sgn * d
+                rs.append(T._evaluate(views, mu + x[:, :3], R @ so3_exp(x[:, 3:6]), ls + x[:, 6:], jac=False)[0])
+            fd = (rs[0] - rs[1]) / (2 * h)
+            # log-scale columns ignore ε's (tiny) dependence on the largest scale
+            torch.testing.assert_close(J[..., p], fd, atol=1e-6 * fd.abs().max() + 1e-9, rtol=1e-4)
