@@ -39,9 +39,9 @@ class TriangulationConfig:
     ftol: float = 0.1  # step gain (achieved or predicted) below this fraction of the cost: converged, the rest is noise
     cost_tol: float = 1e-14  # surrogate cost below this: converged (exact data)
     max_damping: float = 1e8  # lambda beyond this: no step improves, the splat sits at its minimum
-    # Stop once at most this fraction of the splats entering the solver is still moving (those few
-    # stragglers count as not converged): late iterations cost a fixed ~2 ms each on CPU whatever
-    # their size. 0 = iterate to max_iters.
+    # Stop once at most this fraction of the splats entering the solver is still moving: late
+    # iterations cost a fixed ~2 ms each on CPU whatever their size. The few stragglers keep their
+    # current estimate (still subject to max_objective and the other final checks). 0 = iterate on.
     straggler_fraction: float = 0.005
     min_depth: float = 1e-6  # metres; a mean closer to (or behind) a valid camera plane is invalid
     min_cov_det_ratio: float = 1e-10  # det(S) / (tr(S)/2)² below this: singular covariance
@@ -362,7 +362,8 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
         flat = solved & (lam <= cfg.damping) & (-(g * step).sum(-1) <= cfg.ftol * cost)
         conv, act = conv | flat, act & ~flat
         n_act = int(act.sum())
-        if n_act <= n_stragglers:
+        if n_act <= n_stragglers:  # the last few keep their current (improved, still descending) estimate
+            conv, act = conv | act, torch.zeros_like(act)
             break
         if n_act < 0.9 * idx.numel():  # shrink the working set to the splats still moving
             write_back()
