@@ -21,7 +21,8 @@ from typing import Sequence
 
 import numpy as np
 
-NODE_TOPIC_REMAPS = ["-r", "image:=/camera/color/image_raw", "-r", "camera_info:=/camera/color/camera_info",
+IMAGE_TOPIC = "/camera/color/image_raw"
+NODE_TOPIC_REMAPS = ["-r", f"image:={IMAGE_TOPIC}", "-r", "camera_info:=/camera/color/camera_info",
                      "-r", "pose:=/camera/pose"]
 
 
@@ -57,6 +58,10 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image, PointCloud2
 
+    from g2sr_ros.bagio import BagReader
+
+    with BagReader(bag) as reader:
+        expected_images = sum(1 for _ in reader.raw_messages([IMAGE_TOPIC]))
     env = dict(os.environ)
     if domain_id is not None:
         env["ROS_DOMAIN_ID"] = str(domain_id)
@@ -101,22 +106,21 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
             ex.spin_once(timeout_sec=0.1)
         if not result.diagnostics:
             raise RuntimeError("g2sr-node published no diagnostics within the start-up timeout")
-        play_cmd = [sys.executable, "-m", "g2sr_ros.play", str(bag), "--rate", str(rate), "--start-delay", "1.0"]
+        play_cmd = [sys.executable, "-m", "g2sr_ros.play", str(bag), "--rate", str(rate), "--start-delay", "3.0"]
         play_proc = subprocess.Popen(play_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         while play_proc.poll() is None:
             ex.spin_once(timeout_sec=0.05)
         result.play_returncode = play_proc.returncode
         result.play_output = play_proc.stdout.read()
-        # the worker finishes its queue; done when every reconstructed window has been received
+        # done when the worker is idle with an empty queue and every reconstructed window has arrived here
         deadline = time.monotonic() + settle_s
         while time.monotonic() < deadline:
             ex.spin_once(timeout_sec=0.1)
-            queue_empty = result.diagnostics.get("queue_depth") == "0"
-            if queue_empty and result.windows and result.splats_msgs >= result.windows and result.depth_msgs >= result.windows:
+            d = result.diagnostics
+            idle = (d.get("queue_depth") == "0" and d.get("worker_busy") == "False"
+                    and d.get("images_received") == str(expected_images))
+            if idle and result.windows and result.splats_msgs >= result.windows and result.depth_msgs >= result.windows:
                 break
-        t_end = time.monotonic() + 1.5  # one more diagnostics period for the final counts
-        while time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.1)
         peer.destroy_node()
     finally:
         for proc in (play_proc, node_proc):
@@ -161,6 +165,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         a.bag = ensure_demo_bag()
         a.params = ["image_transport:=compressed", *a.params]  # the demo bag's colour is JPEG
+    # reliable input: frames the node cannot keep up with are dropped in its queue, where they are counted
+    a.params = ["input_qos:=reliable", *a.params]
     ok = True
     for rate in a.rate:
         r = run_e2e(a.bag, rate, a.params, a.domain_id)

@@ -117,6 +117,7 @@ class G2srNode(Node):
         self.drops: Counter[str] = Counter()
         self._latencies_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
         self._last_processing_ms = float("nan")
+        self._busy = False  # the worker is reconstructing a window (queue_depth excludes it)
         self._last_window_splats = 0
         self._paused = False
         self._last_image_stamp: int | None = None
@@ -330,6 +331,7 @@ class G2srNode(Node):
                 if self._stop:
                     return
                 job = self._queue.popleft() if self._queue else None
+                self._busy = job is not None
             try:
                 if job is not None:
                     self._run_window(job)
@@ -337,6 +339,8 @@ class G2srNode(Node):
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bad window
                 self.drops["reconstruction_error"] += 1
                 self.get_logger().error(f"window failed: {type(err).__name__}: {err}", throttle_duration_sec=5.0)
+            finally:
+                self._busy = False
 
     def _run_window(self, job: _Job) -> None:
         from g2sr_core.render import render_surfels
@@ -474,7 +478,7 @@ class G2srNode(Node):
                 "windows_reconstructed": self.counts["windows"],
                 "image_rate_hz": f"{(self.counts['image'] - img_prev) / dt:.2f}",
                 "window_rate_hz": f"{(self.counts['windows'] - win_prev) / dt:.2f}",
-                "queue_depth": len(self._queue), "queue_size": self.config.queue_size,
+                "queue_depth": len(self._queue), "queue_size": self.config.queue_size, "worker_busy": self._busy,
                 "latency_ms_last": f"{lat[-1]:.1f}", "latency_ms_p50": f"{np.percentile(lat, 50):.1f}",
                 "latency_ms_p95": f"{np.percentile(lat, 95):.1f}", "processing_ms_last": f"{self._last_processing_ms:.1f}",
                 "window_splats": self._last_window_splats, "map_splats": len(self._map),

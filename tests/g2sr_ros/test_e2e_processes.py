@@ -17,7 +17,7 @@ def small_bag(tmp_path_factory):
 
 def test_node_and_player_in_other_processes_deliver_every_window(small_bag):
     r = run_e2e(small_bag, rate=1.0, domain_id=140 + os.getpid() % 90,
-                params=["image_transport:=compressed", "detector:=grid", "keyframe_min_translation_m:=0.08",
+                params=["image_transport:=compressed", "input_qos:=reliable", "detector:=grid", "keyframe_min_translation_m:=0.08",
                         "mesh_period_s:=0.5", "diagnostics_period_s:=0.5"])
     assert r.play_returncode == 0, r.play_output
     assert int(r.diagnostics["images_received"]) == 16
