@@ -164,24 +164,90 @@ class SplatDetectorNet(nn.Module):
         prior[:, 9] = _logit(0.9)
         return prior
 
+    def _fold_step(self, step: "_CrossAttentionStep") -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Fold one attention step's linear maps for the inference path (see ``_decode_fast``):
+        A [dim, H*dim], a [H*dim] (query -> per-head key-space vector, scale included), G [dim, H*dim],
+        c [dim] (per-head weighted normalised tokens -> attention output, value/out projections and
+        norm_kv's affine included)."""
+        attn = step.attn
+        D, H = attn.embed_dim, attn.num_heads
+        hd = D // H
+        Wq, Wk, Wv = attn.in_proj_weight.split(D, 0)  # [D, D] each
+        bq, bk, bv = attn.in_proj_bias.split(D, 0)
+        w, b = step.norm_kv.weight, step.norm_kv.bias  # kv input = w * x̂ + b
+        Wk_h = (Wk * w).view(H, hd, D)  # [H, hd, D]
+        Wq_h, bq_h = Wq.view(H, hd, D), bq.view(H, hd)
+        scale = 1.0 / math.sqrt(hd)
+        # score_hj = q_h · (Wk_h kv_j + bk_h); the terms constant over j cancel in the softmax.
+        A = torch.einsum("hid,hie->dhe", Wq_h, Wk_h).reshape(D, H * D) * scale  # qn @ A = q̃ (all heads)
+        a = torch.einsum("hi,hie->he", bq_h, Wk_h).reshape(H * D) * scale
+        Wo = attn.out_proj.weight  # [D, D]
+        Wv_h = (Wv * w).view(H, hd, D)
+        G = torch.einsum("ohi,hie->ohe", Wo.view(D, H, hd), Wv_h).reshape(D, H * D)  # y (all heads) @ G.T
+        c = Wo @ (Wv @ b + bv) + attn.out_proj.bias  # softmax weights sum to 1
+        return A, a, G, c
+
+    def _decode_fast(self, feat: Tensor) -> Tensor:
+        """Inference decoder with the same numerics as the module path, as plain batched ops.
+
+        feat [M, dim] -> final tokens [M, T, dim]. Keys and values are never formed: with
+        x̂_j = LayerNorm(token_j) without affine (fixed once the token exists), the scores are
+        q̃_h · x̂_j with q̃_h folded from the query, key and norm_kv weights, and the attention
+        output is Σ_h G_h (Σ_j a_hj x̂_j) + c (value, out-projection and norm_kv affine folded).
+        """
+        M, D = feat.shape
+        T = self.splats_per_block
+        H = self.steps[0].attn.num_heads
+        X = feat.new_empty(M, T, D)  # normalised (no affine) tokens the next step attends to
+        out = feat.new_empty(M, T, D)
+        for t in range(T):
+            mt, step = self.make_token[t], self.steps[t]
+            h = F.layer_norm(feat + self.iter_embed[t], (D,), mt[0].weight, mt[0].bias, mt[0].eps)
+            new = mt[3](F.gelu(mt[1](h)))  # [M, D]
+            eps = step.norm_kv.eps
+            X[:, t] = F.layer_norm(new, (D,), None, None, eps)
+            A, a, G, c = self._fold_step(step)
+            if t == 0:  # one token: softmax weight 1 in every head
+                att = torch.addmm(c, X[:, 0], G.view(D, H, D).sum(1).T)
+            else:
+                Xt = X[:, : t + 1]  # [M, t+1, D]
+                qn = F.layer_norm(new, (D,), step.norm_q.weight, step.norm_q.bias, step.norm_q.eps)
+                qt = torch.addmm(a, qn, A).view(M, H, D)  # [M, H, D]
+                w = torch.softmax(torch.bmm(qt, Xt.transpose(1, 2)), -1)  # [M, H, t+1]
+                y = torch.bmm(w, Xt)  # [M, H, D]
+                att = torch.addmm(c, y.view(M, H * D), G.T)
+            x = new + att
+            x = x + step.mlp(F.layer_norm(x, (D,), step.norm2.weight, step.norm2.bias, step.norm2.eps))
+            out[:, t] = x
+            if t + 1 < T:  # the finished token replaces the new one in the next step's keys
+                X[:, t] = F.layer_norm(x, (D,), None, None, self.steps[t + 1].norm_kv.eps)
+        return out  # [M, T, D]
+
     def forward(self, images: Tensor) -> Tensor:
         _check_images(images, self.block_size)
         B = images.shape[0]
         T, gx, gy = self.splats_per_block, self.gx, self.gy
-        feat = self.encoder(images * 2.0 - 1.0)  # [B, dim, Hb, Wb]
+        fast = not (self.training or torch.is_grad_enabled())
+        x = images * 2.0 - 1.0
+        if fast:
+            x = x.contiguous(memory_format=torch.channels_last)
+        feat = self.encoder(x)  # [B, dim, Hb, Wb]
         Hb, Wb = feat.shape[-2:]
         feat = feat.permute(0, 2, 3, 1).reshape(B * Hb * Wb, 1, -1)  # [M, 1, dim], M = blocks
-        tokens = feat[:, :0]  # [M, 0, dim]
-        for t in range(T):
-            new = self.make_token[t](feat + self.iter_embed[t])  # [M, 1, dim]
-            tokens = torch.cat([tokens, new], dim=1)
-            tokens = torch.cat([tokens[:, :t], self.steps[t](new, tokens)], dim=1)  # [M, t+1, dim]
+        if fast:  # inference: same maths as below as plain batched ops (see _decode_fast)
+            tokens = self._decode_fast(feat[:, 0])
+        else:
+            tokens = feat[:, :0]  # [M, 0, dim]
+            for t in range(T):
+                new = self.make_token[t](feat + self.iter_embed[t])  # [M, 1, dim]
+                tokens = torch.cat([tokens, new], dim=1)
+                tokens = torch.cat([tokens[:, :t], self.steps[t](new, tokens)], dim=1)  # [M, t+1, dim]
         raw = self.head(tokens).reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT) + self.token_prior
         # Colour skip: logit of each sub-cell's mean colour (area interpolation = box mean).
         cells = F.interpolate(images, size=(Hb * gy, Wb * gx), mode="area").clamp(0.02, 0.98)
         cells = cells.reshape(B, 3, Hb, gy, Wb, gx).permute(0, 2, 4, 3, 5, 1).reshape(B, Hb, Wb, T, 3)
-        skip = torch.zeros_like(raw)
-        skip[..., 6:9] = torch.log(cells) - torch.log1p(-cells)
+        logit = torch.log(cells) - torch.log1p(-cells)
+        skip = torch.cat([raw.new_zeros(B, Hb, Wb, T, 6), logit, raw.new_zeros(B, Hb, Wb, T, 1)], -1)
         return raw + skip
 
 
@@ -234,7 +300,9 @@ class LearnedDetector:
     def detect(self, images: Tensor) -> list[Splats2D]:
         _check_images(images, self.block_size)
         x = images.to(self.device, torch.float16 if self.half else torch.float32)
-        raw = self.net(x)
+        with torch.inference_mode():
+            raw = self.net(x)
+        # decoded outside inference mode: the returned splats are ordinary tensors (in-place safe)
         return _split(*decode_splats(raw, self.block_size))
 
 

@@ -178,3 +178,28 @@ def test_ssim_is_one_for_identical_and_lower_for_noise():
     noisy = (x + 0.2 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
     assert float(ssim(x, noisy)) < 0.8
     assert float(detection_loss(x, x)) == pytest.approx(0.0, abs=1e-5)
+
+
+@pytest.mark.parametrize("s,T,shipped", [(8, 4, True), (8, 4, False), (4, 2, False), (16, 3, False), (8, 1, False)])
+def test_fast_inference_path_equals_module_path(s, T, shipped):
+    """The inference decoder (folded attention as plain batched ops) equals the nn.MultiheadAttention
+    module path used in training, on the shipped weights and on random weights."""
+    torch.manual_seed(1)
+    net = load_detector_net(default_weights_path(8, 4)) if shipped else SplatDetectorNet(s, T)
+    if not shipped:  # random (non-trivial) head and norms so every folded term matters
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+    net.eval()
+    img = torch.rand(2, 3, 6 * s, 8 * s)
+    ref = net(img).detach()  # grad enabled: module path (nn.MultiheadAttention, LayerNorms)
+    with torch.inference_mode():
+        fast = net(img)
+    with torch.no_grad():
+        fast_ng = net(img)
+    assert fast.shape == ref.shape
+    assert torch.allclose(fast, ref, atol=1e-4, rtol=0), float((fast - ref).abs().max())
+    assert torch.allclose(fast_ng, ref, atol=1e-4, rtol=0)
+    # detections are ordinary (not inference-mode) tensors: callers may edit them in place
+    det = LearnedDetector(net).detect(img)[0]
+    det.means.add_(0.0)
