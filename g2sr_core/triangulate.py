@@ -321,38 +321,6 @@ def _normal_equations(r: Tensor, Jr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return JfT @ Jf, (JfT @ rf)[..., 0], (rf * rf).sum((1, 2))
 
 
-def _damped_cholesky_solve(H: Tensor, lam: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
-    """Solve (H + diag(lam_d)) x = b for every splat: H [n, d, d] symmetric, lam [n, d] added to the
-    diagonal, b [n, d] -> x [n, d], ok [n] (every Cholesky pivot positive; NaN -> not ok).
-
-    Hand-written Cholesky, component-major with the splats innermost ([d, d, n]): each of the
-    ~3d ops is one long vector loop (LAPACK's batched 8x8 calls cost more per splat on CPU)."""
-    n, d = b.shape
-    A = H.permute(1, 2, 0).contiguous()  # [d, d, n]
-    A.diagonal(dim1=0, dim2=1).add_(lam)  # diagonal view [n, d]
-    L = torch.zeros_like(A)  # lower triangle, L[i, j] for i >= j
-    inv = torch.empty(d, n, dtype=A.dtype, device=A.device)  # 1 / L[j, j]
-    ok = torch.ones(n, dtype=torch.bool, device=A.device)
-    for j in range(d):
-        col = A[j:, j]  # [d-j, n]
-        if j:
-            col = col - (L[j:, :j] * L[j, :j]).sum(1)
-        piv = col[0]
-        ok &= piv > 0
-        inv[j] = torch.rsqrt(piv.clamp_min(1e-300))
-        L[j:, j] = col * inv[j]
-    bt = b.T  # [d, n]
-    y = torch.empty(d, n, dtype=A.dtype, device=A.device)
-    for i in range(d):  # L y = b
-        yi = bt[i] - (L[i, :i] * y[:i]).sum(0) if i else bt[i]
-        y[i] = yi * inv[i]
-    x = torch.empty_like(y)
-    for i in reversed(range(d)):  # Lᵀ x = y
-        xi = y[i] - (L[i + 1:, i] * x[i + 1:]).sum(0) if i < d - 1 else y[i]
-        x[i] = xi * inv[i]
-    return x.T, ok
-
-
 def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, active: Tensor, cfg: TriangulationConfig):
     """Damped Gauss–Newton with a per-splat accept/reject and lambda. Splats that have converged
     leave the working set, so late iterations only pay for the stragglers.
@@ -373,6 +341,7 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
     lam = torch.full_like(cost, cfg.damping)
     act = ~(cost < cfg.cost_tol)
     conv = ~act
+    eye8 = torch.eye(8, dtype=_F, device=dev)
 
     def write_back():
         mu[idx], R[idx], log_s[idx], converged[idx] = w_mu, w_R, w_ls, conv
@@ -384,9 +353,10 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
             break
         diag = torch.diagonal(H, dim1=-2, dim2=-1)
         diag = torch.maximum(diag, 1e-9 * diag.amax(-1, keepdim=True) + 1e-300)  # no zero rows (isotropic splats)
-        step, chol_ok = _damped_cholesky_solve(H, lam[:, None] * diag, -g)  # rows not act: ignored
-        step = step * cfg.step_size  # [n, 8]
-        solved = act & chol_ok & torch.isfinite(step).all(-1)
+        Hd = torch.where(act[:, None, None], H + lam[:, None, None] * torch.diag_embed(diag), eye8)
+        L, info = torch.linalg.cholesky_ex(Hd)
+        step = torch.cholesky_solve(-g[..., None], L)[..., 0] * cfg.step_size  # [n, 8]
+        solved = act & (info == 0) & torch.isfinite(step).all(-1)
         step = torch.where(solved[:, None], step, torch.zeros_like(step))
         # near the Gauss–Newton regime, a predicted gain below ftol means converged: skip the trial
         flat = solved & (lam <= cfg.damping) & (-(g * step).sum(-1) <= cfg.ftol * cost)

@@ -358,21 +358,3 @@ def test_residual_jacobian_matches_finite_differences():
             fd = (rs[0] - rs[1]) / (2 * h)
             # log-scale columns ignore ε's (tiny) dependence on the largest scale
             torch.testing.assert_close(J[..., p], fd, atol=1e-6 * fd.abs().max() + 1e-9, rtol=1e-4)
-
-
-def test_damped_cholesky_solve_matches_linalg_and_flags_indefinite():
-    from g2sr_core.triangulate import _damped_cholesky_solve
-
-    g = torch.Generator().manual_seed(3)
-    J = torch.randn(64, 8, 10, dtype=torch.float64, generator=g)
-    H = J @ J.transpose(1, 2)
-    lam = 1e-3 * torch.rand(64, 8, dtype=torch.float64, generator=g)
-    b = torch.randn(64, 8, dtype=torch.float64, generator=g)
-    H[5] = -torch.eye(8, dtype=torch.float64)  # indefinite
-    H[7, 2, 2] = float("nan")
-    x, ok = _damped_cholesky_solve(H, lam, b)
-    good = torch.ones(64, dtype=torch.bool)
-    good[[5, 7]] = False
-    assert torch.equal(ok, good)
-    ref = torch.linalg.solve(H[good] + torch.diag_embed(lam[good]), b[good])
-    assert torch.allclose(x[good], ref, rtol=1e-10, atol=1e-12)
