@@ -39,7 +39,7 @@ g2sr:
     splats_per_block: 4           # detector splats per block T
     flow_preset: medium           # OpenCV DIS optical-flow preset: ultrafast | fast | medium
     fb_threshold_px: 3.0          # forward-backward flow check: tracks returning farther than this are rejected
-    three_view_mode: joint        # window_size 3 only: joint (reference tracked into both) | pairs ((1,2) + (2,3))
+    three_view_mode: pairs        # window_size 3 only: pairs ((1,2) + (2,3), measured better) | joint (reference tracked into both)
     device: cpu                   # [restart] cpu | cuda | cuda:N
 
     # ---------------------------------------------------------------- outputs and memory bounds

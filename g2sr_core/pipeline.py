@@ -31,7 +31,9 @@ class ReconstructorConfig:
     flow_preset: str = "medium"  # OpenCV DIS preset
     fb_threshold_px: float = 3.0  # forward-backward check
     min_splat_opacity: float = 0.05  # near-transparent detections are not worth triangulating
-    three_view_mode: str = "joint"  # "joint": ref tracked into both views; "pairs": (0,1) + (1,2) concatenated
+    # "pairs": (0,1) + (1,2) concatenated (the paper; better AbsRel, delta and coverage on 7-Scenes, README);
+    # "joint": the reference tracked into both other views, one 3-observation triangulation per splat
+    three_view_mode: str = "pairs"
     device: str = "cpu"
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
 

@@ -41,7 +41,7 @@ def machine_description(device: str) -> str:
 
 
 def run_bench(bag: Path, views: int, width: int, height: int, device: str, windows: int, warmup: int, gap: int,
-              detector: str = "learned", three_view_mode: str = "joint") -> dict:
+              detector: str = "learned", three_view_mode: str = ReconstructorConfig.three_view_mode) -> dict:
     opts = ReplayOptions(bag=bag, out=Path("."), views=views, width=width, height=height, device=device, progress=False)
     frames = FrameLoader(opts).load()
     plan = plan_windows(len(frames), views, gap)

@@ -54,7 +54,7 @@ class NodeConfig:
     splats_per_block: int = 4
     flow_preset: str = "medium"
     fb_threshold_px: float = 3.0
-    three_view_mode: str = "joint"
+    three_view_mode: str = "pairs"
     device: str = "cpu"
     # outputs
     publish_depth: bool = True
