@@ -27,11 +27,7 @@ from g2sr_core.profiling import PeakMemory
 from g2sr_core.render import render_surfels
 from g2sr_core.tsdf import TsdfConfig, TsdfMap
 from g2sr_ros.demo import DEMO_BAG, ensure_demo_bag
-from g2sr_ros.replay import FrameLoader, ReplayOptions, plan_windows
-
-
-def _median(xs: list[float]) -> float:
-    return float(np.median(xs)) if xs else float("nan")
+from g2sr_ros.replay import FrameLoader, ReplayOptions, _median, plan_windows
 
 
 def machine_description(device: str) -> str:

@@ -20,6 +20,7 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+import open3d as o3d
 import torch
 from tqdm import tqdm
 
@@ -345,10 +346,8 @@ def run_replay(opts: ReplayOptions) -> dict:
         summary = replay.summary(len(frames), len(windows), loader.drops)
         if replay.map_parts:
             write_splat_ply(out / "splats.ply", Surfels.cat(replay.map_parts))
-            mesh = tsdf.extract_mesh()
-            import open3d as o3d
-
-            o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
+            if not o3d.io.write_triangle_mesh(str(out / "mesh.ply"), tsdf.extract_mesh()):
+                tqdm.write(f"could not write {out / 'mesh.ply'}")
             if writer is not None and frames:
                 blocks = tsdf.mesh_blocks()
                 stamp = frames[-1].stamp_ns
