@@ -39,6 +39,7 @@ g2sr:
     splats_per_block: 4           # detector splats per block T
     flow_preset: medium           # OpenCV DIS optical-flow preset: ultrafast | fast | medium
     fb_threshold_px: 3.0          # forward-backward flow check: tracks returning farther than this are rejected
+    border_margin_px: 8.0         # tracks with a sigma point this close to an image border are rejected (DIS flow is biased there)
     three_view_mode: pairs        # window_size 3 only: pairs ((1,2) + (2,3), measured better) | joint (reference tracked into both)
     device: cpu                   # [restart] cpu | cuda | cuda:N
 

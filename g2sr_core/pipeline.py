@@ -13,7 +13,7 @@ from torch import Tensor
 from g2sr_core.detect import DetectorConfig, build_detector
 from g2sr_core.flow import FlowConfig, build_flow, flow_forward_backward
 from g2sr_core.image import fit_to_multiple, to_rgb_float
-from g2sr_core.track import track_splats
+from g2sr_core.track import BORDER_MARGIN_PX, track_splats
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
 from g2sr_core.types import Camera, Splats2D, Surfels
 
@@ -30,6 +30,7 @@ class ReconstructorConfig:
     splats_per_block: int = 4  # T
     flow_preset: str = "medium"  # OpenCV DIS preset
     fb_threshold_px: float = 3.0  # forward-backward check
+    border_margin_px: float = BORDER_MARGIN_PX  # sigma points closer to an image border: DIS flow unreliable there
     min_splat_opacity: float = 0.05  # near-transparent detections are not worth triangulating
     # "pairs": (0,1) + (1,2) concatenated (the paper; better AbsRel, delta and coverage on 7-Scenes, README);
     # "joint": the reference tracked into both other views, one 3-observation triangulation per splat
@@ -46,6 +47,8 @@ class ReconstructorConfig:
             raise ValueError(f"three_view_mode must be one of {THREE_VIEW_MODES}, got {self.three_view_mode!r}")
         if self.fb_threshold_px <= 0:
             raise ValueError(f"fb_threshold_px must be > 0, got {self.fb_threshold_px}")
+        if self.border_margin_px < 0:
+            raise ValueError(f"border_margin_px must be >= 0, got {self.border_margin_px}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device {self.device!r} requested but CUDA is not available")
 
@@ -143,7 +146,8 @@ class Reconstructor:
                     for k in others:
                         flows[(ref_i, k)] = flow_forward_backward(self.flow, imgs[ref_i], imgs[k])
                 with timer("track"):
-                    tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px) for k in others]
+                    tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px,
+                                           border_margin_px=self.config.border_margin_px) for k in others]
                     n_trk += int(torch.stack([t.valid for t in tracks]).any(0).sum())
                 with timer("triangulate"):
                     surfels = self._triangulate_tracks([cams[ref_i]] + [cams[k] for k in others], ref, tracks)

@@ -2,6 +2,15 @@
 
 Each reference splat is carried into the other view by the flow at its centre; its shape by the
 least-squares affine map of five sigma points, so a tracked covariance is ``A S2 Aᵀ``.
+
+Dense flow is biased within about a patch of an image border: there its patches are matched against
+replicated pixels, and the smoothness term has a free (zero normal derivative) boundary that flattens
+the flow's gradient. On rendered homography pairs the median affine error of DIS tracks within 16 px
+of either image's border is 4-18x the interior one (padding the images before DIS does not remove
+it, and made real-pair affines ~10 % worse). So tracks whose sigma points come within
+``border_margin_px`` of either border are rejected: at 8 px, 92/95 % of the kept splats of the test
+pairs are within 2 % / 0.3 px instead of 85/88 %, for 7-8 % fewer tracks. On a real 7-Scenes pair
+(small flow gradients, so little bias) it costs 6 % of the tracks and leaves their accuracy unchanged.
 """
 from __future__ import annotations
 
@@ -12,6 +21,10 @@ import torch
 from torch import Tensor
 
 from g2sr_core.types import Splats2D
+
+# Half the footprint of DIS "medium"'s patch (8 px at its finest scale, half resolution): a sigma point
+# this far inside has a whole patch around it. 0 keeps every sigma point that is inside the images.
+BORDER_MARGIN_PX = 8.0
 
 
 @dataclass
@@ -53,17 +66,21 @@ def _sample_uv(flow: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
     return torch.where(inside, out[0].view(u.shape), nan), torch.where(inside, out[1].view(u.shape), nan)
 
 
-def track_splats(splats: Splats2D, flow_fwd: Tensor, flow_bwd: Tensor, fb_threshold_px: float = 3.0) -> TrackResult:
+def track_splats(
+    splats: Splats2D, flow_fwd: Tensor, flow_bwd: Tensor, fb_threshold_px: float = 3.0, border_margin_px: float = BORDER_MARGIN_PX
+) -> TrackResult:
     """Track reference splats into the other view through flow_fwd [H, W, 2] (ref -> other).
 
     Invalid (never an exception) when: the forward-backward error at the tracked centre exceeds
-    ``fb_threshold_px``, any sigma point leaves either image, the covariance is not SPD, or any value
-    is non-finite. Invalid entries hold zeros.
+    ``fb_threshold_px``, any sigma point comes within ``border_margin_px`` of either image's border
+    (or leaves it), the covariance is not SPD, or any value is non-finite. Invalid entries hold zeros.
     """
     _check_flow(flow_fwd, "track_splats: flow_fwd")
     _check_flow(flow_bwd, "track_splats: flow_bwd")
     if flow_fwd.shape != flow_bwd.shape:
         raise ValueError(f"track_splats: flows differ in size: {tuple(flow_fwd.shape)} vs {tuple(flow_bwd.shape)}")
+    if not border_margin_px >= 0:
+        raise ValueError(f"track_splats: border_margin_px must be >= 0, got {border_margin_px}")
     H, W = flow_fwd.shape[:2]
     mu, S = splats.means, splats.covs  # [N, 2], [N, 2, 2]
     # Component-wise on [N] vectors (ops on [N, 2, 2] with 2-long inner loops are several times slower).
@@ -104,10 +121,13 @@ def track_splats(splats: Splats2D, flow_fwd: Tensor, flow_bwd: Tensor, fb_thresh
     bu, bv = _sample_uv(flow_bwd, mu1u, mu1v)  # [N]
     fb_err = torch.hypot(mu1u + bu - mu_u, mu1v + bv - mu_v)  # [N], NaN if the centre left the image
 
+    m = border_margin_px
+    inner = lambda u, v: ((u >= m) & (u <= W - 1 - m) & (v >= m) & (v <= H - 1 - m)).all(0)  # noqa: E731  [5, N] -> [N]
     valid = (
         ok
         & (det > 0)
-        & ((Wu >= 0) & (Wu <= W - 1) & (Wv >= 0) & (Wv <= H - 1)).all(0)
+        & inner(Pu, Pv)
+        & inner(Wu, Wv)
         & (fb_err <= fb_threshold_px)
         & torch.isfinite(A00 + A01 + A10 + A11)
         & torch.isfinite(S00 + S01 + S11)

@@ -11,7 +11,10 @@ since ``d_H² ≈ Δᵀ S̄⁻¹ Δ / 8 + ‖E‖²_F / 16`` near a match. Jacob
 ``Surfels.residual`` is the exact squared-Hellinger objective summed over the splat's valid views.
 
 Everything is batched over splats (and over the K ≤ 3 views); no Python loop touches splats.
-Work is in float64 and results come back in the dtype of ``means2d``.
+Input checks and the reported objective are float64; the solve runs in ``config.precision``
+(float32 by default: the solver streams [K, n]-sized temporaries through memory, and halving
+their size makes it ~1.45x faster on CPU at unchanged replay accuracy, README). Results come back
+in the dtype of ``means2d``.
 """
 from __future__ import annotations
 
@@ -26,7 +29,13 @@ from torch import Tensor
 from g2sr_core.geometry import SURFEL_EPS_RATIO, rotmat_to_quat, so3_exp
 from g2sr_core.types import Camera, Surfels
 
-_F = torch.float64
+_F64 = torch.float64
+PRECISIONS = {"float32": torch.float32, "float64": torch.float64}
+
+
+def _tiny(t: Tensor) -> float:
+    """Smallest positive normal number of t's dtype: a guard against 0/0 that stays non-zero in float32."""
+    return torch.finfo(t.dtype).tiny
 
 
 @dataclass
@@ -45,6 +54,7 @@ class TriangulationConfig:
     straggler_fraction: float = 0.005
     min_depth: float = 1e-6  # metres; a mean closer to (or behind) a valid camera plane is invalid
     min_cov_det_ratio: float = 1e-10  # det(S) / (tr(S)/2)² below this: singular covariance
+    precision: str = "float32"  # solver arithmetic, "float32" | "float64" (ill-conditioned, far-away scenes)
 
 
 @dataclass
@@ -105,17 +115,18 @@ def _inv2(A: Tensor) -> Tensor:
 
 
 def _normalize(v: Tensor) -> Tensor:
-    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(_tiny(v))
 
 
-def _camera_stack(cameras: Sequence[Camera], device) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Rigid inverses in float64 (better than a general 4x4 inverse): R_cw [K,3,3], t_cw [K,3],
-    f [K,2], c [K,2], centres [K,3]."""
-    Twc = torch.stack([cam.T_world_cam.to(device=device, dtype=_F) for cam in cameras])  # [K, 4, 4]
-    Ks = torch.stack([cam.K.to(device=device, dtype=_F) for cam in cameras])  # [K, 3, 3]
+def _camera_stack(cameras: Sequence[Camera], device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Rigid inverses formed in float64 (better than a general 4x4 inverse), returned in dtype:
+    R_cw [K,3,3], t_cw [K,3], f [K,2], c [K,2], centres [K,3]."""
+    Twc = torch.stack([cam.T_world_cam.to(device=device, dtype=_F64) for cam in cameras])  # [K, 4, 4]
+    Ks = torch.stack([cam.K.to(device=device, dtype=dtype) for cam in cameras])  # [K, 3, 3]
     Rcw = Twc[:, :3, :3].transpose(1, 2)
     centres = Twc[:, :3, 3]
     tcw = -(Rcw @ centres[..., None])[..., 0]
+    Rcw, tcw, centres = Rcw.to(dtype), tcw.to(dtype), centres.to(dtype)
     f = torch.stack([Ks[:, 0, 0], Ks[:, 1, 1]], -1)
     c = torch.stack([Ks[:, 0, 2], Ks[:, 1, 2]], -1)
     return Rcw, tcw, f, c, centres
@@ -136,7 +147,7 @@ def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> tuple[T
     rows = rows * w[..., None, None]
     H = torch.einsum("knri,knrj->nij", rows, rows)  # [N, 3, 3]
     g = -torch.einsum("knri,knr->ni", rows, rhs * w[..., None])  # [N, 3]
-    eye = torch.eye(3, dtype=_F, device=xn.device)
+    eye = torch.eye(3, dtype=xn.dtype, device=xn.device)
     H = torch.where(ok[:, None, None], H, eye)
     p, info = torch.linalg.solve_ex(H, g[..., None])
     p = p[..., 0]
@@ -148,7 +159,7 @@ def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[
     """World Jacobians of the projection at X [N, 3] for every view -> Jw [K, N, 2, 3], z [K, N]."""
     xc = torch.einsum("kij,nj->kni", Rcw, X) + tcw[:, None]  # [K, N, 3]
     z = xc[..., 2]
-    iz = 1.0 / torch.where(z.abs() < 1e-300, torch.full_like(z, 1e-300), z)
+    iz = 1.0 / torch.where(z.abs() < _tiny(z), torch.full_like(z, _tiny(z)), z)
     fx, fy = f[:, None, 0], f[:, None, 1]
     R = Rcw[:, None]  # [K, 1, 3, 3]
     row0 = fx[..., None] * iz[..., None] * (R[..., 0, :] - (xc[..., 0] * iz)[..., None] * R[..., 2, :])
@@ -191,7 +202,7 @@ def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tens
     B = J_ref @ torch.stack([t1, t2], -1)  # [N, 2, 2]
     dB = _det2(B)
     ok = dB.abs() > 1e-9 * (B * B).sum((-1, -2))  # grazing views make B singular
-    B = torch.where(ok[:, None, None], B, torch.eye(2, dtype=_F, device=n.device))
+    B = torch.where(ok[:, None, None], B, torch.eye(2, dtype=n.dtype, device=n.device))
     Bi = _inv2(B)
     C = Bi @ S_ref @ Bi.transpose(-1, -2)
     p, q, r = C[:, 0, 0], 0.5 * (C[:, 0, 1] + C[:, 1, 0]), C[:, 1, 1]
@@ -202,7 +213,7 @@ def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tens
     tu = cp * t1 + sp * t2
     tv = -sp * t1 + cp * t2  # = n x t_u, so [t_u t_v n] is a rotation
     R = torch.stack([tu, tv, n], -1)
-    lam1 = lam1.clamp_min(1e-300)
+    lam1 = lam1.clamp_min(_tiny(lam1))
     log_s = 0.5 * torch.log(torch.stack([lam1, lam2.clamp_min(1e-12 * lam1)], -1))
     ok = ok & torch.isfinite(log_s).all(-1)
     return R, torch.where(ok[:, None], log_s, torch.zeros_like(log_s)), ok
@@ -210,9 +221,9 @@ def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tens
 
 def _whitening(S: Tensor) -> Tensor:
     """Closed-form W = L⁻¹ with S = L Lᵀ: S [..., 2, 2] (positive definite) -> (w00, w10, w11) [..., 3]."""
-    l00 = S[..., 0, 0].clamp_min(1e-300).sqrt()
+    l00 = S[..., 0, 0].clamp_min(_tiny(S)).sqrt()
     l10 = S[..., 1, 0] / l00
-    l11 = (S[..., 1, 1] - l10 * l10).clamp_min(1e-300).sqrt()
+    l11 = (S[..., 1, 1] - l10 * l10).clamp_min(_tiny(S)).sqrt()
     return torch.stack([1 / l00, -l10 / (l00 * l11), 1 / l11], -1)
 
 
@@ -241,7 +252,7 @@ def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True)
     RcwA = Rcw.transpose(0, 1).reshape(3 * K, 3)  # [(i, k), j]
     xc = (RcwA @ mu.T).view(3, K, n) + v.tcw[0].T[:, :, None]  # [3, K, n] camera-frame mean
     z = xc[2]
-    iz = 1.0 / torch.where(z.abs() < 1e-300, torch.full_like(z, 1e-300), z)
+    iz = 1.0 / torch.where(z.abs() < _tiny(z), torch.full_like(z, _tiny(z)), z)
     xi, yi = xc[0] * iz, xc[1] * iz  # [K, n]
     fx, fy = v.f[0, :, 0, None], v.f[0, :, 1, None]  # [K, 1]
     u_hat, v_hat = fx * xi + v.c[0, :, 0, None], fy * yi + v.c[0, :, 1, None]  # [K, n]
@@ -269,7 +280,7 @@ def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True)
         return r, None, z_out, uv, S_hat
 
     # Jr built component-major ([5 (row), 8 (col), K, n], written in place), then one transpose.
-    JT = torch.empty(5, 8, K, n, dtype=_F, device=mu.device)
+    JT = torch.empty(5, 8, K, n, dtype=mu.dtype, device=mu.device)
     Rc = Rcw.permute(1, 2, 0)[..., None]  # [3 (i), 3 (j), K, 1]: Rc[i, j] = R_cw[k, i, j]
     # mean rows: W J R_cw / √8
     J0 = a * (Rc[0] - xi * Rc[2])  # [3 (j), K, n]
@@ -332,16 +343,18 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
     N, K = views.m.shape[:2]
     mu, R, log_s = mu.clone(), R.clone(), log_s.clone()
     converged = torch.zeros_like(active)
-    z, uv, S_hat = (torch.zeros(N, K, *d, dtype=_F, device=dev) for d in ((), (2,), (3,)))
+    z, uv, S_hat = (torch.zeros(N, K, *d, dtype=mu.dtype, device=dev) for d in ((), (2,), (3,)))
     idx = active.nonzero()[:, 0]
     v = views.take(idx)
     w_mu, w_R, w_ls = mu[idx], R[idx], log_s[idx]
     r, Jr, w_z, w_uv, w_Sh = _evaluate(v, w_mu, w_R, w_ls)
     H, g, cost = _normal_equations(r, Jr)
     lam = torch.full_like(cost, cfg.damping)
-    act = ~(cost < cfg.cost_tol)
+    # below ~1e3 ulp² the surrogate cost is rounding noise (float32: ~1e-11): trial steps would only chase it
+    cost_tol = max(cfg.cost_tol, 1e3 * torch.finfo(mu.dtype).eps ** 2)
+    act = ~(cost < cost_tol)
     conv = ~act
-    eye8 = torch.eye(8, dtype=_F, device=dev)
+    eye8 = torch.eye(8, dtype=mu.dtype, device=dev)
 
     def write_back():
         mu[idx], R[idx], log_s[idx], converged[idx] = w_mu, w_R, w_ls, conv
@@ -352,7 +365,7 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
         if not bool(act.any()):
             break
         diag = torch.diagonal(H, dim1=-2, dim2=-1)
-        diag = torch.maximum(diag, 1e-9 * diag.amax(-1, keepdim=True) + 1e-300)  # no zero rows (isotropic splats)
+        diag = torch.maximum(diag, 1e-9 * diag.amax(-1, keepdim=True) + _tiny(diag))  # no zero rows (isotropic splats)
         Hd = torch.where(act[:, None, None], H + lam[:, None, None] * torch.diag_embed(diag), eye8)
         L, info = torch.linalg.cholesky_ex(Hd)
         step = torch.cholesky_solve(-g[..., None], L)[..., 0] * cfg.step_size  # [n, 8]
@@ -383,7 +396,7 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
         w_z, w_uv, w_Sh = torch.where(a1, z_t, w_z), torch.where(a2, uv_t, w_uv), torch.where(a2, Sh_t, w_Sh)
         H, g, cost = torch.where(a2, H_t, H), torch.where(a1, g_t, g), torch.where(accept, cost_t, cost)
         lam = torch.where(accept, (lam * (1 / 3)).clamp_min(1e-12), lam * 8)
-        done = act & (small | (cost < cfg.cost_tol) | (lam > cfg.max_damping))
+        done = act & (small | (cost < cost_tol) | (lam > cfg.max_damping))
         conv, act = conv | done, act & ~done
     write_back()
     return mu, R, log_s, converged, z, uv, S_hat
@@ -421,14 +434,17 @@ def triangulate_surfels(
     Raises ValueError only for inconsistent shapes or K not in {2, 3}.
     """
     _check_shapes(cameras, means2d, covs2d, affines, valid, colors, opacities)
+    if config.precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {config.precision!r}")
+    dt = PRECISIONS[config.precision]
     K, N = means2d.shape[:2]
     dev, out_dtype = means2d.device, means2d.dtype if means2d.is_floating_point() else torch.float32
-    eye2 = torch.eye(2, dtype=_F, device=dev)
+    eye2 = torch.eye(2, dtype=_F64, device=dev)
 
     # ---- input validity; sanitise unused views so no NaN can leak into the batch -------------
-    m = means2d.to(_F)
-    S = covs2d.to(_F)
-    A = affines.to(dev, _F)
+    m = means2d.to(_F64)
+    S = covs2d.to(_F64)
+    A = affines.to(dev, _F64)
     vis = valid.to(dev, torch.bool)
     finite = torch.isfinite(m).all(-1) & torch.isfinite(S).flatten(2).all(-1) & torch.isfinite(A).flatten(2).all(-1)
     S = 0.5 * (S + S.transpose(-1, -2))
@@ -444,9 +460,10 @@ def triangulate_surfels(
     A = torch.where(vis[..., None, None], A, eye2)
     ok &= vis.sum(0) >= 2
     vis = vis & ok
-    w = vis.to(_F)  # [K, N]
+    m, S, A = m.to(dt), S.to(dt), A.to(dt)  # checked in float64; solved in the configured precision
+    w = vis.to(dt)  # [K, N]
 
-    Rcw, tcw, f, c, centres = _camera_stack(cameras, dev)
+    Rcw, tcw, f, c, centres = _camera_stack(cameras, dev, dt)
 
     # ---- observed rays: near-parallel rays (incl. zero baseline with equal pixels) are ill-posed
     xn = (m - c[:, None]) / f[:, None]  # [K, N, 2] normalised coordinates
@@ -487,7 +504,7 @@ def triangulate_surfels(
     mu, R, log_s, converged, z, uv, S_hat = _levenberg_marquardt(views, mu, R, log_s, ok, config)
 
     # ---- exact objective and final validity ----------------------------------------------------
-    objective = (_hellinger2(uv, S_hat, views.m, views.S) * views.used).sum(1)  # [N]
+    objective = (_hellinger2(*(t.to(_F64) for t in (uv, S_hat, views.m, views.S))) * views.used).sum(1)  # [N]
     z = z.T
     point_rays = _normalize(mu[None] - centres[:, None])  # [K, N, 3]
     valid_out = (
@@ -514,8 +531,8 @@ def triangulate_surfels(
         means=full(mu),
         quats=quats,
         scales=full(scales),
-        colors=full(colors.to(dev, _F)[sel]),
-        opacities=full(opacities.to(dev, _F)[sel]),
+        colors=full(colors.to(dev, _F64)[sel]),
+        opacities=full(opacities.to(dev, _F64)[sel]),
         valid=full(valid_out),
         residual=full(objective),
     )

@@ -17,7 +17,11 @@ size when the two differ.
 
 Depth not registered to colour (Kinect v1, e.g. the 7-Scenes data): give the colour camera with
 --intrinsics and the depth camera with --depth-intrinsics; the depth image is resampled into the
-colour camera (same optical centre assumed: the few-cm colour-depth offset is ignored).
+colour camera. Without --depth-extrinsic both cameras are assumed to share one optical centre. With
+--depth-extrinsic (the colour-from-depth rigid transform, X_colour = R X_depth + t) the source poses
+are taken as the depth camera's: depth is forward-projected into the colour camera (nearest, z-buffer)
+and the pose written is the colour optical frame's, T_world_colour = T_world_depth T_colour_depth^-1.
+--distortion undistorts the colour images to the pinhole --intrinsics model (OpenCV k1,k2,p1,p2[,k3]).
 """
 from __future__ import annotations
 
@@ -66,6 +70,8 @@ class Source:
     depth_invalid: tuple[int, ...]
     fps: float
     depth_K: Optional[np.ndarray] = None  # [3, 3] depth camera, when it differs from the colour camera
+    T_color_depth: Optional[np.ndarray] = None  # [4, 4] colour-from-depth; poses are then the depth camera's
+    distortion: Optional[np.ndarray] = None  # [4|5] OpenCV k1,k2,p1,p2[,k3] of the colour camera
 
 
 def register_depth(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -78,6 +84,45 @@ def register_depth(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarray, wi
     colour_to_depth = np.array([[sx, 0.0, depth_K[0, 2] - sx * color_K[0, 2]], [0.0, sy, depth_K[1, 2] - sy * color_K[1, 2]]])
     return cv2.warpAffine(raw, colour_to_depth, (width, height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def register_depth_rigid(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarray, T_color_depth: np.ndarray,
+                         width: int, height: int, depth_scale: float, invalid: Sequence[int]) -> np.ndarray:
+    """Forward-project a depth image into a colour camera offset by ``T_color_depth``: [h, w] -> [height, width].
+
+    Every valid depth pixel is back-projected with ``depth_K``, moved into the colour frame and written
+    (nearest pixel, nearest surface wins) with its colour-frame z in the same raw units; 0 = no depth.
+    Single empty pixels with at least 5 of 8 filled neighbours (the sampling pattern when the colour
+    camera sees finer than the depth camera) take the nearest neighbouring surface; disocclusions stay empty.
+    """
+    v, u = np.nonzero(~np.isin(raw, tuple(invalid)) & (raw > 0))
+    z = raw[v, u].astype(np.float64) / depth_scale
+    X = np.stack([(u - depth_K[0, 2]) / depth_K[0, 0] * z, (v - depth_K[1, 2]) / depth_K[1, 1] * z, z], 1)
+    X = X @ T_color_depth[:3, :3].T + T_color_depth[:3, 3]
+    zc = X[:, 2]
+    front = zc > 1e-6
+    X, zc = X[front], zc[front]
+    uc = np.rint(color_K[0, 0] * X[:, 0] / zc + color_K[0, 2]).astype(np.int64)
+    vc = np.rint(color_K[1, 1] * X[:, 1] / zc + color_K[1, 2]).astype(np.int64)
+    inside = (uc >= 0) & (uc < width) & (vc >= 0) & (vc < height)
+    zbuf = np.full(height * width, np.inf)
+    np.minimum.at(zbuf, vc[inside] * width + uc[inside], zc[inside])
+    zbuf = zbuf.reshape(height, width)
+    empty = ~np.isfinite(zbuf)
+    padded = np.pad(zbuf, 1, constant_values=np.inf)
+    neighbours = np.stack([padded[1 + dy:1 + dy + height, 1 + dx:1 + dx + width]
+                           for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+    fill = empty & (np.isfinite(neighbours).sum(0) >= 5)
+    zbuf[fill] = neighbours.min(0)[fill]
+    out = np.rint(np.where(np.isfinite(zbuf), zbuf, 0.0) * depth_scale)
+    return np.clip(out, 0, np.iinfo(np.uint16).max).astype(np.uint16)
+
+
+def undistort_color(rgb: np.ndarray, K: np.ndarray, distortion: np.ndarray) -> np.ndarray:
+    """Resample a colour image taken through OpenCV distortion ``distortion`` into the pinhole camera ``K``."""
+    h, w = rgb.shape[:2]
+    mx, my = cv2.initUndistortRectifyMap(K, distortion, None, K, (w, h), cv2.CV_32FC1)
+    return cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def _K_from_values(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -180,18 +225,27 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
             problems["skipped: missing or unreadable image"] += 1
             continue
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        if src.distortion is not None:
+            rgb = undistort_color(rgb, src.K, src.distortion)
         depth = None
         raw = cv2.imread(str(spec.depth), cv2.IMREAD_UNCHANGED) if spec.depth is not None else None
         if raw is not None and raw.ndim == 2 and raw.dtype == np.uint16:
-            if src.depth_K is not None:
+            invalid = src.depth_invalid
+            if src.T_color_depth is not None:
+                depth_K = src.depth_K if src.depth_K is not None else src.K
+                raw = register_depth_rigid(raw, depth_K, src.K, src.T_color_depth, rgb.shape[1], rgb.shape[0],
+                                           src.depth_scale, src.depth_invalid)
+                invalid = (*invalid, 0)  # 0 = nothing projected there
+            elif src.depth_K is not None:
                 raw = register_depth(raw, src.depth_K, src.K, rgb.shape[1], rgb.shape[0])
             elif raw.shape != rgb.shape[:2]:
                 raw = cv2.resize(raw, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
             depth = raw.astype(np.float32) / np.float32(src.depth_scale)
-            depth[np.isin(raw, src.depth_invalid)] = np.nan
+            depth[np.isin(raw, invalid)] = np.nan
         else:
             problems["kept without depth"] += 1
-        yield BagFrame(rgb, depth, src.K, spec.T_world_cam, t0_ns + int(round(i * 1e9 / fps)))
+        T = spec.T_world_cam if src.T_color_depth is None else spec.T_world_cam @ np.linalg.inv(src.T_color_depth)
+        yield BagFrame(rgb, depth, src.K, T, t0_ns + int(round(i * 1e9 / fps)))
 
 
 def _intrinsics_arg(text: str) -> tuple[float, float, float, float]:
@@ -202,6 +256,30 @@ def _intrinsics_arg(text: str) -> tuple[float, float, float, float]:
     if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
         raise argparse.ArgumentTypeError(f"--intrinsics wants fx,fy,cx,cy with positive focal lengths, got {text!r}")
     return vals  # type: ignore[return-value]
+
+
+def _floats_arg(text: str, name: str, counts: tuple[int, ...], what: str) -> np.ndarray:
+    try:
+        vals = np.array([float(v) for v in text.split(",")], dtype=np.float64)
+    except ValueError:
+        vals = np.zeros(0)
+    if vals.size not in counts or not np.all(np.isfinite(vals)):
+        raise argparse.ArgumentTypeError(f"{name} wants {what}, got {text!r}")
+    return vals
+
+
+def _distortion_arg(text: str) -> np.ndarray:
+    return _floats_arg(text, "--distortion", (4, 5), "k1,k2,p1,p2 or k1,k2,p1,p2,k3 (OpenCV model)")
+
+
+def _extrinsic_arg(text: str) -> np.ndarray:
+    """tx,ty,tz[,rx,ry,rz] (metres; rotation vector in radians) -> [4, 4] colour-from-depth."""
+    vals = _floats_arg(text, "--depth-extrinsic", (3, 6), "tx,ty,tz or tx,ty,tz,rx,ry,rz (metres, radians)")
+    T = np.eye(4)
+    T[:3, 3] = vals[:3]
+    if vals.size == 6:
+        T[:3, :3] = cv2.Rodrigues(vals[3:].reshape(3, 1))[0]
+    return T
 
 
 def _positive_int(text: str) -> int:
@@ -228,6 +306,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="colour camera fx,fy,cx,cy (default: intrinsics.txt, or the TUM calibration)")
     p.add_argument("--depth-intrinsics", type=_intrinsics_arg, default=None,
                    help="depth camera fx,fy,cx,cy when depth is not registered to colour (it is resampled into the colour camera)")
+    p.add_argument("--depth-extrinsic", type=_extrinsic_arg, default=None, metavar="TX,TY,TZ[,RX,RY,RZ]",
+                   help="colour-from-depth transform (X_colour = R X_depth + t; metres, rotation vector in radians): the source "
+                        "poses are the depth camera's, depth is projected into the colour camera and the colour camera's pose "
+                        "is written (depth camera defaults to the colour intrinsics without --depth-intrinsics)")
+    p.add_argument("--distortion", type=_distortion_arg, default=None, metavar="K1,K2,P1,P2[,K3]",
+                   help="colour lens distortion (OpenCV model): colour images are undistorted to the pinhole --intrinsics camera")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
     return p
 
@@ -243,6 +327,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             src.K = _K_from_values(*a.intrinsics)
         if a.depth_intrinsics is not None:
             src.depth_K = _K_from_values(*a.depth_intrinsics)
+        src.T_color_depth, src.distortion = a.depth_extrinsic, a.distortion
         specs = src.frames[:: a.stride][: a.max_frames]
         fps = a.fps if a.fps is not None else src.fps / a.stride
         if not fps > 0:

@@ -54,6 +54,7 @@ class NodeConfig:
     splats_per_block: int = 4
     flow_preset: str = "medium"
     fb_threshold_px: float = 3.0
+    border_margin_px: float = 8.0
     three_view_mode: str = "pairs"
     device: str = "cpu"
     # outputs
@@ -102,7 +103,7 @@ class NodeConfig:
                  "map_period_s", "mesh_period_s", "mesh_block_size_m", "tsdf_voxel_size_m", "tsdf_sdf_trunc_m", "tsdf_max_depth_m",
                  "diagnostics_period_s")
         positive("sync_slop_s", "pose_tolerance_s", "keyframe_min_translation_m", "keyframe_min_rotation_deg",
-                 "tsdf_clear_radius_m", allow_zero=True)
+                 "tsdf_clear_radius_m", "border_margin_px", allow_zero=True)
         if self.keyframe_min_translation_m == 0 and self.keyframe_min_rotation_deg == 0:
             e.append("keyframe_min_translation_m and keyframe_min_rotation_deg cannot both be 0")
         for n, lo in (("input_qos_depth", 1), ("queue_size", 1), ("block_size", 2), ("splats_per_block", 1),
@@ -157,6 +158,7 @@ class NodeConfig:
             splats_per_block=self.splats_per_block,
             flow_preset=self.flow_preset,
             fb_threshold_px=self.fb_threshold_px,
+            border_margin_px=self.border_margin_px,
             three_view_mode=self.three_view_mode,
             device=self.device,
         )
@@ -173,7 +175,7 @@ class NodeConfig:
 
 
 RECONSTRUCTOR_FIELDS = frozenset({"detector", "weights_path", "block_size", "splats_per_block", "flow_preset",
-                                  "fb_threshold_px", "three_view_mode", "device"})
+                                  "fb_threshold_px", "border_margin_px", "three_view_mode", "device"})
 TSDF_FIELDS = frozenset({"tsdf_voxel_size_m", "tsdf_sdf_trunc_m", "tsdf_max_depth_m", "tsdf_clear_radius_m"})
 
 

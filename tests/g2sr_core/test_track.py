@@ -9,7 +9,7 @@ import torch
 
 from g2sr_core.flow import FlowConfig, build_flow, flow_forward_backward
 from g2sr_core.image import to_rgb_float
-from g2sr_core.track import sample_flow, track_splats
+from g2sr_core.track import BORDER_MARGIN_PX, sample_flow, track_splats
 from g2sr_core.types import Splats2D
 
 W, H = 512, 384
@@ -78,20 +78,37 @@ def test_affine_flow_is_recovered_exactly():
     assert torch.equal(res.splats.colors, sp.colors) and torch.equal(res.splats.opacities, sp.opacities)
 
 
+def _shift_flows(du: float) -> tuple[torch.Tensor, torch.Tensor]:
+    fwd, bwd = torch.zeros(60, 80, 2), torch.zeros(60, 80, 2)
+    fwd[..., 0], bwd[..., 0] = du, -du
+    return fwd, bwd
+
+
 def test_sigma_points_leaving_either_image_are_invalid():
     zero = torch.zeros(60, 80, 2)
     # Centre inside but a 3-px-std splat 2 px from the border: its sigma points leave the reference image.
     sp = _splats(np.array([[2.0, 30.0], [40.0, 30.0], [40.0, 57.0]]), np.full(3, 3.0), np.full(3, 3.0), np.zeros(3))
-    res = track_splats(sp, zero, zero)
+    res = track_splats(sp, zero, zero, border_margin_px=0.0)
     assert res.valid.tolist() == [False, True, False]
     # A constant shift pushes the splat's sigma points, not its centre, past the other image's edge.
-    shift = torch.zeros(60, 80, 2)
-    shift[..., 0] = 35.0
-    back = torch.zeros(60, 80, 2)
-    back[..., 0] = -35.0
     sp2 = _splats(np.array([[40.0, 30.0], [20.0, 30.0]]), np.full(2, 3.0), np.full(2, 3.0), np.zeros(2))
-    res2 = track_splats(sp2, shift, back)
+    res2 = track_splats(sp2, *_shift_flows(35.0), border_margin_px=0.0)
     assert res2.valid.tolist() == [False, True]  # 40 + 35 + 3√2 > 79
+
+
+def test_border_margin_rejects_sigma_points_near_either_border():
+    assert BORDER_MARGIN_PX == 8.0
+    zero = torch.zeros(60, 80, 2)
+    # 2-px std: sigma points 2√2 ≈ 2.83 px from the centre; centre u = 12 keeps them 9.2 px inside, u = 10 only 7.2.
+    sp = _splats(np.array([[12.0, 30.0], [10.0, 30.0], [40.0, 12.0], [40.0, 49.0]]), np.full(4, 2.0), np.full(4, 2.0), np.zeros(4))
+    assert track_splats(sp, zero, zero).valid.tolist() == [True, False, True, False]  # 49 + 2.83 > 59 - 8
+    assert track_splats(sp, zero, zero, border_margin_px=0.0).valid.all()
+    # In the other image: shifted by 30 px, a centre at u = 40 lands at 70 and its sigma points at 72.8 > 79 - 8.
+    sp2 = _splats(np.array([[40.0, 30.0], [38.0, 30.0]]), np.full(2, 2.0), np.full(2, 2.0), np.zeros(2))
+    assert track_splats(sp2, *_shift_flows(30.0)).valid.tolist() == [False, True]
+    assert track_splats(sp2, *_shift_flows(30.0), border_margin_px=0.0).valid.all()
+    with pytest.raises(ValueError, match="border_margin_px"):
+        track_splats(sp, zero, zero, border_margin_px=-1.0)
 
 
 def test_forward_backward_threshold():
@@ -202,11 +219,12 @@ def test_homography_pair_affines_and_centres(seed, deg, scale, shift, persp):
     rel_a = np.linalg.norm(A - J[v], axis=(1, 2)) / np.linalg.norm(J[v], axis=(1, 2))
     err_t = np.linalg.norm(res.splats.means.numpy()[v] - x1[v], axis=1)
     good = (rel_a < 0.02) & (err_t < 0.3)
-    # DIS is weakest within a patch (~16 px) of an image edge: the strict bound holds away from it,
-    # a looser one everywhere (measured: 0.95/0.97 inside, 0.85/0.88 overall for these two pairs).
+    # Issue #3: >= 90 % of kept splats within 2 % / 0.3 px. DIS is biased within about a patch of an
+    # image border; the tracker's border margin drops those tracks (measured 0.92/0.95 for these two
+    # pairs; 0.85/0.88 without the margin), and well inside both images 0.95/0.97.
+    assert good.mean() >= 0.90, f"only {good.mean():.3f} of {v.sum()} kept splats within 2 % / 0.3 px"
     inner = deep_by(sp.means.numpy(), x1, 16)[v]
     assert good[inner].mean() >= 0.93, f"only {good[inner].mean():.3f} of {inner.sum()} inner kept splats within 2 % / 0.3 px"
-    assert good.mean() >= 0.82, f"only {good.mean():.3f} of {v.sum()} kept splats within 2 % / 0.3 px"
     assert ((rel_a < 0.05) & (err_t < 1.0)).mean() >= 0.9  # few gross errors anywhere
     # Tracked covariance is the affine image of the reference one.
     Sv = sp.covs.numpy()[v]

@@ -123,9 +123,10 @@ def _assert_clean(out, N):
 
 @pytest.mark.parametrize("K", [2, 3])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_exact_observations_are_recovered(K, dtype):
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_exact_observations_are_recovered(K, dtype, precision):
     sc = make_scene(3000, K, seed=10 + K)
-    out = _run(sc, dtype)
+    out = _run(sc, dtype, TriangulationConfig(precision=precision))
     _assert_clean(out, 3000)
     assert out.means.dtype == dtype and out.valid.dtype == torch.bool
     e_mean, e_normal, e_scale = _errors(out, sc)
@@ -292,6 +293,8 @@ def test_bad_shapes_raise():
         triangulate_surfels(cams, args[0], args[1][:, :5], args[2], sc["valid"], sc["colors"], sc["opacities"])
     with pytest.raises(ValueError, match="opacities"):
         triangulate_surfels(cams, *args, sc["valid"], sc["colors"], sc["opacities"][:, None])
+    with pytest.raises(ValueError, match="precision"):
+        triangulate_surfels(cams, *args, sc["valid"], sc["colors"], sc["opacities"], TriangulationConfig(precision="float16"))
 
 
 def test_empty_input():
@@ -339,7 +342,7 @@ def test_residual_jacobian_matches_finite_differences():
         S = sc["covs2d"]
         m = noisy.transpose(0, 1).contiguous()
         S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1).transpose(0, 1).contiguous()
-        Rcw, tcw, f, c, _ = T._camera_stack(sc["cams"], "cpu")
+        Rcw, tcw, f, c, _ = T._camera_stack(sc["cams"], "cpu", F64)
         used = torch.ones(200, K, dtype=torch.bool)
         used[:50, 1] = False  # an unused view contributes nothing
         views = T._Views(Rcw[None], tcw[None], f[None], c[None], m, S3, T._whitening(S).transpose(0, 1).contiguous(), used)

@@ -43,6 +43,7 @@ def test_from_mapping_coerces_ints_for_doubles_but_not_strings():
         ({"T_pose_camera": [0, 0, 0, 1]}, "7 finite numbers"),
         ({"device": "tpu"}, "device must be"),
         ({"sync_timeout_s": float("nan")}, "sync_timeout_s must be > 0"),
+        ({"border_margin_px": -1.0}, "border_margin_px must be >= 0"),
     ],
 )
 def test_bad_values_are_refused_with_a_reason(changes, match):
@@ -59,9 +60,10 @@ def test_T_pose_camera_matrix():
 
 
 def test_maps_onto_core_configs():
-    c = NodeConfig.from_mapping({"detector": "grid", "block_size": 16, "weights_path": "", "tsdf_clear_radius_m": 0.0})
+    c = NodeConfig.from_mapping({"detector": "grid", "block_size": 16, "weights_path": "", "tsdf_clear_radius_m": 0.0,
+                                 "border_margin_px": 4.0})
     rc = c.reconstructor_config()
-    assert (rc.detector, rc.block_size, rc.weights_path, rc.fb_threshold_px) == ("grid", 16, None, 3.0)
+    assert (rc.detector, rc.block_size, rc.weights_path, rc.fb_threshold_px, rc.border_margin_px) == ("grid", 16, None, 3.0, 4.0)
     rc.validate()
     tc = c.tsdf_config()
     assert tc.clear_radius_m is None and tc.voxel_size == c.tsdf_voxel_size_m
