@@ -1,0 +1,109 @@
+"""Reconstructor: 2/3 rendered views of the synthetic room -> surfels on the true surface."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from g2sr_core.metrics import depth_metrics
+from g2sr_core.pipeline import Reconstructor, ReconstructorConfig
+from g2sr_core.render import render_surfels
+from g2sr_core.synthetic import make_sequence
+from g2sr_core.types import Camera
+
+W, H, GAP = 256, 192, 4
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return make_sequence(num_frames=2 * GAP + 1, width=W, height=H, seed=3)
+
+
+@pytest.fixture(scope="module")
+def reconstructor():
+    return Reconstructor(ReconstructorConfig())
+
+
+def _camera(f) -> Camera:
+    return Camera(torch.from_numpy(f.K), torch.from_numpy(f.T_world_cam), f.rgb.shape[1], f.rgb.shape[0])
+
+
+def _score(surfels, frame):
+    r = render_surfels(_camera(frame), surfels)
+    return depth_metrics(r.depth.numpy(), r.opacity.numpy(), frame.depth)
+
+
+def test_two_views_reconstruct_the_surface_seen_from_a_third(frames, reconstructor):
+    ctx = [frames[0], frames[GAP]]
+    out = reconstructor.reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx])
+    assert set(out.timings_ms) == {"detect", "flow", "track", "triangulate", "total"}
+    assert 0 < out.num_tracked <= out.num_detected
+    assert len(out.surfels) > 0.5 * out.num_tracked and bool(out.surfels.valid.all())
+    m = _score(out.surfels, frames[GAP // 2])  # the target between the two context views
+    assert m.abs_rel < 0.03 and m.delta_125 > 0.98 and m.coverage > 0.6, m  # measured 1.9 %, 70 % (256 x 192)
+
+
+@pytest.mark.parametrize("mode", ["joint", "pairs"])
+def test_three_views_both_modes(frames, mode):
+    rec = Reconstructor(ReconstructorConfig(three_view_mode=mode))
+    ctx = [frames[0], frames[GAP], frames[2 * GAP]]
+    out = rec.reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx])
+    n_ref = W // 8 * (H // 8) * 4
+    # pairs detects in views 0 and 1 (two references); joint only in view 0
+    assert out.num_detected > n_ref if mode == "pairs" else out.num_detected <= n_ref
+    for target in (GAP // 2, GAP + GAP // 2):
+        m = _score(out.surfels, frames[target])
+        assert m.abs_rel < 0.035 and m.delta_125 > 0.98 and m.coverage > 0.6, (mode, target, m)  # measured 1.5-2.4 %, 73-82 %
+
+
+def test_sizes_not_divisible_by_the_block_are_cropped_with_intrinsics_kept(frames, reconstructor):
+    ctx = [frames[0], frames[GAP]]
+    imgs = [f.rgb[:190, :250] for f in ctx]  # 250 x 190: neither a multiple of 8
+    cams = [Camera(torch.from_numpy(f.K), torch.from_numpy(f.T_world_cam), 250, 190) for f in ctx]
+    out = reconstructor.reconstruct(imgs, cams)
+    assert all(c.width % 8 == 0 and c.height % 8 == 0 for c in out.cameras)
+    m = _score(out.surfels, frames[GAP // 2])
+    assert m.abs_rel < 0.03 and m.coverage > 0.55, m  # measured 2.1 %, 64 %: as good as the uncropped window
+
+
+def test_bad_windows_raise_clear_errors(frames, reconstructor):
+    f0, f1 = frames[0], frames[GAP]
+    cams = [_camera(f0), _camera(f1)]
+    with pytest.raises(ValueError, match="2 or 3 views"):
+        reconstructor.reconstruct([f0.rgb], cams[:1])
+    with pytest.raises(ValueError, match="images but"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb], cams[:1])
+    with pytest.raises(ValueError, match="view 1: image is"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb[:100]], cams)
+    T = torch.from_numpy(f1.T_world_cam).clone()
+    T[0, 3] = math.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb], [cams[0], Camera(cams[1].K, T, W, H)])
+
+
+def test_zero_baseline_gives_no_surfels_and_no_error(frames, reconstructor):
+    f0 = frames[0]
+    out = reconstructor.reconstruct([f0.rgb, f0.rgb.copy()], [_camera(f0), _camera(f0)])
+    assert len(out.surfels) == 0
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"detector": "sift"}, "detector must be"),
+        ({"three_view_mode": "all"}, "three_view_mode must be"),
+        ({"fb_threshold_px": 0.0}, "fb_threshold_px"),
+        ({"border_margin_px": -1.0}, "border_margin_px"),
+        ({"block_size": 1}, "block_size"),
+    ],
+)
+def test_config_is_validated(changes, match):
+    with pytest.raises(ValueError, match=match):
+        Reconstructor(ReconstructorConfig(**changes))
+
+
+def test_grid_detector_is_selectable_and_needs_no_weights(frames):
+    rec = Reconstructor(ReconstructorConfig(detector="grid", weights_path="/nonexistent.pt"))
+    ctx = [frames[0], frames[GAP]]
+    out = rec.reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx])
+    assert np.isfinite(_score(out.surfels, frames[GAP // 2]).abs_rel)
