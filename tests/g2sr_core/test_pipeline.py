@@ -107,3 +107,14 @@ def test_grid_detector_is_selectable_and_needs_no_weights(frames):
     ctx = [frames[0], frames[GAP]]
     out = rec.reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx])
     assert np.isfinite(_score(out.surfels, frames[GAP // 2]).abs_rel)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu(frames, reconstructor):
+    ctx = [frames[0], frames[GAP]]
+    cpu = reconstructor.reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx])
+    gpu = Reconstructor(ReconstructorConfig(device="cuda")).reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx])
+    assert gpu.surfels.means.device.type == "cuda"
+    assert abs(len(gpu.surfels) - len(cpu.surfels)) <= 0.03 * len(cpu.surfels)  # fp16 detector on CUDA
+    m_cpu, m_gpu = _score(cpu.surfels, frames[GAP // 2]), _score(gpu.surfels.to("cpu"), frames[GAP // 2])
+    assert abs(m_gpu.abs_rel - m_cpu.abs_rel) < 0.005 and abs(m_gpu.coverage - m_cpu.coverage) < 0.03

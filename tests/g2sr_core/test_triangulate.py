@@ -361,3 +361,14 @@ def test_residual_jacobian_matches_finite_differences():
             fd = (rs[0] - rs[1]) / (2 * h)
             # log-scale columns ignore ε's (tiny) dependence on the largest scale
             torch.testing.assert_close(J[..., p], fd, atol=1e-6 * fd.abs().max() + 1e-9, rtol=1e-4)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    sc = make_scene(3000, 2, seed=12)
+    cpu = _run(sc)
+    cuda = {k: (v.cuda() if torch.is_tensor(v) else v) for k, v in sc.items() if k != "cams"}
+    cuda["cams"] = sc["cams"]
+    out = _run(cuda).to("cpu")
+    assert torch.equal(out.valid, cpu.valid)
+    torch.testing.assert_close(out.means[out.valid], cpu.means[cpu.valid], rtol=1e-4, atol=1e-5)

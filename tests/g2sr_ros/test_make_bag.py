@@ -235,3 +235,100 @@ def test_unregistered_depth_is_resampled_into_the_colour_camera(g2sr_folder, tmp
     for u_c in (5, 15, 25):
         u_d = int(round(7.5 + (u_c - 15.5) * 15.0 / 27.0))
         assert depth[12, u_c] == pytest.approx(raw[v_d, u_d], abs=1e-6)
+
+
+def _plain_folder(root, color_bgr, depth_raw, T, K_file):
+    (root / "color").mkdir(parents=True)
+    (root / "depth").mkdir()
+    np.savetxt(root / "intrinsics.txt", K_file)
+    cv2.imwrite(str(root / "color" / "000000.png"), color_bgr)
+    cv2.imwrite(str(root / "depth" / "000000.png"), depth_raw)
+    (root / "poses.txt").write_text(" ".join(f"{v:.12f}" for v in T.reshape(-1)) + "\n")
+    (root / "meta.json").write_text(json.dumps({"depth_scale": 1000.0, "depth_invalid": [0, 65535], "fps": 30.0}))
+    return root
+
+
+def test_distortion_is_removed_from_the_colour_images(tmp_path):
+    # A bright dot at a known pinhole position, imaged through barrel distortion: the bag's colour image
+    # (after --distortion) has the dot back at the pinhole position, while the raw image has it elsewhere.
+    w, h, Kp = 160, 120, np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
+    dist = np.array([-0.3, 0.1, 0.002, -0.001])
+    u0, v0 = 140.0, 100.0  # near the corner, where distortion moves pixels most
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+
+    def dot_at(uu, vv):  # Gaussian dot centred on the pinhole point (u0, v0), evaluated at pinhole coordinates
+        return 255.0 * np.exp(-((uu - u0) ** 2 + (vv - v0) ** 2) / (2 * 1.5 ** 2))
+
+    # distorted image: each distorted pixel looks at the pinhole point that distorts onto it
+    und = cv2.undistortPoints(np.stack([xx.ravel(), yy.ravel()], 1)[:, None], Kp, dist, P=Kp)[:, 0]
+    raw = dot_at(und[:, 0], und[:, 1]).reshape(h, w)
+    bgr = np.repeat(np.clip(raw, 0, 255).astype(np.uint8)[..., None], 3, 2)
+
+    def centroid(img):
+        g = img.astype(np.float64)
+        g = np.where(g > 20, g, 0)
+        return (g * xx).sum() / g.sum(), (g * yy).sum() / g.sum()
+
+    assert np.hypot(*np.subtract(centroid(bgr[..., 0]), (u0, v0))) > 4  # the distortion really moves the dot (about 4.7 px)
+    root = _plain_folder(tmp_path / "seq", bgr, np.full((h, w), 1500, np.uint16), np.eye(4), Kp)
+    out = tmp_path / "bag"
+    assert main([str(root), str(out), "--distortion=" + ",".join(map(str, dist))]) == 0
+    img = decode_color(read_bag(out)["/camera/color/image_raw"][0][1])
+    assert np.hypot(*np.subtract(centroid(img[..., 0]), (u0, v0))) < 0.3
+    Ki, _, _ = intrinsics_from_camera_info(read_bag(out)["/camera/color/camera_info"][0][1])
+    np.testing.assert_allclose(Ki, Kp)  # pinhole model, unchanged
+    with pytest.raises(SystemExit):
+        main([str(root), str(tmp_path / "b2"), "--distortion", "0.1,0.2"])
+
+
+def test_depth_extrinsic_offsets_the_resampled_depth_and_the_pose(tmp_path):
+    # Depth camera sees a wall at 1 m with a 2x2 patch 10 cm in front of it. The colour camera sits 20 cm to
+    # the depth camera's left (X_colour = X_depth + (0.2, 0, 0)): with f = 30 px, wall pixels shift 6 px
+    # right and the patch (at 0.9 m) shifts 6.67 px; the written pose is the colour camera's.
+    f, w, h = 30.0, 40, 24
+    Kd = np.array([[f, 0, 19.5], [0, f, 11.5], [0, 0, 1]])
+    raw = np.full((h, w), 1000, np.uint16)
+    raw[11:13, 10:12] = 900
+    raw[0, :] = 65535  # invalid row: must not be projected
+    T_wd = pose(1)
+    root = _plain_folder(tmp_path / "seq", np.zeros((h, w, 3), np.uint8), raw, T_wd, Kd)
+    out = tmp_path / "bag"
+    assert main([str(root), str(out), "--depth-extrinsic", "0.2,0,0"]) == 0
+    bag = read_bag(out)
+    d = decode_depth(bag["/camera/depth/image_raw"][0][1])
+    assert d.shape == (h, w)
+    # patch pixel u_d in {10, 11} lands at u_d + 30 * 0.2 / 0.9 = u_d + 6.67 -> columns 17, 18
+    np.testing.assert_allclose(d[11:13, 17:19], 0.9, atol=1e-6)
+    assert np.all(d[11:13, 10:12] != pytest.approx(0.9))  # not where the depth camera saw it
+    np.testing.assert_allclose(d[5, 6 + 3], 1.0, atol=1e-6)  # wall pixel u_d = 3 -> u_c = 9
+    assert np.isnan(d[:, :6]).all()  # nothing from the depth camera lands in the first 6 colour columns
+    T_cd = np.eye(4)
+    T_cd[0, 3] = 0.2
+    np.testing.assert_allclose(pose_to_matrix(bag["/camera/pose"][0][1]), T_wd @ np.linalg.inv(T_cd), atol=1e-9)
+    # the rotation-vector form with zero rotation is the same transform
+    assert main([str(root), str(tmp_path / "b6"), "--depth-extrinsic", "0.2,0,0,0,0,0"]) == 0
+    np.testing.assert_array_equal(decode_depth(read_bag(tmp_path / "b6")["/camera/depth/image_raw"][0][1]), d)
+    with pytest.raises(SystemExit):
+        main([str(root), str(tmp_path / "b3"), "--depth-extrinsic", "0.2,0"])
+
+
+def test_depth_extrinsic_with_a_coarser_depth_camera_fills_the_sampling_holes(g2sr_folder, tmp_path):
+    # Half-resolution depth projected into the full-resolution colour camera through a small offset:
+    # the splatting leaves a regular pattern of single empty pixels, which are filled; values stay the
+    # fixture's (depth varies along u only, 10 mm per full-resolution column).
+    out = tmp_path / "reg"
+    assert main([str(g2sr_folder), str(out), "--intrinsics", "30,31,15.5,11.5", "--depth-intrinsics", "15,15.5,7.6,5.6",
+                 "--depth-extrinsic", "0.001,0,0"]) == 0
+    d = decode_depth(read_bag(out)["/camera/depth/image_raw"][0][1])
+    inner = d[3:-3, 3:-3]
+    assert np.isfinite(inner).mean() > 0.97
+    raw = depth_mm(0)[::2, ::2].astype(np.float64) / 1000.0
+    assert np.nanmin(inner) >= raw[raw > 0].min() - 1e-6 and np.nanmax(inner) <= raw[raw < 65].max() + 1e-6
+    # with a zero offset the rigid path agrees with the shared-optical-centre resampling
+    args = [str(g2sr_folder), "--intrinsics", "30,31,15.5,11.5", "--depth-intrinsics", "15,15.5,7.4,5.4"]
+    assert main([args[0], str(tmp_path / "affine"), *args[1:]]) == 0
+    assert main([args[0], str(tmp_path / "rigid0"), *args[1:], "--depth-extrinsic", "0,0,0"]) == 0
+    a = decode_depth(read_bag(tmp_path / "affine")["/camera/depth/image_raw"][0][1])[2:-2, 2:-2]
+    b = decode_depth(read_bag(tmp_path / "rigid0")["/camera/depth/image_raw"][0][1])[2:-2, 2:-2]
+    both = np.isfinite(a) & np.isfinite(b)
+    assert both.mean() > 0.95 and np.abs(a[both] - b[both]).max() < 1e-6
