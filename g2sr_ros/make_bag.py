@@ -92,9 +92,15 @@ def register_depth_rigid(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarr
 
     Every valid depth pixel is back-projected with ``depth_K``, moved into the colour frame and written
     (nearest pixel, nearest surface wins) with its colour-frame z in the same raw units; 0 = no depth.
-    Single empty pixels with at least 5 of 8 filled neighbours (the sampling pattern when the colour
-    camera sees finer than the depth camera) take the nearest neighbouring surface; disocclusions stay empty.
+    When the colour camera samples finer than the depth camera, the depth image is first upsampled
+    (nearest, integer factor) so every colour pixel gets a sample; single empty pixels left by rounding
+    (at least 5 of 8 neighbours filled) take the nearest neighbouring surface; disocclusions stay empty.
     """
+    k = int(np.ceil(max(color_K[0, 0] / depth_K[0, 0], color_K[1, 1] / depth_K[1, 1]) - 1e-9))
+    if k > 1:  # pixel centres: u_k = k (u + 0.5) - 0.5
+        raw = np.repeat(np.repeat(raw, k, 0), k, 1)
+        depth_K = np.array([[k * depth_K[0, 0], 0.0, k * (depth_K[0, 2] + 0.5) - 0.5],
+                            [0.0, k * depth_K[1, 1], k * (depth_K[1, 2] + 0.5) - 0.5], [0.0, 0.0, 1.0]])
     v, u = np.nonzero(~np.isin(raw, tuple(invalid)) & (raw > 0))
     z = raw[v, u].astype(np.float64) / depth_scale
     X = np.stack([(u - depth_K[0, 2]) / depth_K[0, 0] * z, (v - depth_K[1, 2]) / depth_K[1, 1] * z, z], 1)
@@ -102,8 +108,8 @@ def register_depth_rigid(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarr
     zc = X[:, 2]
     front = zc > 1e-6
     X, zc = X[front], zc[front]
-    uc = np.rint(color_K[0, 0] * X[:, 0] / zc + color_K[0, 2]).astype(np.int64)
-    vc = np.rint(color_K[1, 1] * X[:, 1] / zc + color_K[1, 2]).astype(np.int64)
+    uc = np.floor(color_K[0, 0] * X[:, 0] / zc + color_K[0, 2] + 0.5).astype(np.int64)
+    vc = np.floor(color_K[1, 1] * X[:, 1] / zc + color_K[1, 2] + 0.5).astype(np.int64)
     inside = (uc >= 0) & (uc < width) & (vc >= 0) & (vc < height)
     zbuf = np.full(height * width, np.inf)
     np.minimum.at(zbuf, vc[inside] * width + uc[inside], zc[inside])
@@ -309,9 +315,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-extrinsic", type=_extrinsic_arg, default=None, metavar="TX,TY,TZ[,RX,RY,RZ]",
                    help="colour-from-depth transform (X_colour = R X_depth + t; metres, rotation vector in radians): the source "
                         "poses are the depth camera's, depth is projected into the colour camera and the colour camera's pose "
-                        "is written (depth camera defaults to the colour intrinsics without --depth-intrinsics)")
+                        "is written (depth camera defaults to the colour intrinsics without --depth-intrinsics; "
+                        "write --depth-extrinsic=-0.02,... when the first value is negative)")
     p.add_argument("--distortion", type=_distortion_arg, default=None, metavar="K1,K2,P1,P2[,K3]",
-                   help="colour lens distortion (OpenCV model): colour images are undistorted to the pinhole --intrinsics camera")
+                   help="colour lens distortion (OpenCV model): colour images are undistorted to the pinhole --intrinsics camera "
+                        "(write --distortion=-0.1,... when the first value is negative)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
     return p
 
