@@ -45,13 +45,16 @@ class TriangulationConfig:
     damping: float = 1e-3  # initial LM lambda (adapted per splat)
     min_parallax_deg: float = 0.5  # rays closer to parallel than this -> invalid
     max_objective: float = 0.5  # final summed squared-Hellinger above this -> invalid
-    ftol: float = 0.1  # step gain (achieved or predicted) below this fraction of the cost: converged, the rest is noise
+    # step gain (achieved or predicted) below this fraction of the cost: converged, the rest is noise (0.2-0.3 is
+    # 1.25-1.4x faster but costs accuracy on some windows: synthetic 3-view pairs at 256x192, AbsRel 2.4 -> 3.1-4.9 %)
+    ftol: float = 0.1
     cost_tol: float = 1e-14  # surrogate cost below this: converged (exact data)
     max_damping: float = 1e8  # lambda beyond this: no step improves, the splat sits at its minimum
     # Stop once at most this fraction of the splats entering the solver is still moving: late
     # iterations cost a fixed ~2 ms each on CPU whatever their size. The few stragglers keep their
-    # current estimate (still subject to max_objective and the other final checks). 0 = iterate on.
-    straggler_fraction: float = 0.005
+    # current estimate (still subject to max_objective and the other final checks). 0 = iterate on. 0.02 rather
+    # than 0.005: ~8 % faster, replay AbsRel unchanged to 0.005 points (demo 2/3-view, 7-Scenes).
+    straggler_fraction: float = 0.02
     min_depth: float = 1e-6  # metres; a mean closer to (or behind) a valid camera plane is invalid
     min_cov_det_ratio: float = 1e-10  # det(S) / (tr(S)/2)² below this: singular covariance
     precision: str = "float32"  # solver arithmetic, "float32" | "float64" (ill-conditioned, far-away scenes)
