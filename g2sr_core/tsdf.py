@@ -14,6 +14,7 @@ import open3d as o3d
 import open3d.core as o3c
 
 BLOCK_RESOLUTION = 8  # voxels per block edge (Open3D's default)
+_KEY_OFFSET, _KEY_MASK = 1 << 20, (1 << 21) - 1  # mesh-block keys packed 21 bits per axis: |key| < 2^20 blocks
 
 
 @dataclass
@@ -137,11 +138,14 @@ class TsdfMap:
         if len(tris) == 0:
             return {}
         keys = np.floor(verts[tris].mean(axis=1) / block_size_m).astype(np.int64)  # [F, 3]
-        uniq, block_of_tri = np.unique(keys, axis=0, return_inverse=True)
+        # one int64 per key (21 bits per axis, offset to non-negative): a 1-D unique is ~10x faster than axis=0
+        packed = ((keys[:, 0] + _KEY_OFFSET) << 42) | ((keys[:, 1] + _KEY_OFFSET) << 21) | (keys[:, 2] + _KEY_OFFSET)
+        uniq, block_of_tri = np.unique(packed, return_inverse=True)
         order = np.argsort(block_of_tri, kind="stable")
         splits = np.cumsum(np.bincount(block_of_tri, minlength=len(uniq)))[:-1]
         out = {}
-        for key, tri_idx in zip(uniq, np.split(order, splits)):  # loop over blocks (tens), not triangles
+        for key, tri_idx in zip(uniq.tolist(), np.split(order, splits)):  # loop over blocks (tens), not triangles
             used, local = np.unique(tris[tri_idx], return_inverse=True)
-            out[tuple(int(x) for x in key)] = (verts[used], local.reshape(-1, 3).astype(np.int32), cols[used])
+            ijk = ((key >> 42) - _KEY_OFFSET, ((key >> 21) & _KEY_MASK) - _KEY_OFFSET, (key & _KEY_MASK) - _KEY_OFFSET)
+            out[ijk] = (verts[used], local.reshape(-1, 3).astype(np.int32), cols[used])
         return out

@@ -41,7 +41,7 @@ from g2sr_ros.sync import ApproxTimeSync, Pair
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import decode_color, depth_to_image_msg
-from msg_adapters.markers import mesh_blocks_to_marker_array
+from msg_adapters.markers import MeshBlockDiff, mesh_blocks_to_marker_array
 from msg_adapters.pointcloud import surfels_to_pointcloud2
 from msg_adapters.pose import pose_to_matrix
 from msg_adapters.time import stamp_to_ns
@@ -123,7 +123,8 @@ class G2srNode(Node):
         self._last_image_stamp: int | None = None
         self._pending: list[tuple[Pair, float]] = []  # paired frames waiting for a pose
         self._queue: deque[_Job] = deque()
-        self._published_blocks: set[tuple[int, int, int]] = set()
+        self._mesh_diff = MeshBlockDiff()  # mesh updates carry only the blocks that changed
+        self._mesh_subscribers = 0
         self._mesh_dirty = self._map_dirty = False
         self._last_mesh_s = self._last_map_s = 0.0
         self._build_state(self.config)
@@ -384,11 +385,13 @@ class G2srNode(Node):
             if self._map_dirty and (force or now - self._last_map_s >= cfg.map_period_s):
                 self.pub_map.publish(surfels_to_pointcloud2(self._map.surfels(), stamp, cfg.world_frame))
                 self._map_dirty, self._last_map_s = False, now
-            if self._mesh_dirty and (force or now - self._last_mesh_s >= cfg.mesh_period_s):
+            subscribers = self.pub_mesh.get_subscription_count()
+            joined, self._mesh_subscribers = subscribers > self._mesh_subscribers, subscribers
+            if (self._mesh_dirty or joined) and (force or joined or now - self._last_mesh_s >= cfg.mesh_period_s):
                 blocks = self._tsdf.mesh_blocks(cfg.mesh_block_size_m, cfg.max_triangles) if cfg.mesh_enabled else {}
-                removed = self._published_blocks - blocks.keys()
-                self.pub_mesh.publish(mesh_blocks_to_marker_array(blocks, removed, stamp, cfg.world_frame))
-                self._published_blocks = set(blocks)
+                changed, removed = self._mesh_diff.update(blocks, full=joined)
+                if changed or removed:
+                    self.pub_mesh.publish(mesh_blocks_to_marker_array(changed, removed, stamp, cfg.world_frame))
                 self._mesh_dirty, self._last_mesh_s = False, now
 
     # ------------------------------------------------------------------ services

@@ -64,3 +64,28 @@ def mesh_blocks_to_marker_array(
     for key in removed:
         markers.append(Marker(header=header, ns=ns, id=block_marker_id(key), action=Marker.DELETE))
     return MarkerArray(markers=markers)
+
+
+def block_digest(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray) -> tuple[int, ...]:
+    """Order-invariant fingerprint of a mesh block (counts and 0.1-mm / 1e-3 quantised sums):
+    marching cubes re-emits unchanged blocks with their vertices in another order."""
+    q = np.round(np.asarray(vertices, dtype=np.float64) * 1e4).astype(np.int64)
+    c = np.round(np.asarray(colors, dtype=np.float64) * 1e3).astype(np.int64)
+    return (len(triangles), len(q), *q.sum(0).tolist(), *(q * q).sum(0).tolist(), *c.sum(0).tolist())
+
+
+class MeshBlockDiff:
+    """Which mesh blocks to send: the ones whose content changed since the last send, DELETEs for the
+    ones that vanished, or everything when ``full`` (a new subscriber: a latched topic keeps only the
+    last message, which after the first update holds only a few blocks)."""
+
+    def __init__(self) -> None:
+        self.sent: dict[tuple[int, int, int], tuple[int, ...]] = {}
+
+    def update(self, blocks: dict, full: bool = False) -> tuple[dict, list[tuple[int, int, int]]]:
+        digests = {key: block_digest(*mesh) for key, mesh in blocks.items()}
+        changed = {key: mesh for key, mesh in blocks.items() if full or self.sent.get(key) != digests[key]}
+        removed = [key for key in self.sent if key not in blocks]
+        self.sent = digests
+        return changed, removed
+

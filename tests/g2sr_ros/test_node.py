@@ -34,6 +34,7 @@ from g2sr_core.ply import read_splat_ply  # noqa: E402
 from g2sr_ros.node import G2srNode, build_reconstructor  # noqa: E402
 from msg_adapters.camera_info import camera_info_msg  # noqa: E402
 from msg_adapters.image import color_to_compressed_msg, color_to_image_msg  # noqa: E402
+from msg_adapters.markers import block_marker_id  # noqa: E402
 from msg_adapters.pointcloud import SPLAT_FIELDS, pointcloud2_to_array  # noqa: E402
 from msg_adapters.pose import matrix_to_odometry, matrix_to_pose_stamped  # noqa: E402
 from msg_adapters.time import stamp_to_ns  # noqa: E402
@@ -228,6 +229,12 @@ def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
     gtm = ref.depth[np.round(uvm[vis, 1]).astype(int), np.round(uvm[vis, 0]).astype(int)]
     assert vis.sum() > 10 and np.nanmedian(np.abs(cc[vis, 2] - gtm)) < 0.1
     assert rig.wait(lambda: len(pointcloud2_to_array(rig.got["map"][-1])) >= len(pts), 10.0)
+    # updates carry only changed blocks, yet a late subscriber to the latched mesh gets every block
+    late: list = []
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    rig.peer.create_subscription(MarkerArray, "/g2sr/mesh", late.append, latched)
+    assert rig.wait(lambda: {m.id for a in late for m in a.markers if m.action == Marker.ADD}
+                    >= {block_marker_id(k) for k in rig.node._mesh_diff.sent} != set(), 10.0)
 
     d = rig.diag(lambda d: int(d["windows_reconstructed"]) == n_windows)
     assert int(d["windows_reconstructed"]) == n_windows and int(d["keyframes"]) == len(kfs)
