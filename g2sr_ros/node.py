@@ -41,7 +41,7 @@ from g2sr_ros.sync import ApproxTimeSync, Pair
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import decode_color, depth_to_image_msg
-from msg_adapters.markers import MeshBlockDiff, mesh_blocks_to_marker_array
+from msg_adapters.markers import MeshBlockDiff, serialize_mesh_blocks
 from msg_adapters.pointcloud import surfels_to_pointcloud2
 from msg_adapters.pose import pose_to_matrix
 from msg_adapters.time import stamp_to_ns
@@ -391,7 +391,7 @@ class G2srNode(Node):
                 blocks = self._tsdf.mesh_blocks(cfg.mesh_block_size_m, cfg.max_triangles) if cfg.mesh_enabled else {}
                 changed, removed = self._mesh_diff.update(blocks, full=joined)
                 if changed or removed:
-                    self.pub_mesh.publish(mesh_blocks_to_marker_array(changed, removed, stamp, cfg.world_frame))
+                    self.pub_mesh.publish(serialize_mesh_blocks(changed, removed, stamp, cfg.world_frame))
                 self._mesh_dirty, self._last_mesh_s = False, now
 
     # ------------------------------------------------------------------ services

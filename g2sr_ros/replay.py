@@ -40,7 +40,7 @@ from g2sr_ros.pose_buffer import PoseBuffer
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import color_to_image_msg, decode_color, decode_depth, depth_to_image_msg
-from msg_adapters.markers import mesh_blocks_to_marker_array
+from msg_adapters.markers import serialize_mesh_blocks
 from msg_adapters.pointcloud import surfels_to_pointcloud2
 from msg_adapters.pose import matrix_to_pose_stamped, pose_to_matrix
 from msg_adapters.time import stamp_to_ns
@@ -351,7 +351,7 @@ def run_replay(opts: ReplayOptions) -> dict:
             if writer is not None and frames:
                 blocks = tsdf.mesh_blocks()
                 stamp = frames[-1].stamp_ns
-                writer.write("/g2sr/mesh", mesh_blocks_to_marker_array(blocks, [], stamp, WORLD_FRAME), stamp)
+                writer.write_raw("/g2sr/mesh", "visualization_msgs/msg/MarkerArray", serialize_mesh_blocks(blocks, [], stamp, WORLD_FRAME), stamp)
         if writer is not None:
             writer.close()
         (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")

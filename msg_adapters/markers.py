@@ -1,15 +1,11 @@
 """TSDF mesh blocks -> visualization_msgs/MarkerArray (one TRIANGLE_LIST per block)."""
 from __future__ import annotations
 
+import struct
 from typing import Iterable
 
 import numpy as np
-from builtin_interfaces.msg import Duration
-from geometry_msgs.msg import Point
-from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
-
-from msg_adapters.time import make_header
 
 # Marker ids pack the block key (x: 11 bits, y: 11 bits, z: 10 bits, two's complement) into int32,
 # so an id is stable across updates and unique within this range.
@@ -28,7 +24,44 @@ def block_marker_id(key: tuple[int, int, int]) -> int:
     return packed - (1 << 32) if packed >= (1 << 31) else packed
 
 
-def _block_marker(key, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, header, ns: str) -> Marker:
+class _CdrWriter:
+    """Little-endian CDR (XCDR1, what rmw serializes) of a message, built field by field: alignment is
+    relative to the payload start, so the writer tracks the absolute offset."""
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = [b"\x00\x01\x00\x00"]  # encapsulation: CDR_LE
+        self.pos = 0
+
+    def _put(self, data: bytes, align: int) -> None:
+        pad = -self.pos % align
+        if pad:
+            self.parts.append(bytes(pad))
+        self.parts.append(data)
+        self.pos += pad + len(data)
+
+    def pack(self, fmt: str, *values, align: int) -> None:
+        self._put(struct.pack("<" + fmt, *values), align)
+
+    def string(self, text: str) -> None:
+        data = text.encode() + b"\x00"
+        self.pack("I", len(data), align=4)
+        self._put(data, 1)
+
+    def array_seq(self, values: np.ndarray, align: int) -> None:
+        """A sequence of fixed-size structs given as a C-contiguous array of their fields: [n, fields]."""
+        self.pack("I", len(values), align=4)
+        if len(values):
+            self._put(np.ascontiguousarray(values).tobytes(), align)
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        self.pack("iI", stamp_ns // 10**9, stamp_ns % 10**9, align=4)
+        self.string(frame_id)
+
+    def bytes(self) -> bytes:
+        return b"".join(self.parts)
+
+
+def _check_block(key, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray) -> tuple[np.ndarray, ...]:
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
     colors = np.asarray(colors, dtype=np.float64).reshape(-1, 3)
@@ -36,19 +69,57 @@ def _block_marker(key, vertices: np.ndarray, triangles: np.ndarray, colors: np.n
         raise ValueError(f"mesh block {key}: {colors.shape[0]} colours for {vertices.shape[0]} vertices")
     if triangles.size and (triangles.min() < 0 or triangles.max() >= vertices.shape[0]):
         raise ValueError(f"mesh block {key}: triangle index outside 0..{vertices.shape[0] - 1}")
-    # One message object per vertex, shared by every triangle corner that uses it: TRIANGLE_LIST wants
-    # the corners unrolled, but building 3F Python objects instead of V is the slow part.
-    pts = [Point(x=x, y=y, z=z) for x, y, z in vertices.tolist()]
-    cols = [ColorRGBA(r=r, g=g, b=b, a=1.0) for r, g, b in np.clip(colors, 0.0, 1.0).tolist()]
-    corners = triangles.reshape(-1).tolist()  # [3F]
-    m = Marker(header=header, ns=ns, id=block_marker_id(key), type=Marker.TRIANGLE_LIST, action=Marker.ADD,
-               lifetime=Duration(sec=0, nanosec=0), frame_locked=False)
-    m.pose.orientation.w = 1.0
-    m.scale.x = m.scale.y = m.scale.z = 1.0
-    m.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
-    m.points = [pts[i] for i in corners]
-    m.colors = [cols[i] for i in corners]
-    return m
+    return vertices, triangles, colors
+
+
+def _write_marker(w: _CdrWriter, stamp_ns: int, frame_id: str, ns: str, marker_id: int, action: int,
+                  points: np.ndarray, colors: np.ndarray) -> None:
+    """One Marker (Jazzy field order); points [P, 3] float64, colors [P, 4] float32, TRIANGLE_LIST."""
+    w.header(stamp_ns, frame_id)
+    w.string(ns)
+    w.pack("iii", marker_id, Marker.TRIANGLE_LIST, action, align=4)
+    w.pack("7d", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, align=8)  # pose: identity
+    w.pack("3d", 1.0, 1.0, 1.0, align=8)  # scale
+    w.pack("4f", 1.0, 1.0, 1.0, 1.0, align=4)  # color
+    w.pack("iI", 0, 0, align=4)  # lifetime: forever
+    w.pack("?", False, align=1)  # frame_locked
+    w.array_seq(points, 8)
+    w.array_seq(colors, 4)
+    w.string("")  # texture_resource
+    w.header(0, "")  # texture: an empty CompressedImage
+    w.string("")
+    w.array_seq(np.zeros((0,), np.uint8), 1)
+    w.array_seq(np.zeros((0, 2), np.float32), 4)  # uv_coordinates
+    w.string("")  # text
+    w.string("")  # mesh_resource
+    w.string("")  # mesh_file.filename
+    w.array_seq(np.zeros((0,), np.uint8), 1)
+    w.pack("?", False, align=1)  # mesh_use_embedded_materials
+
+
+def serialize_mesh_blocks(
+    blocks: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    removed: Iterable[tuple[int, int, int]],
+    stamp_ns: int,
+    frame_id: str,
+    ns: str = "g2sr_mesh",
+) -> bytes:
+    """Changed blocks (key -> (vertices [V, 3], triangles [F, 3], vertex colours [V, 3] in 0..1)) -> ADD
+    TRIANGLE_LIST markers, removed keys -> DELETE, as a serialized MarkerArray (``Publisher.publish``
+    takes it as is). Written from numpy arrays: building one Point / ColorRGBA object per triangle
+    corner is what made a 100k-triangle mesh cost ~1.3 s per publish."""
+    removed = list(removed)
+    checked = [(key, *_check_block(key, *mesh)) for key, mesh in blocks.items()]
+    w = _CdrWriter()
+    w.pack("I", len(checked) + len(removed), align=4)
+    for key, vertices, triangles, colors in checked:
+        corners = triangles.reshape(-1)  # TRIANGLE_LIST wants the corners unrolled
+        rgba = np.concatenate([np.clip(colors, 0.0, 1.0), np.ones((len(colors), 1))], 1).astype(np.float32)
+        _write_marker(w, stamp_ns, frame_id, ns, block_marker_id(key), Marker.ADD, vertices[corners], rgba[corners])
+    for key in removed:
+        _write_marker(w, stamp_ns, frame_id, ns, block_marker_id(key), Marker.DELETE,
+                      np.zeros((0, 3)), np.zeros((0, 4), np.float32))
+    return w.bytes()
 
 
 def mesh_blocks_to_marker_array(
@@ -58,12 +129,10 @@ def mesh_blocks_to_marker_array(
     frame_id: str,
     ns: str = "g2sr_mesh",
 ) -> MarkerArray:
-    """Changed blocks (key -> (vertices [V, 3], triangles [F, 3], vertex colours [V, 3] in 0..1)) -> ADD markers; removed keys -> DELETE."""
-    header = make_header(stamp_ns, frame_id)
-    markers = [_block_marker(key, *mesh, header, ns) for key, mesh in blocks.items()]
-    for key in removed:
-        markers.append(Marker(header=header, ns=ns, id=block_marker_id(key), action=Marker.DELETE))
-    return MarkerArray(markers=markers)
+    """``serialize_mesh_blocks`` as a MarkerArray object (slow for big meshes: publish the bytes instead)."""
+    from rclpy.serialization import deserialize_message
+
+    return deserialize_message(serialize_mesh_blocks(blocks, removed, stamp_ns, frame_id, ns), MarkerArray)
 
 
 def block_digest(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray) -> tuple[int, ...]:

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from visualization_msgs.msg import Marker
 
-from msg_adapters.markers import MeshBlockDiff, block_marker_id, mesh_blocks_to_marker_array
+from msg_adapters.markers import MeshBlockDiff, block_marker_id, mesh_blocks_to_marker_array, serialize_mesh_blocks
 
 
 def test_ids_are_unique_and_stable():
@@ -28,6 +28,40 @@ def test_marker_array_add_and_delete():
     np.testing.assert_array_equal(corners, V[F.reshape(-1)])
     assert add.colors[4].r == 1.0 and add.colors[4].b == 1.0  # clipped to 1
     assert delete.action == Marker.DELETE and delete.id == block_marker_id((4, 4, 4))
+
+
+def test_serialized_bytes_are_what_rclpy_writes_for_the_same_markers():
+    """The numpy CDR writer against rclpy's own serializer (odd string lengths, several blocks and
+    deletes exercise the alignment): same size, and it decodes to the same markers. Not byte for byte:
+    rmw leaves its padding bytes uninitialised."""
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import Point
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import ColorRGBA, Header
+    from visualization_msgs.msg import MarkerArray
+
+    blocks = {(0, 0, 0): _block(0, 7), (-3, 2, 1): _block(1, 40), (5, 5, 5): (np.zeros((0, 3)), np.zeros((0, 3), int), np.zeros((0, 3)))}
+    removed = [(9, 9, 9), (-1, 0, 0)]
+    stamp, frame, ns = 1_700_000_123_456_789_012, "odd_frame", "mesh_ns_x"
+    header = Header(stamp=Time(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id=frame)
+    expected = []
+    def marker(key, action):
+        m = Marker(header=header, ns=ns, id=block_marker_id(key), type=Marker.TRIANGLE_LIST, action=action)
+        m.pose.orientation.w = 1.0
+        m.scale.x = m.scale.y = m.scale.z = 1.0
+        m.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
+        return m
+
+    for key, (V, F, C) in blocks.items():
+        m = marker(key, Marker.ADD)
+        corners = F.reshape(-1)
+        m.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in V[corners].tolist()]
+        m.colors = [ColorRGBA(r=float(r), g=float(g), b=float(b), a=1.0) for r, g, b in np.clip(C[corners], 0, 1).tolist()]
+        expected.append(m)
+    expected += [marker(key, Marker.DELETE) for key in removed]
+    ours = serialize_mesh_blocks(blocks, removed, stamp, frame, ns)
+    assert len(ours) == len(serialize_message(MarkerArray(markers=expected)))
+    assert deserialize_message(ours, MarkerArray) == MarkerArray(markers=expected)
 
 
 def test_bad_block_meshes():
