@@ -57,6 +57,12 @@ class TriangulationConfig:
     straggler_fraction: float = 0.02
     min_depth: float = 1e-6  # metres; a mean closer to (or behind) a valid camera plane is invalid
     min_cov_det_ratio: float = 1e-10  # det(S) / (tr(S)/2)² below this: singular covariance
+    # A surfel larger than this times its reference splat back-projected face-on is seen nearly
+    # edge-on (obliquity > acos(1/max_stretch): 78° at 5): its 2D footprints barely constrain that
+    # extent, and the fit can grow it to metres at a low objective (one 7.5 m surfel doubled a
+    # synthetic window's AbsRel). Invalid. A precision/coverage trade-off, measured (README): no
+    # limit / 10 / 5 / 3 -> 7-Scenes AbsRel 16.3 / 15.9 / 15.1 / 14.4 %, coverage 68.4 / 67.9 / 65.8 / 62.0 %.
+    max_stretch: float = 5.0
     precision: str = "float32"  # solver arithmetic, "float32" | "float64" (ill-conditioned, far-away scenes)
 
 
@@ -433,7 +439,8 @@ def triangulate_surfels(
     Hellinger distance over the used views); invalid rows are zeros with quaternion (1, 0, 0, 0).
     A splat is invalid when it has < 2 usable views, non-finite or non-positive-definite inputs in
     a used view (or non-finite colour/opacity), near-parallel rays, a mean at or behind a used
-    camera, a failed or non-converged fit, or an objective above ``config.max_objective``.
+    camera, a failed or non-converged fit, an objective above ``config.max_objective``, or a surfel
+    seen nearly edge-on from its reference view (``config.max_stretch``).
     Raises ValueError only for inconsistent shapes or K not in {2, 3}.
     """
     _check_shapes(cameras, means2d, covs2d, affines, valid, colors, opacities)
@@ -510,10 +517,15 @@ def triangulate_surfels(
     objective = (_hellinger2(*(t.to(_F64) for t in (uv, S_hat, views.m, views.S))) * views.used).sum(1)  # [N]
     z = z.T
     point_rays = _normalize(mu[None] - centres[:, None])  # [K, N, 3]
+    z_ref = torch.take_along_dim(z, ref[None], 0)[0]  # [N]
+    f_ref = f[ref].prod(-1).sqrt()  # [N] geometric-mean focal length of the reference view
+    s_ref = S_ref.diagonal(dim1=-2, dim2=-1).sum(-1)  # [N] trace >= largest eigenvalue
+    fronto = z_ref * s_ref.clamp_min(0).sqrt() / f_ref  # [N] metres: the splat's extent back-projected face-on
     valid_out = (
         ok
         & converged
         & (objective <= config.max_objective)
+        & (torch.exp(log_s).amax(-1) <= config.max_stretch * fronto)
         & ~(vis & ~(z > config.min_depth)).any(0)
         & parallax_ok(point_rays)
         & torch.isfinite(mu).all(-1)

@@ -372,3 +372,30 @@ def test_cuda_matches_cpu():
     out = _run(cuda).to("cpu")
     assert torch.equal(out.valid, cpu.valid)
     torch.testing.assert_close(out.means[out.valid], cpu.means[cpu.valid], rtol=1e-4, atol=1e-5)
+
+
+def test_surfels_seen_nearly_edge_on_are_invalid():
+    """max_stretch: a surfel more than max_stretch x larger than its reference splat back-projected
+    face-on (its long axis foreshortened beyond ~acos(1 / max_stretch)) is invalid; exact data."""
+    g = torch.Generator().manual_seed(81)
+    tilts = torch.tensor([0.0, 30.0, 60.0, 70.0, 86.0, 88.0], dtype=F64).repeat_interleave(40)  # degrees
+    n_s = tilts.numel()
+    xy = (torch.rand(n_s, 2, generator=g, dtype=F64) - 0.5) * torch.tensor([2.0, 1.5], dtype=F64)
+    means = torch.cat([xy, torch.full((n_s, 1), 4.0, dtype=F64)], -1)
+    c, s_ = torch.cos(torch.deg2rad(tilts)), torch.sin(torch.deg2rad(tilts))
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    t_u = torch.stack([zero, c, s_], -1)  # the long axis, tilted away from the camera about x
+    t_v = torch.stack([one, zero, zero], -1).expand(n_s, 3)
+    R = torch.stack([t_u, t_v, torch.linalg.cross(t_u, t_v)], -1)  # [t_u t_v n], n faces camera 0 when untilted
+    scales = torch.tensor([0.03, 0.002], dtype=F64).expand(n_s, 2)
+    sc = _observe(_rig(), means, R, scales, g)
+    # the tilt is about the camera's z axis; the actual view rays are up to ~15° off it
+    z = sc["means"][:, 2]
+    S = sc["covs2d"][0]
+    stretch = scales[:, 0] / (z * (S[:, 0, 0] + S[:, 1, 1]).sqrt() / sc["cams"][0].K[0, 0])
+    out = _run(sc, config=TriangulationConfig(max_stretch=5.0))
+    mild, extreme = stretch < 4.0, stretch > 6.0
+    assert mild.sum() >= 150 and extreme.sum() >= 30, (mild.sum(), extreme.sum())
+    assert out.valid[mild].double().mean() > 0.97
+    assert not out.valid[extreme].any()
+    assert _run(sc, config=TriangulationConfig(max_stretch=1e9)).valid[extreme].double().mean() > 0.5  # the limit rejects them
