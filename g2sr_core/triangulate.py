@@ -58,11 +58,11 @@ class TriangulationConfig:
     min_depth: float = 1e-6  # metres; a mean closer to (or behind) a valid camera plane is invalid
     min_cov_det_ratio: float = 1e-10  # det(S) / (tr(S)/2)² below this: singular covariance
     # A surfel larger than this times its reference splat back-projected face-on is seen nearly
-    # edge-on (obliquity > acos(1/max_stretch): 78° at 5): its 2D footprints barely constrain that
-    # extent, and the fit can grow it to metres at a low objective (one 7.5 m surfel doubled a
-    # synthetic window's AbsRel). Invalid. A precision/coverage trade-off, measured (README): no
-    # limit / 10 / 5 / 3 -> 7-Scenes AbsRel 16.3 / 15.9 / 15.1 / 14.4 %, coverage 68.4 / 67.9 / 65.8 / 62.0 %.
-    max_stretch: float = 5.0
+    # edge-on (its long axis foreshortened beyond acos(1/max_stretch): 82° at 7): its 2D footprints
+    # barely constrain that extent, and the fit can grow it to metres at a low objective (one 7.5 m
+    # surfel doubled a synthetic window's AbsRel). Invalid. A precision/coverage trade-off, measured on
+    # 48 7-Scenes windows: no limit / 7 / 5 -> AbsRel 17.2 / 16.3 / 15.8 %, coverage 66.4 / 65.2 / 64.0 %.
+    max_stretch: float = 7.0
     precision: str = "float32"  # solver arithmetic, "float32" | "float64" (ill-conditioned, far-away scenes)
 
 
