@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterator, Sequence
+from typing import Hashable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -60,6 +61,9 @@ class Reconstruction:
     num_detected: int  # splats detected (all reference views)
     num_tracked: int  # splats with enough valid tracks to triangulate
     cameras: list[Camera]  # the cameras actually used (cropped to multiples of block_size)
+    # the surfels of this call's own triangulation problems, without those reused from the cache
+    # (``keys``): what a map should add, where ``surfels`` is the whole window
+    new_surfels: Surfels | None = None
 
 
 class _StageTimer:
@@ -95,6 +99,15 @@ class Reconstructor:
             )
         )
         self.flow = build_flow(FlowConfig(dis_preset=self.config.flow_preset))
+        # (reference key, tracked keys) -> valid surfels, for windows that share a view pair (3-view
+        # pairs mode over sliding keyframe windows recomputes every pair once otherwise)
+        self._problem_cache: OrderedDict[tuple, tuple[Surfels, int, int]] = OrderedDict()
+
+    PROBLEM_CACHE_SIZE = 4
+
+    def clear_cache(self) -> None:
+        """Forget reusable problems (e.g. when the map they were added to is reset)."""
+        self._problem_cache.clear()
 
     def _prepare(self, images: Sequence[np.ndarray | Tensor], cameras: Sequence[Camera]) -> tuple[list[Tensor], list[Camera]]:
         if len(images) != len(cameras):
@@ -128,29 +141,53 @@ class Reconstructor:
         return triangulate_surfels(cams, means2d, covs2d, affines, valid, ref.colors, ref.opacities, self.config.triangulation)
 
     @torch.inference_mode()
-    def reconstruct(self, images: Sequence[np.ndarray | Tensor], cameras: Sequence[Camera]) -> Reconstruction:
-        """images: 2-3 x [H, W, 3] RGB (uint8 or float), view 0 = reference; cameras: matching posed cameras."""
+    def reconstruct(self, images: Sequence[np.ndarray | Tensor], cameras: Sequence[Camera],
+                    keys: Sequence[Hashable] | None = None) -> Reconstruction:
+        """images: 2-3 x [H, W, 3] RGB (uint8 or float), view 0 = reference; cameras: matching posed cameras.
+
+        keys: optional identity per view (e.g. keyframe stamps; same key = same image and pose). A
+        triangulation problem whose views were all solved in a recent call is reused, not recomputed.
+        """
+        if keys is not None and len(keys) != len(images):
+            raise ValueError(f"got {len(keys)} keys for {len(images)} images")
         timer = _StageTimer(self.device)
         with timer("total"):
             imgs, cams = self._prepare(images, cameras)
             joint = len(imgs) == 2 or self.config.three_view_mode == "joint"
             # (reference index, tracked view indices) per triangulation problem
             problems = [(0, list(range(1, len(imgs))))] if joint else [(0, [1]), (1, [2])]
-            parts, n_det, n_trk = [], 0, 0
+            parts, new_parts, n_det, n_trk = [], [], 0, 0
             flows: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
             for ref_i, others in problems:
+                key = None if keys is None else (keys[ref_i], tuple(keys[k] for k in others))
+                if key in self._problem_cache:
+                    self._problem_cache.move_to_end(key)
+                    surfels, det, trk = self._problem_cache[key]
+                    parts.append(surfels)
+                    n_det, n_trk = n_det + det, n_trk + trk
+                    continue
                 with timer("detect"):
                     ref = self._detect(imgs[ref_i])
-                n_det += len(ref)
+                det = len(ref)
                 with timer("flow"):
                     for k in others:
                         flows[(ref_i, k)] = flow_forward_backward(self.flow, imgs[ref_i], imgs[k])
                 with timer("track"):
                     tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px,
                                            border_margin_px=self.config.border_margin_px) for k in others]
-                    n_trk += int(torch.stack([t.valid for t in tracks]).any(0).sum())
+                    trk = int(torch.stack([t.valid for t in tracks]).any(0).sum())
                 with timer("triangulate"):
-                    surfels = self._triangulate_tracks([cams[ref_i]] + [cams[k] for k in others], ref, tracks)
-                    parts.append(surfels.only_valid())
+                    surfels = self._triangulate_tracks([cams[ref_i]] + [cams[k] for k in others], ref, tracks).only_valid()
+                parts.append(surfels)
+                new_parts.append(surfels)
+                n_det, n_trk = n_det + det, n_trk + trk
+                if key is not None:
+                    self._problem_cache[key] = (surfels, det, trk)
+                    while len(self._problem_cache) > self.PROBLEM_CACHE_SIZE:
+                        self._problem_cache.popitem(last=False)
             out = Surfels.cat(parts)
-        return Reconstruction(out, timer.ms, n_det, n_trk, cams)
+            if len(new_parts) == len(parts):
+                new = out
+            else:
+                new = Surfels.cat(new_parts) if new_parts else out.select(torch.zeros(len(out), dtype=torch.bool, device=out.means.device))
+        return Reconstruction(out, timer.ms, n_det, n_trk, cams, new)

@@ -51,7 +51,11 @@ LATENCY_HISTORY = 200  # windows kept for the latency percentiles
 
 
 class ReconstructorLike(Protocol):
-    def reconstruct(self, images: Sequence[np.ndarray], cameras: Sequence[Camera]) -> Any: ...
+    def reconstruct(self, images: Sequence[np.ndarray], cameras: Sequence[Camera], keys: Sequence[Any] | None = None) -> Any:
+        """-> an object with ``surfels`` (the window) and ``new_surfels`` (without reused problems)."""
+        ...
+
+    def clear_cache(self) -> None: ...
 
 
 def build_reconstructor(config: NodeConfig) -> ReconstructorLike:
@@ -351,12 +355,15 @@ class G2srNode(Node):
         cams = [Camera(torch.as_tensor(k.K, dtype=torch.float32), torch.as_tensor(k.T_world_cam, dtype=torch.float32),
                        k.rgb.shape[1], k.rgb.shape[0]) for k in window]
         try:
-            recon = self._reconstructor.reconstruct([k.rgb for k in window], cams)
+            # keyframe identity: 3-view pairs windows share a view pair with the previous window
+            keys = [(k.stamp_ns, k.frame_id, k.T_world_cam.tobytes()) for k in window]
+            recon = self._reconstructor.reconstruct([k.rgb for k in window], cams, keys)
         except ValueError as err:
             self.drops["reconstruction_error"] += 1
             self.get_logger().warning(f"window dropped: {err}", throttle_duration_sec=5.0)
             return
         on_device: Surfels = recon.surfels.only_valid()
+        new_on_device: Surfels = recon.new_surfels.only_valid()  # the map must not get a reused pair twice
         depth = render_surfels(cams[0], on_device).depth.cpu().numpy().astype(np.float32)  # [H, W] NaN where empty
         surfels = on_device.to("cpu")
         ref, cfg = window[0], self.config
@@ -366,7 +373,7 @@ class G2srNode(Node):
             self.pub_depth.publish(depth_to_image_msg(depth, ref.stamp_ns, ref.frame_id, "32FC1"))
             self.pub_depth_info.publish(camera_info_msg(ref.K, w, h, ref.stamp_ns, ref.frame_id))
         with self._map_lock:
-            self._map.add(surfels, cams[-1].center)
+            self._map.add(new_on_device.to("cpu"), cams[-1].center)
             self._map_dirty = True
             if cfg.mesh_enabled:
                 self._tsdf.integrate(depth, ref.rgb, ref.K, ref.T_world_cam)
@@ -430,6 +437,7 @@ class G2srNode(Node):
         with self._map_lock:
             self._map.reset()
             self._tsdf.reset()
+            self._reconstructor.clear_cache()  # a reused view pair would otherwise never reach the new map
             self._map_dirty = self._mesh_dirty = True
         self._publish_maps_if_due(force=True)  # subscribers see the empty map and the mesh DELETEs now
         response.success, response.message = True, "map, mesh and keyframes cleared"

@@ -118,3 +118,24 @@ def test_cuda_matches_cpu(frames, reconstructor):
     assert abs(len(gpu.surfels) - len(cpu.surfels)) <= 0.03 * len(cpu.surfels)  # fp16 detector on CUDA
     m_cpu, m_gpu = _score(cpu.surfels, frames[GAP // 2]), _score(gpu.surfels.to("cpu"), frames[GAP // 2])
     assert abs(m_gpu.abs_rel - m_cpu.abs_rel) < 0.005 and abs(m_gpu.coverage - m_cpu.coverage) < 0.03
+
+
+def test_sliding_pairs_windows_reuse_the_shared_pair(frames):
+    rec = Reconstructor(ReconstructorConfig(three_view_mode="pairs"))
+    a, b, c, d = frames[0], frames[GAP // 2], frames[GAP], frames[GAP + GAP // 2]
+    first = rec.reconstruct([f.rgb for f in (a, b, c)], [_camera(f) for f in (a, b, c)], keys=["a", "b", "c"])
+    assert len(first.new_surfels) == len(first.surfels)
+    second = rec.reconstruct([f.rgb for f in (b, c, d)], [_camera(f) for f in (b, c, d)], keys=["b", "c", "d"])
+    fresh = Reconstructor(ReconstructorConfig(three_view_mode="pairs")).reconstruct(
+        [f.rgb for f in (b, c, d)], [_camera(f) for f in (b, c, d)])
+    # the (b, c) problem came from the cache: same window result, only (c, d) is new
+    assert torch.equal(second.surfels.means, fresh.surfels.means)
+    assert 0 < len(second.new_surfels) < len(second.surfels)
+    n_bc = len(second.surfels) - len(second.new_surfels)
+    assert torch.equal(second.surfels.means[:n_bc], first.surfels.means[len(first.surfels) - n_bc:])
+    assert second.num_detected == fresh.num_detected
+    rec.clear_cache()
+    again = rec.reconstruct([f.rgb for f in (b, c, d)], [_camera(f) for f in (b, c, d)], keys=["b", "c", "d"])
+    assert len(again.new_surfels) == len(again.surfels)
+    with pytest.raises(ValueError, match="keys"):
+        rec.reconstruct([a.rgb, b.rgb], [_camera(a), _camera(b)], keys=["a"])

@@ -283,15 +283,21 @@ def test_compressed_images_odometry_of_the_body_and_a_restarted_stream(rig_facto
 
 
 def test_three_view_windows(rig_factory, frames):
-    rig = rig_factory({"window_size": 3, "mesh_enabled": False})
-    kfs = keyframe_subset(frames, FAST["keyframe_min_translation_m"])
-    assert len(kfs) >= 3
+    rig = rig_factory({"window_size": 3, "mesh_enabled": False, "keyframe_min_translation_m": 0.03})
+    kfs = keyframe_subset(frames, 0.03)
+    assert len(kfs) >= 4
     for f in frames:
         rig.send(f)
         time.sleep(0.02)
     assert rig.wait(lambda: len(rig.got["splats"]) >= len(kfs) - 2, 60.0)
     assert [stamp_to_ns(c.header.stamp) for c in rig.got["splats"]] == [f.stamp_ns for f in kfs[:-2]]
     assert_on_surface(pointcloud2_to_array(rig.got["splats"][0]), kfs[0])
+    # consecutive pairs-mode windows share a view pair: it is solved once and reaches the map once
+    xyz = lambda a: np.stack([a["x"], a["y"], a["z"]], 1)  # noqa: E731
+    windows = np.concatenate([xyz(pointcloud2_to_array(c)) for c in rig.got["splats"]])
+    assert len(np.unique(windows, axis=0)) < len(windows)  # the shared pair is in both windows' ~/splats
+    in_map = rig.node._map.surfels().means.numpy()
+    assert len(np.unique(in_map, axis=0)) == len(in_map) == len(np.unique(windows, axis=0))
 
 
 def test_parameters_validated_at_runtime(rig_factory, frames):
@@ -404,12 +410,15 @@ class SlowReconstructor:
     def __init__(self, config):
         self.calls = 0
 
-    def reconstruct(self, images, cameras):
+    def reconstruct(self, images, cameras, keys=None):
         from g2sr_core.types import Surfels
 
         self.calls += 1
         time.sleep(0.5)
-        return type("R", (), {"surfels": Surfels.empty(), "timings_ms": {}})()
+        return type("R", (), {"surfels": Surfels.empty(), "new_surfels": Surfels.empty(), "timings_ms": {}})()
+
+    def clear_cache(self):
+        pass
 
 
 def test_flood_faster_than_the_worker_is_bounded_and_counted(rig_factory, frames):
