@@ -85,6 +85,8 @@ class _StageTimer:
 class Reconstructor:
     """Holds the detector and flow estimator; ``reconstruct`` runs one window."""
 
+    PROBLEM_CACHE_SIZE = 4  # solved (reference, tracked views) problems kept for reuse
+
     def __init__(self, config: ReconstructorConfig | None = None):
         self.config = config or ReconstructorConfig()
         self.config.validate()
@@ -102,8 +104,6 @@ class Reconstructor:
         # (reference key, tracked keys) -> valid surfels, for windows that share a view pair (3-view
         # pairs mode over sliding keyframe windows recomputes every pair once otherwise)
         self._problem_cache: OrderedDict[tuple, tuple[Surfels, int, int]] = OrderedDict()
-
-    PROBLEM_CACHE_SIZE = 4
 
     def clear_cache(self) -> None:
         """Forget reusable problems (e.g. when the map they were added to is reset)."""
