@@ -127,13 +127,14 @@ def _normalize(v: Tensor) -> Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(_tiny(v))
 
 
-def _camera_stack(cameras: Sequence[Camera], device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Rigid inverses formed in float64 (better than a general 4x4 inverse), returned in dtype:
-    R_cw [K,3,3], t_cw [K,3], f [K,2], c [K,2], centres [K,3]."""
+def _camera_stack(cameras: Sequence[Camera], device, dtype: torch.dtype, origin: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Rigid inverses formed in float64 (better than a general 4x4 inverse), returned in dtype, in a
+    frame whose origin is ``origin`` [3] (float64, world; default the world origin): R_cw [K,3,3],
+    t_cw [K,3], f [K,2], c [K,2], centres [K,3]."""
     Twc = torch.stack([cam.T_world_cam.to(device=device, dtype=_F64) for cam in cameras])  # [K, 4, 4]
     Ks = torch.stack([cam.K.to(device=device, dtype=dtype) for cam in cameras])  # [K, 3, 3]
     Rcw = Twc[:, :3, :3].transpose(1, 2)
-    centres = Twc[:, :3, 3]
+    centres = Twc[:, :3, 3] - (0.0 if origin is None else origin)
     tcw = -(Rcw @ centres[..., None])[..., 0]
     Rcw, tcw, centres = Rcw.to(dtype), tcw.to(dtype), centres.to(dtype)
     f = torch.stack([Ks[:, 0, 0], Ks[:, 1, 1]], -1)
@@ -473,7 +474,10 @@ def triangulate_surfels(
     m, S, A = m.to(dt), S.to(dt), A.to(dt)  # checked in float64; solved in the configured precision
     w = vis.to(dt)  # [K, N]
 
-    Rcw, tcw, f, c, centres = _camera_stack(cameras, dev, dt)
+    # Solve around the cameras' mean centre: float32 keeps its precision wherever the map frame's
+    # origin is (UTM-sized world coordinates would otherwise cost the solver its mantissa).
+    origin = torch.stack([cam.T_world_cam[:3, 3].to(device=dev, dtype=_F64) for cam in cameras]).mean(0)  # [3]
+    Rcw, tcw, f, c, centres = _camera_stack(cameras, dev, dt, origin)
 
     # ---- observed rays: near-parallel rays (incl. zero baseline with equal pixels) are ill-posed
     xn = (m - c[:, None]) / f[:, None]  # [K, N, 2] normalised coordinates
@@ -543,7 +547,7 @@ def triangulate_surfels(
     quats = full(quats)
     quats[:, 0] = torch.where(full(valid_out), quats[:, 0], torch.ones_like(quats[:, 0]))  # invalid: identity (1, 0, 0, 0)
     return Surfels(
-        means=full(mu),
+        means=full(mu.to(_F64) + origin),
         quats=quats,
         scales=full(scales),
         colors=full(colors.to(dev, _F64)[sel]),

@@ -399,3 +399,21 @@ def test_surfels_seen_nearly_edge_on_are_invalid():
     assert out.valid[mild].double().mean() > 0.97
     assert not out.valid[extreme].any()
     assert _run(sc, config=TriangulationConfig(max_stretch=1e9)).valid[extreme].double().mean() > 0.5  # the limit rejects them
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_far_from_the_world_origin_is_as_exact(precision):
+    """A map frame with UTM-sized coordinates: the solver works around the cameras, so float32 keeps its accuracy."""
+    sc = make_scene(3000, 2, seed=12)
+    offset = torch.tensor([4.5e5, 5.3e6, 120.0], dtype=F64)
+    moved = dict(sc)
+    moved["cams"] = []
+    for cam in sc["cams"]:
+        T = cam.T_world_cam.clone()
+        T[:3, 3] += offset
+        moved["cams"].append(Camera(cam.K, T, cam.width, cam.height))
+    moved["means"] = sc["means"] + offset
+    out = _run(moved, torch.float64, TriangulationConfig(precision=precision))
+    e_mean, e_normal, _ = _errors(out, moved)
+    good = out.valid & (e_mean < 1e-4) & (e_normal < 0.1)
+    assert good.double().mean() >= 0.99, e_mean[out.valid].max()
