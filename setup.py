@@ -42,6 +42,7 @@ setup(
             "g2sr-make-bag = g2sr_ros.make_bag:main",
             "g2sr-play = g2sr_ros.play:main",
             "g2sr-bench = g2sr_ros.bench:main",
+            "g2sr-check-poses = g2sr_ros.check_poses:main",
             "g2sr-train-detector = g2sr_core.train_detector:main",
         ],
     },
