@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from g2sr_core.flow import FlowEstimator, flow_forward_backward
+from g2sr_core.geometry import project_points, transform_points
 from g2sr_core.image import to_rgb_float
 from g2sr_core.track import sample_flow
 from g2sr_core.types import Camera
@@ -49,15 +50,12 @@ def flow_pose_consistency(
     keep = _smooth_depth(depth0)[v, u]
     u, v = u[keep].astype(np.float64), v[keep].astype(np.float64)
     z = depth0[v.astype(int), u.astype(int)].astype(np.float64)
-    K0, K1 = cam0.K.double().numpy(), cam1.K.double().numpy()
+    K0 = cam0.K.double().numpy()
     X0 = np.stack([(u - K0[0, 2]) / K0[0, 0] * z, (v - K0[1, 2]) / K0[1, 1] * z, z], 1)  # [M, 3] camera 0
-    T = np.linalg.inv(cam1.T_world_cam.double().numpy()) @ cam0.T_world_cam.double().numpy()  # camera 0 -> camera 1
-    X1 = X0 @ T[:3, :3].T + T[:3, 3]
-    z1 = X1[:, 2]
-    front = z1 > 1e-6
-    u1 = np.where(front, K1[0, 0] * X1[:, 0] / np.where(front, z1, 1.0) + K1[0, 2], np.nan)
-    v1 = np.where(front, K1[1, 1] * X1[:, 1] / np.where(front, z1, 1.0) + K1[1, 2], np.nan)
-    ok = front & (u1 >= 0) & (u1 <= W - 1) & (v1 >= 0) & (v1 <= H - 1)
+    Xw = transform_points(cam0.T_world_cam.double(), torch.from_numpy(X0))  # [M, 3] world
+    uv1, z1, _ = project_points(cam1.to(dtype=torch.float64), Xw)
+    u1, v1, z1 = uv1[:, 0].numpy(), uv1[:, 1].numpy(), z1.numpy()
+    ok = (z1 > 1e-6) & (u1 >= 0) & (u1 <= W - 1) & (v1 >= 0) & (v1 <= H - 1)
     if depth1 is not None:  # occluded in frame 1: its own depth there is nearer
         seen = depth1[np.clip(np.rint(v1), 0, H - 1).astype(int), np.clip(np.rint(u1), 0, W - 1).astype(int)]
         ok &= np.isfinite(seen) & (np.abs(seen - z1) < 0.05 * z1)

@@ -525,11 +525,12 @@ def triangulate_surfels(
     f_ref = f[ref].prod(-1).sqrt()  # [N] geometric-mean focal length of the reference view
     s_ref = S_ref.diagonal(dim1=-2, dim2=-1).sum(-1)  # [N] trace >= largest eigenvalue
     fronto = z_ref * s_ref.clamp_min(0).sqrt() / f_ref  # [N] metres: the splat's extent back-projected face-on
+    scales = torch.exp(log_s)  # [N, 2]
     valid_out = (
         ok
         & converged
         & (objective <= config.max_objective)
-        & (torch.exp(log_s).amax(-1) <= config.max_stretch * fronto)
+        & (scales.amax(-1) <= config.max_stretch * fronto)
         & ~(vis & ~(z > config.min_depth)).any(0)
         & parallax_ok(point_rays)
         & torch.isfinite(mu).all(-1)
@@ -537,7 +538,6 @@ def triangulate_surfels(
         & torch.isfinite(objective)
     )
     quats = rotmat_to_quat(R)
-    scales = torch.exp(log_s)
 
     def full(t: Tensor) -> Tensor:  # [n, ...] solved rows -> [N_all, ...]: zeros where invalid
         out = torch.zeros((N_all,) + tuple(t.shape[1:]), dtype=t.dtype, device=dev)
