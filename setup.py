@@ -33,7 +33,9 @@ setup(
     extras_require={
         # rclpy and messages from pip; a full ROS install provides them instead.
         "ros": ["ros-jazzy-rclpy[fastrtps]>=7,<8", "ros-jazzy-common-interfaces>=5,<6"],
-        "test": ["pytest>=8,<10"],
+        # g2sr-refine-poses: COLMAP structure-from-motion (CPU wheels on PyPI)
+        "refine": ["pycolmap>=3.12,<5"],
+        "test": ["pytest>=8,<10", "pycolmap>=3.12,<5"],
     },
     entry_points={
         "console_scripts": [
@@ -43,6 +45,7 @@ setup(
             "g2sr-play = g2sr_ros.play:main",
             "g2sr-bench = g2sr_ros.bench:main",
             "g2sr-check-poses = g2sr_ros.check_poses:main",
+            "g2sr-refine-poses = g2sr_ros.refine_poses:main",
             "g2sr-train-detector = g2sr_core.train_detector:main",
         ],
     },

@@ -22,6 +22,8 @@ colour camera. Without --depth-extrinsic both cameras are assumed to share one o
 are taken as the depth camera's: depth is forward-projected into the colour camera (nearest, z-buffer)
 and the pose written is the colour optical frame's, T_world_colour = T_world_depth T_colour_depth^-1.
 --distortion undistorts the colour images to the pinhole --intrinsics model (OpenCV k1,k2,p1,p2[,k3]).
+--color-poses replaces the folder's poses with colour-camera poses from a file (e.g. written by
+g2sr-refine-poses, which makes them consistent with the colour images); they are written as given.
 """
 from __future__ import annotations
 
@@ -72,6 +74,7 @@ class Source:
     depth_K: Optional[np.ndarray] = None  # [3, 3] depth camera, when it differs from the colour camera
     T_color_depth: Optional[np.ndarray] = None  # [4, 4] colour-from-depth; poses are then the depth camera's
     distortion: Optional[np.ndarray] = None  # [4|5] OpenCV k1,k2,p1,p2[,k3] of the colour camera
+    color_poses: bool = False  # the frames' poses are the colour camera's even with T_color_depth (--color-poses)
 
 
 def register_depth(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -147,6 +150,18 @@ def _first_existing(*paths: Path) -> Optional[Path]:
     return next((p for p in paths if p.is_file()), None)
 
 
+def read_poses(path: Path) -> list[Optional[np.ndarray]]:
+    """g2sr poses.txt: line i = frame i's camera-to-world 4x4, row-major; an unparsable line -> None."""
+    poses = []
+    for line in path.read_text().splitlines():
+        try:
+            vals = np.array([float(v) for v in line.split()], dtype=np.float64)
+        except ValueError:
+            vals = np.zeros(0)
+        poses.append(vals.reshape(4, 4) if vals.size == 16 else None)
+    return poses
+
+
 def load_g2sr(folder: Path) -> Source:
     meta_path = folder / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
@@ -156,12 +171,7 @@ def load_g2sr(folder: Path) -> Source:
     invalid = meta.get("depth_invalid", [0])
     invalid = tuple(int(v) for v in (invalid if isinstance(invalid, list) else [invalid]))
     frames = []
-    for i, line in enumerate((folder / "poses.txt").read_text().splitlines()):
-        try:
-            vals = np.array([float(v) for v in line.split()], dtype=np.float64)
-        except ValueError:
-            vals = np.zeros(0)
-        T = vals.reshape(4, 4) if vals.size == 16 else None
+    for i, T in enumerate(read_poses(folder / "poses.txt")):
         stem = f"{i:06d}"
         color = _first_existing(folder / "color" / f"{stem}.jpg", folder / "color" / f"{stem}.png") or folder / "color" / f"{stem}.jpg"
         frames.append(FrameSpec(color, _first_existing(folder / "depth" / f"{stem}.png"), T))
@@ -250,7 +260,7 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
             depth[np.isin(raw, invalid)] = np.nan
         else:
             problems["kept without depth"] += 1
-        T = spec.T_world_cam if src.T_color_depth is None else spec.T_world_cam @ np.linalg.inv(src.T_color_depth)
+        T = spec.T_world_cam if src.T_color_depth is None or src.color_poses else spec.T_world_cam @ np.linalg.inv(src.T_color_depth)
         yield BagFrame(rgb, depth, src.K, T, t0_ns + int(round(i * 1e9 / fps)))
 
 
@@ -320,6 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distortion", type=_distortion_arg, default=None, metavar="K1,K2,P1,P2[,K3]",
                    help="colour lens distortion (OpenCV model): colour images are undistorted to the pinhole --intrinsics camera "
                         "(write --distortion=-0.1,... when the first value is negative)")
+    p.add_argument("--color-poses", type=Path, default=None, metavar="POSES",
+                   help="colour camera-to-world poses replacing the folder's (poses.txt layout, one line per source "
+                        "frame, e.g. from g2sr-refine-poses); --depth-extrinsic then only registers the depth")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
     return p
 
@@ -336,6 +349,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.depth_intrinsics is not None:
             src.depth_K = _K_from_values(*a.depth_intrinsics)
         src.T_color_depth, src.distortion = a.depth_extrinsic, a.distortion
+        if a.color_poses is not None:
+            poses = read_poses(a.color_poses)
+            if len(poses) != len(src.frames):
+                raise ValueError(f"{a.color_poses}: {len(poses)} poses for {len(src.frames)} source frames")
+            for spec, T in zip(src.frames, poses):
+                spec.T_world_cam = T
+            src.color_poses = True
         specs = src.frames[:: a.stride][: a.max_frames]
         fps = a.fps if a.fps is not None else src.fps / a.stride
         if not fps > 0:

@@ -312,6 +312,24 @@ def test_depth_extrinsic_offsets_the_resampled_depth_and_the_pose(tmp_path):
         main([str(root), str(tmp_path / "b3"), "--depth-extrinsic", "0.2,0"])
 
 
+def test_color_poses_replace_the_folders_poses_and_are_written_as_given(g2sr_folder, tmp_path, capsys):
+    poses = [pose(i + 10) for i in range(6)]
+    lines = [" ".join(f"{v:.12f}" for v in T.reshape(-1)) for T in poses]
+    lines[3] = " ".join(["nan"] * 16)  # a frame the refinement could not pose: skipped and counted
+    (tmp_path / "refined.txt").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "bag"
+    assert main([str(g2sr_folder), str(out), "--color-poses", str(tmp_path / "refined.txt"), "--depth-extrinsic", "0.01,0,0"]) == 0
+    written = [pose_to_matrix(m) for _, m in read_bag(out)["/camera/pose"]]
+    # frames 2 (the folder's NaN pose is replaced), 3 (NaN here) and 4 (no image): kept 0, 1, 2, 5
+    assert len(written) == 4
+    for T, i in zip(written, [0, 1, 2, 5]):
+        np.testing.assert_allclose(T, poses[i], atol=1e-9)  # not moved by the depth extrinsic
+    assert "non-rotation pose: 1" in capsys.readouterr().out
+    (tmp_path / "short.txt").write_text("\n".join(lines[:4]) + "\n")
+    assert main([str(g2sr_folder), str(tmp_path / "b2"), "--color-poses", str(tmp_path / "short.txt")]) == 2
+    assert "4 poses for 6 source frames" in capsys.readouterr().err
+
+
 def test_depth_extrinsic_with_a_coarser_depth_camera_fills_the_sampling_holes(g2sr_folder, tmp_path):
     # Half-resolution depth projected into the full-resolution colour camera through a small offset:
     # the splatting leaves a regular pattern of single empty pixels, which are filled; values stay the

@@ -1,0 +1,87 @@
+"""g2sr-refine-poses on a rendered sequence whose poses were perturbed: the images pull them back."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from g2sr_core.geometry import so3_exp
+from g2sr_core.synthetic import make_sequence
+from g2sr_ros.make_bag import read_poses
+from g2sr_ros.refine_poses import main
+
+pytest.importorskip("pycolmap")
+
+W, H, FRAMES = 320, 240, 20
+
+
+def rotation_deg(Ra, Rb):
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+
+
+@pytest.fixture(scope="module")
+def perturbed_folder(tmp_path_factory):
+    root = tmp_path_factory.mktemp("refine") / "seq"
+    (root / "color").mkdir(parents=True)
+    frames = make_sequence(FRAMES, W, H, seed=3)
+    rng = np.random.default_rng(0)
+    truth, noisy = [], []
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(root / "color" / f"{i:06d}.png"), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
+        T = f.T_world_cam.copy()
+        truth.append(T.copy())
+        if i == 7:  # a missing pose is passed through as missing
+            noisy.append(None)
+            continue
+        dR = so3_exp(torch.tensor(rng.normal(size=3) * np.radians(0.7), dtype=torch.float64)).numpy()
+        T[:3, :3] = T[:3, :3] @ dR
+        T[:3, 3] += rng.normal(size=3) * 0.02
+        noisy.append(T)
+    np.savetxt(root / "intrinsics.txt", frames[0].K)
+    (root / "poses.txt").write_text("\n".join("garbage" if T is None else " ".join(f"{v:.12f}" for v in T.reshape(-1))
+                                              for T in noisy) + "\n")
+    return root, truth, noisy
+
+
+def test_refined_poses_agree_with_the_images_better_than_the_perturbed_ones(perturbed_folder, tmp_path, capsys):
+    root, truth, noisy = perturbed_folder
+    out, summary = tmp_path / "poses.txt", tmp_path / "summary.json"
+    assert main([str(root), str(out), "--overlap", "6", "--json", str(summary)]) == 0
+    refined = read_poses(out)
+    assert len(refined) == FRAMES
+    s = json.loads(summary.read_text())
+    assert s["registered"] >= FRAMES - 2 and s["frames"] == FRAMES
+    idx = [i for i in range(FRAMES) if noisy[i] is not None]
+    before = [rotation_deg(noisy[i][:3, :3], truth[i][:3, :3]) for i in idx]
+    after = [rotation_deg(refined[i][:3, :3], truth[i][:3, :3]) for i in idx]
+    # relative rotations are what triangulation uses: compare consecutive pairs too
+    rel = lambda P, i, j: P[i][:3, :3].T @ P[j][:3, :3]  # noqa: E731
+    pairs = [(i, j) for i, j in zip(idx, idx[1:])]
+    rel_before = [rotation_deg(rel(noisy, i, j), rel(truth, i, j)) for i, j in pairs]
+    rel_after = [rotation_deg(rel(refined, i, j), rel(truth, i, j)) for i, j in pairs]
+    # absolute: what is left is the one global rotation fitted to the noisy source orientations (~1.1°/√19)
+    assert np.median(before) > 0.8 and np.median(after) < 0.45, (np.median(before), np.median(after))
+    assert np.median(rel_after) < 0.25 * np.median(rel_before), (np.median(rel_before), np.median(rel_after))
+    # relative translations (a window's baselines, in the reference camera) and the metric scale
+    rel_t = lambda P, i, j: (np.linalg.inv(P[i]) @ P[j])[:3, 3]  # noqa: E731
+    far = [(i, j) for i, j in zip(idx, idx[5:])]
+    t_before = [np.linalg.norm(rel_t(noisy, i, j) - rel_t(truth, i, j)) for i, j in far]
+    t_after = [np.linalg.norm(rel_t(refined, i, j) - rel_t(truth, i, j)) for i, j in far]
+    assert np.median(t_after) < 0.3 * np.median(t_before), (np.median(t_before), np.median(t_after))
+    centre_after = [np.linalg.norm(refined[i][:3, 3] - truth[i][:3, 3]) for i in idx]
+    assert np.median(centre_after) < 0.03  # metres: the frame fitted to the noisy source centres
+    # frame 7 had an image but no source pose: SfM gives it one
+    assert rotation_deg(refined[7][:3, :3], truth[7][:3, :3]) < 0.3 and np.linalg.norm(refined[7][:3, 3] - truth[7][:3, 3]) < 0.02
+    assert "registered by SfM" in capsys.readouterr().out
+
+
+def test_errors_are_reported_not_raised(tmp_path, capsys):
+    assert main([str(tmp_path / "missing"), str(tmp_path / "p.txt")]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    root = tmp_path / "few"
+    (root / "color").mkdir(parents=True)
+    np.savetxt(root / "intrinsics.txt", np.eye(3))
+    (root / "poses.txt").write_text(" ".join(["1"] * 16) + "\n")
+    assert main([str(root), str(tmp_path / "p.txt")]) == 2
+    assert "too few" in capsys.readouterr().err
