@@ -9,6 +9,8 @@ norm is the second-order expansion of d_H²: with the observed covariance ``S̄ 
 
 since ``d_H² ≈ Δᵀ S̄⁻¹ Δ / 8 + ‖E‖²_F / 16`` near a match. Jacobians are analytic. The reported
 ``Surfels.residual`` is the exact squared-Hellinger objective summed over the splat's valid views.
+The per-splat residual, Jacobian and damped solve are the kernels of ``g2sr_core.lm_kernels``,
+fused by torch.compile where a compiler is available (``TriangulationConfig.compile_kernels``).
 
 Everything is batched over splats (and over the K ≤ 3 views); no Python loop touches splats.
 Input checks and the reported objective are float64; the solve runs in ``config.precision``
@@ -26,7 +28,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from g2sr_core.geometry import SURFEL_EPS_RATIO, rotmat_to_quat, so3_exp
+from g2sr_core.geometry import rotmat_to_quat
+from g2sr_core.lm_kernels import Kernels
 from g2sr_core.types import Camera, Surfels
 
 _F64 = torch.float64
@@ -64,12 +67,15 @@ class TriangulationConfig:
     # 48 7-Scenes windows: no limit / 7 / 5 -> AbsRel 17.2 / 16.3 / 15.8 %, coverage 66.4 / 65.2 / 64.0 %.
     max_stretch: float = 7.0
     precision: str = "float32"  # solver arithmetic, "float32" | "float64" (ill-conditioned, far-away scenes)
+    # fuse the per-splat LM maths with torch.compile (a C++ compiler on CPU, triton on CUDA; compiled
+    # once per process, cached on disk by torch); eager, with a warning, where compiling fails
+    compile_kernels: bool = True
 
 
 @dataclass
 class _Views:
-    """Per-view data of the splats being solved, splat-major ([n, K, ...]) so that the normal
-    equations are one contiguous batched matmul."""
+    """Per-view data of the splats being solved: splat-major ([n, K, ...]) for the checks, and
+    component-major copies (splats innermost) for the LM kernels."""
 
     Rcw: Tensor  # [1, K, 3, 3]
     tcw: Tensor  # [1, K, 3]
@@ -79,7 +85,7 @@ class _Views:
     S: Tensor  # [n, K, 3] observed covariances as (S00, S11, S01)
     W: Tensor  # [n, K, 3] (w00, w10, w11) of W = L⁻¹, S̄ = L Lᵀ (lower triangular)
     used: Tensor  # [n, K] bool
-    # the same, component-major for the residual evaluation (splats innermost: long vector loops)
+    # the same, component-major for g2sr_core.lm_kernels (splats innermost: long vector loops)
     obs: Tensor | None = None  # [5, K, n]: (m0, m1, w00, w10, w11)
     usedf: Tensor | None = None  # [K, n] float
 
@@ -237,118 +243,15 @@ def _whitening(S: Tensor) -> Tensor:
     return torch.stack([1 / l00, -l10 / (l00 * l11), 1 / l11], -1)
 
 
-def _dot3(x: Tensor, y: Tensor) -> Tensor:
-    """Dot product over the leading axis of component-major [3, ...] tensors (3 fused adds: a
-    reduction over a short innermost axis is several times slower on CPU)."""
-    return torch.addcmul(torch.addcmul(x[0] * y[0], x[1], y[1]), x[2], y[2])
-
-
-def _evaluate(v: _Views, mu: Tensor, R: Tensor, log_s: Tensor, jac: bool = True):
-    """Whitened residuals (and Jacobians) in every view, computed directly in whitened space:
-    N = W M (M = J R_cw R diag(s_u, s_v, ε), so Ŝ = M Mᵀ) and E = N Nᵀ − I.
-
-    mu [n, 3], R [n, 3, 3], log_s [n, 2] -> r [n, K, 5], Jr [n, K, 5, 8] or None (columns: μ,
-    δ of R <- R Exp(δ), log-scales), z [n, K], uv [n, K, 2], Ŝ [n, K, 3] as (00, 11, 01).
-
-    Internally component-major with the splats innermost: every per-view scalar is a contiguous
-    [K, n] tensor and vectors are stacked on leading axes ([3, K, n]), so each op is one long
-    vectorised loop (with [n, K] layouts the inner loops are K = 2..3 long and every op is slow).
-    """
-    n, K = mu.shape[0], v.Rcw.shape[1]
-    Rcw = v.Rcw[0]  # [K, 3, 3]
-    s = torch.exp(log_s)  # [n, 2]
-    eps = SURFEL_EPS_RATIO * s.max(-1).values  # same ε convention as geometry.project_surfels
-    s3 = torch.cat([s, eps[:, None]], -1)  # [n, 3]
-    RcwA = Rcw.transpose(0, 1).reshape(3 * K, 3)  # [(i, k), j]
-    xc = (RcwA @ mu.T).view(3, K, n) + v.tcw[0].T[:, :, None]  # [3, K, n] camera-frame mean
-    z = xc[2]
-    iz = 1.0 / torch.where(z.abs() < _tiny(z), torch.full_like(z, _tiny(z)), z)
-    xi, yi = xc[0] * iz, xc[1] * iz  # [K, n]
-    fx, fy = v.f[0, :, 0, None], v.f[0, :, 1, None]  # [K, 1]
-    u_hat, v_hat = fx * xi + v.c[0, :, 0, None], fy * yi + v.c[0, :, 1, None]  # [K, n]
-    # R_cw R diag(s) as [3 (i), 3 (a), K, n]: P[i, a] = (R_cw R)_ia s_a
-    RcR = (RcwA @ R.permute(1, 2, 0).reshape(3, 3 * n)).view(3, K, 3, n)  # [i, k, a, n]
-    P = (RcR * s3.T).transpose(1, 2)  # [i, a, K, n]
-    a, b = fx * iz, fy * iz  # [K, n]
-    Q = P[2]  # [3 (a), K, n]
-    M0 = a * (P[0] - xi * Q)  # rows of M, [3 (a), K, n]
-    M1 = b * (P[1] - yi * Q)
-    m0, m1, w00, w10, w11 = v.obs  # [K, n] each
-    N0 = w00 * M0  # rows of N = W M
-    N1 = torch.addcmul(w10 * M0, w11, M1)
-    used = v.usedf
-    cm, cc = used * (1 / math.sqrt(8.0)), 0.25 * used  # row weights: d_H² ≈ |W Δ|²/8 + |E|²_F/16
-    cx = math.sqrt(2.0) * cc
-    du, dv = u_hat - m0, v_hat - m1
-    cmw00, cmw10, cmw11 = cm * w00, cm * w10, cm * w11
-    n00, n11, n01 = _dot3(N0, N0), _dot3(N1, N1), _dot3(N0, N1)
-    r = torch.stack([cmw00 * du, torch.addcmul(cmw10 * du, cmw11, dv), cc * (n00 - 1), cc * (n11 - 1), cx * n01], -1)  # [K, n, 5]
-    r = r.transpose(0, 1).contiguous()  # [n, K, 5]
-    z_out, uv = z.T.contiguous(), torch.stack([u_hat.T, v_hat.T], -1)
-    S_hat = torch.stack([_dot3(M0, M0).T, _dot3(M1, M1).T, _dot3(M0, M1).T], -1)  # [n, K, 3]
-    if not jac:
-        return r, None, z_out, uv, S_hat
-
-    # Jr built component-major ([5 (row), 8 (col), K, n], written in place), then one transpose.
-    JT = torch.empty(5, 8, K, n, dtype=mu.dtype, device=mu.device)
-    Rc = Rcw.permute(1, 2, 0)[..., None]  # [3 (i), 3 (j), K, 1]: Rc[i, j] = R_cw[k, i, j]
-    # mean rows: W J R_cw / √8
-    J0 = a * (Rc[0] - xi * Rc[2])  # [3 (j), K, n]
-    J1 = b * (Rc[1] - yi * Rc[2])
-    torch.mul(cmw00, J0, out=JT[0, :3])
-    torch.addcmul(cmw10 * J0, cmw11, J1, out=JT[1, :3])
-    JT[:2, 3:] = 0.0
-
-    # E wrt the camera-frame mean (J depends on x_c): N_r·dM0_j and N_r·dM1_j from dot products
-    al0, al1 = _dot3(N0, Q), _dot3(N1, Q)
-    b00, b01, b10, b11 = _dot3(N0, M0), _dot3(N0, M1), _dot3(N1, M0), _dot3(N1, M1)
-    ai, bi = a * iz, b * iz
-    # nonzero components of N_r·dM0_j (j = x, z) and N_r·dM1_j (j = y, z)
-    p00x, p00z = -ai * al0, torch.addcmul(-iz * b00, xi * ai, al0)
-    p01y, p01z = -bi * al0, torch.addcmul(-iz * b01, yi * bi, al0)
-    p10x, p10z = -ai * al1, torch.addcmul(-iz * b10, xi * ai, al1)
-    p11y, p11z = -bi * al1, torch.addcmul(-iz * b11, yi * bi, al1)
-    c0, c1, c2 = 2 * cc * w00, 2 * cc * w10, 2 * cc * w11  # row weights folded in: E00, E11 rows x cc
-    e0, e1, e2 = cx * w00, cx * w10, cx * w11  # E01 row x cx
-    # dE/dx_c rows (x, y, z components; zeros omitted), then chain x_c = R_cw μ: dE/dμ_i = Σ_j dE/dx_j R_cw[j, i]
-    torch.addcmul((c0 * p00x) * Rc[0], c0 * p00z, Rc[2], out=JT[2, :3])
-    torch.addcmul(torch.addcmul((c1 * p10x) * Rc[0], c2 * p11y, Rc[1]), torch.addcmul(c1 * p10z, c2, p11z), Rc[2], out=JT[3, :3])
-    ex = torch.addcmul(e0 * p10x, e1, p00x)
-    ez = torch.addcmul(torch.addcmul(e0 * p10z, e1, p00z), e2, p01z)
-    torch.addcmul(torch.addcmul(ex * Rc[0], e2 * p01y, Rc[1]), ez, Rc[2], out=JT[4, :3])
-
-    # rotation R <- R Exp(δ): dE/dδ_i = c_i (g_a g_bᵀ + g_b g_aᵀ), g = columns of N = W J R_cw R;
-    # log-scales: dE/dℓ_i = 2 g_i g_iᵀ (ε's dependence on the scales is negligible)
-    ia, ib = [2, 2, 1, 0, 1], [1, 0, 0, 0, 1]
-    X0, X1, Y0, Y1 = N0[ia], N1[ia], N0[ib], N1[ib]  # [5, K, n]
-    su, sv, ep = s3.unbind(-1)  # [n]
-    coef = torch.stack(
-        [(sv * sv - ep * ep) / (sv * ep), (ep * ep - su * su) / (ep * su), (su * su - sv * sv) / (su * sv), torch.ones_like(su), torch.ones_like(su)]
-    )[:, None, :]  # [5, 1, n]
-    X0c, X1c = X0 * coef, X1 * coef
-    torch.mul(X0c * Y0, 2 * cc, out=JT[2, 3:])
-    torch.mul(X1c * Y1, 2 * cc, out=JT[3, 3:])
-    torch.mul(torch.addcmul(X0c * Y1, X1c, Y0), cx, out=JT[4, 3:])
-    Jr = JT.permute(3, 2, 0, 1).contiguous()  # [n, K, 5, 8]
-    return r, Jr, z_out, uv, S_hat
-
-
-def _normal_equations(r: Tensor, Jr: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """r [n, K, 5], Jr [n, K, 5, 8] -> H [n, 8, 8], g [n, 8], cost [n] (contiguous: one bmm)."""
-    n = r.shape[0]
-    Jf = Jr.reshape(n, Jr.shape[1] * 5, 8)  # [n, 5K, 8]
-    rf = r.reshape(n, Jr.shape[1] * 5, 1)
-    JfT = Jf.transpose(1, 2)
-    return JfT @ Jf, (JfT @ rf)[..., 0], (rf * rf).sum((1, 2))
-
-
 def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, active: Tensor, cfg: TriangulationConfig):
     """Damped Gauss–Newton with a per-splat accept/reject and lambda. Splats that have converged
-    leave the working set, so late iterations only pay for the stragglers.
+    leave the working set, so late iterations only pay for the stragglers. The per-splat maths are
+    the kernels of ``g2sr_core.lm_kernels`` (compiled when ``cfg.compile_kernels``).
 
     mu [N, 3], R [N, 3, 3], log_s [N, 2], active [N] -> refined (mu, R, log_s), converged [N],
     and at the returned state: z [N, K], uv [N, K, 2], Ŝ [N, K, 3] as (00, 11, 01).
     """
+    kernels = Kernels(cfg.compile_kernels)
     dev = mu.device
     N, K = views.m.shape[:2]
     mu, R, log_s = mu.clone(), R.clone(), log_s.clone()
@@ -356,15 +259,14 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
     z, uv, S_hat = (torch.zeros(N, K, *d, dtype=mu.dtype, device=dev) for d in ((), (2,), (3,)))
     idx = active.nonzero()[:, 0]
     v = views.take(idx)
+    cams = (v.Rcw[0], v.tcw[0], v.f[0], v.c[0])
     w_mu, w_R, w_ls = mu[idx], R[idx], log_s[idx]
-    r, Jr, w_z, w_uv, w_Sh = _evaluate(v, w_mu, w_R, w_ls)
-    H, g, cost = _normal_equations(r, Jr)
+    H, g, cost, w_z, w_uv, w_Sh = kernels.normal_equations(v.obs, v.usedf, *cams, w_mu, w_R, w_ls)
     lam = torch.full_like(cost, cfg.damping)
     # below ~1e3 ulp² the surrogate cost is rounding noise (float32: ~1e-11): trial steps would only chase it
     cost_tol = max(cfg.cost_tol, 1e3 * torch.finfo(mu.dtype).eps ** 2)
     act = ~(cost < cost_tol)
     conv = ~act
-    eye8 = torch.eye(8, dtype=mu.dtype, device=dev)
 
     def write_back():
         mu[idx], R[idx], log_s[idx], converged[idx] = w_mu, w_R, w_ls, conv
@@ -374,40 +276,35 @@ def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, ac
     for _ in range(cfg.max_iters):
         if not bool(act.any()):
             break
-        diag = torch.diagonal(H, dim1=-2, dim2=-1)
-        diag = torch.maximum(diag, 1e-9 * diag.amax(-1, keepdim=True) + _tiny(diag))  # no zero rows (isotropic splats)
-        Hd = torch.where(act[:, None, None], H + lam[:, None, None] * torch.diag_embed(diag), eye8)
-        L, info = torch.linalg.cholesky_ex(Hd)
-        step = torch.cholesky_solve(-g[..., None], L)[..., 0] * cfg.step_size  # [n, 8]
-        solved = act & (info == 0) & torch.isfinite(step).all(-1)
-        step = torch.where(solved[:, None], step, torch.zeros_like(step))
-        # near the Gauss–Newton regime, a predicted gain below ftol means converged: skip the trial
+        # the step and the system at the moved estimate in one kernel (for the splats that stop
+        # below, the trial is wasted, but it costs less than a separate solve would)
+        step, solved, mu_t, R_t, ls_t, H_t, g_t, cost_t, z_t, uv_t, Sh_t = kernels.trial(
+            v.obs, v.usedf, *cams, w_mu, w_R, w_ls, H, g, lam, cfg.step_size)
+        solved = solved & act
+        # near the Gauss–Newton regime, a predicted gain below ftol means converged: no trial taken
         flat = solved & (lam <= cfg.damping) & (-(g * step).sum(-1) <= cfg.ftol * cost)
         conv, act = conv | flat, act & ~flat
-        n_act = int(act.sum())
-        if n_act <= n_stragglers:  # the last few keep their current (improved, still descending) estimate
+        if int(act.sum()) <= n_stragglers:  # the last few keep their current (improved, still descending) estimate
             conv, act = conv | act, torch.zeros_like(act)
             break
-        if n_act < 0.9 * idx.numel():  # shrink the working set to the splats still moving
-            write_back()
-            keep = act.nonzero()[:, 0]
-            idx, v = idx[keep], v.take(keep)
-            w_mu, w_R, w_ls, w_z, w_uv, w_Sh, H, g, cost, lam, act, conv, step, solved = (
-                t[keep] for t in (w_mu, w_R, w_ls, w_z, w_uv, w_Sh, H, g, cost, lam, act, conv, step, solved)
-            )
-        mu_t, R_t, ls_t = w_mu + step[:, :3], w_R @ so3_exp(step[:, 3:6]), w_ls + step[:, 6:]
-        r_t, J_t, z_t, uv_t, Sh_t = _evaluate(v, mu_t, R_t, ls_t)
-        H_t, g_t, cost_t = _normal_equations(r_t, J_t)
         in_front = ~(v.used & ~(z_t > cfg.min_depth)).any(1)
         accept = act & solved & in_front & torch.isfinite(cost_t) & (cost_t < cost)
         small = accept & ((cost - cost_t) <= cfg.ftol * cost)
-        a1, a2, a3 = accept[:, None], accept[:, None, None], accept[:, None, None, None]
+        a1, a2 = accept[:, None], accept[:, None, None]
         w_mu, w_R, w_ls = torch.where(a1, mu_t, w_mu), torch.where(a2, R_t, w_R), torch.where(a1, ls_t, w_ls)
         w_z, w_uv, w_Sh = torch.where(a1, z_t, w_z), torch.where(a2, uv_t, w_uv), torch.where(a2, Sh_t, w_Sh)
         H, g, cost = torch.where(a2, H_t, H), torch.where(a1, g_t, g), torch.where(accept, cost_t, cost)
         lam = torch.where(accept, (lam * (1 / 3)).clamp_min(1e-12), lam * 8)
         done = act & (small | (cost < cost_tol) | (lam > cfg.max_damping))
         conv, act = conv | done, act & ~done
+        if int(act.sum()) < 0.9 * idx.numel():  # shrink the working set to the splats still moving
+            write_back()
+            keep = act.nonzero()[:, 0]
+            idx, v = idx[keep], v.take(keep)
+            cams = (v.Rcw[0], v.tcw[0], v.f[0], v.c[0])
+            w_mu, w_R, w_ls, w_z, w_uv, w_Sh, H, g, cost, lam, act, conv = (
+                t[keep] for t in (w_mu, w_R, w_ls, w_z, w_uv, w_Sh, H, g, cost, lam, act, conv)
+            )
     write_back()
     return mu, R, log_s, converged, z, uv, S_hat
 

@@ -330,37 +330,104 @@ def test_wrong_matches_are_rejected_by_the_objective():
     assert (out.residual[right & out.valid] < 1e-6).all()
 
 
-def test_residual_jacobian_matches_finite_differences():
-    """The analytic Jacobian of the whitened residual (mean, R <- R Exp(δ), log-scales) against central differences."""
+def _kernel_inputs(sc, K, noisy_means2d):
     import g2sr_core.triangulate as T
+
+    S = sc["covs2d"]
+    m = noisy_means2d.transpose(0, 1).contiguous()
+    S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1).transpose(0, 1).contiguous()
+    Rcw, tcw, f, c, _ = T._camera_stack(sc["cams"], "cpu", F64)
+    used = torch.ones(m.shape[0], K, dtype=torch.bool)
+    used[:50, 1] = False  # an unused view contributes nothing
+    views = T._Views(Rcw[None], tcw[None], f[None], c[None], m, S3, T._whitening(S).transpose(0, 1).contiguous(), used)
+    return (views.obs, views.usedf, Rcw, tcw, f, c)
+
+
+def test_normal_equations_match_finite_differences():
+    """g = Jᵀr is half the gradient of the cost |r|² (central differences, away from the optimum), and
+    H = JᵀJ is its curvature where the residual vanishes (exact observations): cost(x + h d) = h² dᵀHd."""
     from g2sr_core.geometry import so3_exp
+    from g2sr_core.lm_kernels import normal_equations
 
     for K in (2, 3):
         sc = make_scene(200, K, seed=100 + K)
-        g = torch.Generator().manual_seed(5)
-        noisy = sc["means2d"] + 0.7 * torch.randn(sc["means2d"].shape, generator=g, dtype=F64)  # away from the optimum
-        S = sc["covs2d"]
-        m = noisy.transpose(0, 1).contiguous()
-        S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1).transpose(0, 1).contiguous()
-        Rcw, tcw, f, c, _ = T._camera_stack(sc["cams"], "cpu", F64)
-        used = torch.ones(200, K, dtype=torch.bool)
-        used[:50, 1] = False  # an unused view contributes nothing
-        views = T._Views(Rcw[None], tcw[None], f[None], c[None], m, S3, T._whitening(S).transpose(0, 1).contiguous(), used)
         mu, R, ls = sc["means"], sc["R"], sc["scales"].log()
-        r, J, *_ = T._evaluate(views, mu, R, ls)
-        assert r.shape == (200, K, 5) and J.shape == (200, K, 5, 8)
-        assert (r[:50, 1] == 0).all() and (J[:50, 1] == 0).all()
+
+        def cost_at(inputs, x):
+            return normal_equations(*inputs, mu + x[:, :3], R @ so3_exp(x[:, 3:6]), ls + x[:, 6:])[2]
+
+        g = torch.Generator().manual_seed(5)
+        noisy = _kernel_inputs(sc, K, sc["means2d"] + 0.7 * torch.randn(sc["means2d"].shape, generator=g, dtype=F64))
+        H, grad, cost, z, uv, S_hat = normal_equations(*noisy, mu, R, ls)
+        assert H.shape == (200, 8, 8) and grad.shape == (200, 8) and cost.shape == (200,) and uv.shape == (200, K, 2)
+        torch.testing.assert_close(H, H.transpose(1, 2))
         h = 1e-6
         for p in range(8):
             d = torch.zeros(200, 8, dtype=F64)
             d[:, p] = h
-            rs = []
-            for sgn in (1.0, -1.0):
-                x = sgn * d
-                rs.append(T._evaluate(views, mu + x[:, :3], R @ so3_exp(x[:, 3:6]), ls + x[:, 6:], jac=False)[0])
-            fd = (rs[0] - rs[1]) / (2 * h)
+            fd = (cost_at(noisy, d) - cost_at(noisy, -d)) / (4 * h)
             # log-scale columns ignore ε's (tiny) dependence on the largest scale
-            torch.testing.assert_close(J[..., p], fd, atol=1e-6 * fd.abs().max() + 1e-9, rtol=1e-4)
+            torch.testing.assert_close(grad[:, p], fd, atol=1e-6 * fd.abs().max() + 1e-9, rtol=1e-4)
+        exact = _kernel_inputs(sc, K, sc["means2d"])
+        H, grad, cost, *_ = normal_equations(*exact, mu, R, ls)
+        assert cost.max() < 1e-18
+        d = torch.randn(200, 8, generator=g, dtype=F64)
+        d[:, 6:] *= 0.1
+        hs = 1e-5
+        torch.testing.assert_close(cost_at(exact, hs * d) / hs**2, torch.einsum("ni,nij,nj->n", d, H, d), rtol=1e-3, atol=1e-9)
+
+
+def test_damped_solve_matches_a_dense_solver():
+    from g2sr_core.lm_kernels import damped_solve
+
+    g = torch.Generator().manual_seed(2)
+    J = torch.randn(500, 10, 8, generator=g, dtype=F64)
+    H = J.transpose(1, 2) @ J
+    H[:3, 3, :] = 0.0  # a zero row and column (isotropic splat: no in-plane rotation)
+    H[:3, :, 3] = 0.0
+    b = torch.randn(500, 8, generator=g, dtype=F64)
+    lam = torch.rand(500, generator=g, dtype=F64)
+    x, ok = damped_solve(H, b, lam)
+    d = torch.diagonal(H, dim1=1, dim2=2)
+    d = torch.maximum(d, 1e-9 * d.amax(-1, keepdim=True) + torch.finfo(F64).tiny)
+    expected = torch.linalg.solve(H + lam[:, None, None] * torch.diag_embed(d), -b)
+    assert ok.all()
+    torch.testing.assert_close(x, expected, rtol=1e-8, atol=1e-10)
+    bad = H.clone()
+    bad[7] = -torch.eye(8, dtype=F64)  # not positive definite even when damped
+    x, ok = damped_solve(bad, b, lam)
+    assert not ok[7] and ok[:7].all() and (x[7] == 0).all()
+
+
+def test_compiled_kernels_match_eager_and_fall_back_when_compiling_fails(monkeypatch):
+    import torch._dynamo
+
+    import g2sr_core.lm_kernels as LK
+
+    monkeypatch.setattr(torch._dynamo.config, "disable", False)  # tests/conftest.py turns compiling off elsewhere
+    monkeypatch.setattr(LK.Kernels, "_compiled", {})
+    monkeypatch.setattr(LK.Kernels, "_failed", None)
+    sc = make_scene(3000, 3, seed=21)
+    g = torch.Generator().manual_seed(3)
+    noisy = sc["means2d"] + 0.3 * torch.randn(sc["means2d"].shape, generator=g, dtype=F64)
+    eager = _run(sc, config=TriangulationConfig(compile_kernels=False), means2d=noisy.float())
+    compiled = _run(sc, config=TriangulationConfig(compile_kernels=True), means2d=noisy.float())
+    assert LK.Kernels._failed is None, LK.Kernels._failed
+    assert (eager.valid == compiled.valid).double().mean() > 0.995
+    both = eager.valid & compiled.valid
+    assert both.sum() > 2500
+    rel = (eager.means[both] - compiled.means[both]).norm(dim=-1) / (sc["means"][both] - sc["cams"][0].center).norm(dim=-1)
+    assert rel.median() < 1e-6 and rel.max() < 1e-3  # float32 rounding order only
+
+    def broken_compile(*args, **kwargs):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(LK.torch, "compile", broken_compile)
+    monkeypatch.setattr(LK.Kernels, "_compiled", {})
+    monkeypatch.setattr(LK.Kernels, "_failed", None)
+    with pytest.warns(RuntimeWarning, match="running them eagerly"):
+        fallback = _run(sc, config=TriangulationConfig(compile_kernels=True), means2d=noisy.float())
+    assert torch.equal(fallback.valid, eager.valid) and torch.equal(fallback.means, eager.means)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
