@@ -15,6 +15,7 @@ log-scales.
 from __future__ import annotations
 
 import math
+import os
 import threading
 import warnings
 from typing import Callable
@@ -25,6 +26,9 @@ from torch import Tensor
 from g2sr_core.geometry import SURFEL_EPS_RATIO
 
 _INV_SQRT8 = 1.0 / math.sqrt(8.0)
+# G2SR_COMPILE_KERNELS=0 in the environment runs the kernels eagerly whatever the configuration
+# (debugging; the test suite sets it, see tests/conftest.py)
+COMPILE_ENV = "G2SR_COMPILE_KERNELS"
 
 
 def _dot3(x: list, y: list) -> Tensor:
@@ -195,7 +199,8 @@ def trial(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor, c: Te
 class Kernels:
     """The kernels, compiled with torch.compile on first use when asked (one compiled program per
     kernel; shapes are dynamic, so a new splat count does not recompile). If compiling fails (no C++
-    compiler, an unsupported backend) the kernels run eagerly from then on, with one warning."""
+    compiler, an unsupported backend) the kernels run eagerly from then on, with one warning.
+    ``G2SR_COMPILE_KERNELS=0`` in the environment turns compiling off."""
 
     _lock = threading.Lock()
     _compiled: dict[str, Callable] = {}
@@ -206,7 +211,8 @@ class Kernels:
 
     def _call(self, fn: Callable, n: int, *args):
         cls = Kernels
-        if not self.compiled or cls._failed is not None or n < 2:  # sizes 0/1 would specialise the graph
+        off = not self.compiled or os.environ.get(COMPILE_ENV, "1") == "0" or cls._failed is not None
+        if off or n < 2:  # sizes 0/1 would specialise the graph
             return fn(*args)
         try:
             with cls._lock:

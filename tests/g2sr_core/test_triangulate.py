@@ -400,11 +400,9 @@ def test_damped_solve_matches_a_dense_solver():
 
 
 def test_compiled_kernels_match_eager_and_fall_back_when_compiling_fails(monkeypatch):
-    import torch._dynamo
-
     import g2sr_core.lm_kernels as LK
 
-    monkeypatch.setattr(torch._dynamo.config, "disable", False)  # tests/conftest.py turns compiling off elsewhere
+    monkeypatch.setenv(LK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
     monkeypatch.setattr(LK.Kernels, "_compiled", {})
     monkeypatch.setattr(LK.Kernels, "_failed", None)
     sc = make_scene(3000, 3, seed=21)
