@@ -47,11 +47,16 @@ def perturbed_folder(tmp_path_factory):
 def test_refined_poses_agree_with_the_images_better_than_the_perturbed_ones(perturbed_folder, tmp_path, capsys):
     root, truth, noisy = perturbed_folder
     out, summary = tmp_path / "poses.txt", tmp_path / "summary.json"
-    assert main([str(root), str(out), "--overlap", "6", "--json", str(summary)]) == 0
+    assert main([str(root), str(out), "--overlap", "6", "--refine-focal", "--json", str(summary)]) == 0
     refined = read_poses(out)
     assert len(refined) == FRAMES
     s = json.loads(summary.read_text())
     assert s["registered"] >= FRAMES - 2 and s["frames"] == FRAMES
+    K = np.loadtxt(root / "intrinsics.txt")
+    # focal lengths refined from the exact renders (20 frames with 3 cm steps constrain them to ~2 %:
+    # measured fx +0.1 %, fy -2.1 %), principal point kept
+    fx, fy, cx, cy = s["intrinsics"]
+    assert abs(fx / K[0, 0] - 1) < 0.03 and abs(fy / K[1, 1] - 1) < 0.03 and (cx, cy) == (K[0, 2], K[1, 2])
     idx = [i for i in range(FRAMES) if noisy[i] is not None]
     before = [rotation_deg(noisy[i][:3, :3], truth[i][:3, :3]) for i in idx]
     after = [rotation_deg(refined[i][:3, :3], truth[i][:3, :3]) for i in idx]
