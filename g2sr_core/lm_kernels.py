@@ -196,6 +196,11 @@ def trial(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor, c: Te
     return (step, solved, mu_t, R_t, ls_t) + normal_equations(obs, usedf, Rcw, tcw, f, c, mu_t, R_t, ls_t)
 
 
+def will_compile(enabled: bool) -> bool:
+    """Whether kernels configured with ``compile_kernels=enabled`` get compiled in this process."""
+    return enabled and os.environ.get(COMPILE_ENV, "1") != "0" and Kernels._failed is None
+
+
 class Kernels:
     """The kernels, compiled with torch.compile on first use when asked (one compiled program per
     kernel; shapes are dynamic, so a new splat count does not recompile). If compiling fails (no C++
@@ -211,8 +216,7 @@ class Kernels:
 
     def _call(self, fn: Callable, n: int, *args):
         cls = Kernels
-        off = not self.compiled or os.environ.get(COMPILE_ENV, "1") == "0" or cls._failed is not None
-        if off or n < 2:  # sizes 0/1 would specialise the graph
+        if not will_compile(self.compiled) or n < 2:  # sizes 0/1 would specialise the graph
             return fn(*args)
         try:
             with cls._lock:

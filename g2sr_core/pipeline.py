@@ -105,6 +105,21 @@ class Reconstructor:
         # pairs mode over sliding keyframe windows recomputes every pair once otherwise)
         self._problem_cache: OrderedDict[tuple, tuple[Surfels, int, int]] = OrderedDict()
 
+    def warm_up(self, views: int = 2) -> float:
+        """Compile the triangulation kernels now rather than in the first real window: reconstructs
+        one small synthetic window of ``views`` views. -> seconds taken (0 when nothing compiles)."""
+        from g2sr_core.lm_kernels import will_compile
+        from g2sr_core.synthetic import make_sequence
+
+        if not will_compile(self.config.triangulation.compile_kernels):
+            return 0.0
+        t0 = time.perf_counter()
+        frames = make_sequence(2 * views - 1, width=16 * self.config.block_size, height=12 * self.config.block_size)[::2]
+        cams = [Camera(torch.as_tensor(f.K, dtype=torch.float32), torch.as_tensor(f.T_world_cam, dtype=torch.float32),
+                       f.rgb.shape[1], f.rgb.shape[0]) for f in frames]
+        self.reconstruct([f.rgb for f in frames], cams)
+        return time.perf_counter() - t0
+
     def clear_cache(self) -> None:
         """Forget reusable problems (e.g. when the map they were added to is reset)."""
         self._problem_cache.clear()

@@ -329,7 +329,22 @@ class G2srNode(Node):
             self._cond.notify()
 
     # ------------------------------------------------------------------ worker
+    def _warm_up(self) -> None:
+        """Compile the triangulation kernels before the first window needs them (the callbacks keep
+        queueing, and dropping when the queue is full, meanwhile)."""
+        warm_up = getattr(self._reconstructor, "warm_up", None)
+        if warm_up is None:
+            return
+        try:
+            seconds = warm_up(self.config.window_size)
+        except Exception as err:  # noqa: BLE001 - the first real window compiles instead
+            self.get_logger().warning(f"warm-up failed ({type(err).__name__}: {err}); the first window will compile the kernels")
+            return
+        if seconds > 0:
+            self.get_logger().info(f"triangulation kernels compiled in {seconds:.1f} s")
+
     def _worker_loop(self) -> None:
+        self._warm_up()
         while True:
             with self._cond:
                 self._cond.wait_for(lambda: self._stop or bool(self._queue), timeout=HOUSEKEEPING_PERIOD_S)

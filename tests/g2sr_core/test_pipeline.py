@@ -139,3 +139,15 @@ def test_sliding_pairs_windows_reuse_the_shared_pair(frames):
     assert len(again.new_surfels) == len(again.surfels)
     with pytest.raises(ValueError, match="keys"):
         rec.reconstruct([a.rgb, b.rgb], [_camera(a), _camera(b)], keys=["a"])
+
+
+def test_warm_up_runs_both_kernels_and_is_skipped_when_nothing_compiles(reconstructor, monkeypatch):
+    import g2sr_core.lm_kernels as LK
+
+    assert reconstructor.warm_up() == 0.0  # tests/conftest.py turns compiling off
+    monkeypatch.setenv(LK.COMPILE_ENV, "1")
+    monkeypatch.setattr(LK.Kernels, "_compiled", {})
+    monkeypatch.setattr(LK.Kernels, "_failed", None)
+    monkeypatch.setattr(LK.torch, "compile", lambda fn, **kwargs: fn)  # stands in for the (slow) real compiler
+    assert reconstructor.warm_up(3) > 0.0
+    assert set(LK.Kernels._compiled) == {"normal_equations", "trial"}
