@@ -49,7 +49,7 @@ class E2EResult:
 
 
 def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id: int | None = None,
-            settle_s: float = 60.0, startup_timeout_s: float = 60.0) -> E2EResult:
+            settle_s: float = 60.0, startup_timeout_s: float = 300.0) -> E2EResult:
     """Start the node and the player as subprocesses on one ROS domain and receive here."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -100,12 +100,15 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
         peer.create_subscription(Image, "/g2sr/depth", on_depth, reliable)
         peer.create_subscription(DiagnosticArray, "/diagnostics", on_diag, reliable)
         deadline = time.monotonic() + startup_timeout_s
-        while not result.diagnostics and time.monotonic() < deadline:  # node up and publishing diagnostics
+        # node up, publishing diagnostics and done warming up (compiling its kernels)
+        while result.diagnostics.get("warming_up", "True") != "False" and time.monotonic() < deadline:
             if node_proc.poll() is not None:
                 raise RuntimeError(f"g2sr-node exited with {node_proc.returncode}:\n{node_proc.stdout.read()}")
             ex.spin_once(timeout_sec=0.1)
         if not result.diagnostics:
             raise RuntimeError("g2sr-node published no diagnostics within the start-up timeout")
+        if result.diagnostics.get("warming_up") != "False":
+            raise RuntimeError("g2sr-node was still warming up at the end of the start-up timeout")
         play_cmd = [sys.executable, "-m", "g2sr_ros.play", str(bag), "--rate", str(rate), "--start-delay", "3.0"]
         play_proc = subprocess.Popen(play_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         while play_proc.poll() is None:

@@ -158,6 +158,7 @@ class G2srNode(Node):
         self._last_warn_s = self._last_diag_s = self._start_s
         self._rate_snapshot = (self._start_s, 0, 0)
         self._stop = False
+        self._warming_up = True  # until the worker has compiled the triangulation kernels (diagnostics say so)
         self._worker = threading.Thread(target=self._worker_loop, name="g2sr-worker", daemon=True)
         try:
             self._worker.start()
@@ -333,13 +334,13 @@ class G2srNode(Node):
         """Compile the triangulation kernels before the first window needs them (the callbacks keep
         queueing, and dropping when the queue is full, meanwhile)."""
         warm_up = getattr(self._reconstructor, "warm_up", None)
-        if warm_up is None:
-            return
         try:
-            seconds = warm_up(self.config.window_size)
+            seconds = warm_up(self.config.window_size) if warm_up is not None else 0.0
         except Exception as err:  # noqa: BLE001 - the first real window compiles instead
             self.get_logger().warning(f"warm-up failed ({type(err).__name__}: {err}); the first window will compile the kernels")
             return
+        finally:
+            self._warming_up = False
         if seconds > 0:
             self.get_logger().info(f"triangulation kernels compiled in {seconds:.1f} s")
 
@@ -508,12 +509,13 @@ class G2srNode(Node):
                 "latency_ms_last": f"{lat[-1]:.1f}", "latency_ms_p50": f"{np.percentile(lat, 50):.1f}",
                 "latency_ms_p95": f"{np.percentile(lat, 95):.1f}", "processing_ms_last": f"{self._last_processing_ms:.1f}",
                 "window_splats": self._last_window_splats, "map_splats": len(self._map),
-                "map_splats_dropped": self._map.dropped_total, "paused": self._paused,
+                "map_splats_dropped": self._map.dropped_total, "paused": self._paused, "warming_up": self._warming_up,
                 "drops_total": sum(drops.values()),
                 **{f"drop_{reason}": n for reason, n in sorted(drops.items())},
             }
         level = DiagnosticStatus.WARN if stalled else DiagnosticStatus.OK
-        message = "no synchronized frames" if stalled else ("paused" if values["paused"] else "mapping")
+        message = "no synchronized frames" if stalled else (
+            "paused" if values["paused"] else "warming up (compiling kernels)" if values["warming_up"] else "mapping")
         status = DiagnosticStatus(level=level, name="g2sr: mapping", message=message, hardware_id=self.get_name(),
                                   values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
         msg = DiagnosticArray(status=[status])

@@ -239,6 +239,7 @@ def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
     d = rig.diag(lambda d: int(d["windows_reconstructed"]) == n_windows)
     assert int(d["windows_reconstructed"]) == n_windows and int(d["keyframes"]) == len(kfs)
     assert float(d["latency_ms_p50"]) > 0 and d["drops_total"] == "0"
+    assert d["warming_up"] == "False" and rig.got["diag"][-1].status[0].message == "mapping"
 
     # services: save writes both PLYs and names them; pause stops intake; reset empties the map
     res = rig.call(Trigger, "/g2sr/save", Trigger.Request())
