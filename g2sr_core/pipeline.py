@@ -115,8 +115,7 @@ class Reconstructor:
             return 0.0
         t0 = time.perf_counter()
         frames = make_sequence(2 * views - 1, width=16 * self.config.block_size, height=12 * self.config.block_size)[::2]
-        cams = [Camera(torch.as_tensor(f.K, dtype=torch.float32), torch.as_tensor(f.T_world_cam, dtype=torch.float32),
-                       f.rgb.shape[1], f.rgb.shape[0]) for f in frames]
+        cams = [Camera.from_arrays(f.K, f.T_world_cam, f.rgb.shape[1], f.rgb.shape[0]) for f in frames]
         self.reconstruct([f.rgb for f in frames], cams)
         return time.perf_counter() - t0
 

@@ -29,6 +29,11 @@ class Camera:
     width: int
     height: int
 
+    @classmethod
+    def from_arrays(cls, K, T_world_cam, width: int, height: int, dtype: torch.dtype = torch.float32) -> "Camera":
+        """From array-likes (numpy K [3, 3] and T_world_cam [4, 4], e.g. decoded messages)."""
+        return cls(torch.as_tensor(K, dtype=dtype), torch.as_tensor(T_world_cam, dtype=dtype), width, height)
+
     @property
     def T_cam_world(self) -> Tensor:  # [4, 4]
         return torch.linalg.inv(self.T_world_cam)

@@ -230,6 +230,12 @@ def _pose_ok(T: Optional[np.ndarray]) -> bool:
     return bool(np.abs(R.T @ R - np.eye(3)).max() <= ROTATION_TOL and np.linalg.det(R) > 0 and np.allclose(T[3], [0, 0, 0, 1]))
 
 
+def color_pose(src: Source, T: np.ndarray) -> np.ndarray:
+    """A frame's source pose [4, 4] as the colour camera's: with T_color_depth (and not --color-poses)
+    the source poses are the depth camera's, T_world_colour = T_world_depth T_colour_depth^-1."""
+    return T if src.T_color_depth is None or src.color_poses else T @ np.linalg.inv(src.T_color_depth)
+
+
 def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, problems: Counter) -> Iterator[BagFrame]:
     """Load frames lazily, counting in ``problems`` the frames skipped (and those kept without depth) by reason."""
     for i, spec in enumerate(specs):
@@ -260,8 +266,7 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
             depth[np.isin(raw, invalid)] = np.nan
         else:
             problems["kept without depth"] += 1
-        T = spec.T_world_cam if src.T_color_depth is None or src.color_poses else spec.T_world_cam @ np.linalg.inv(src.T_color_depth)
-        yield BagFrame(rgb, depth, src.K, T, t0_ns + int(round(i * 1e9 / fps)))
+        yield BagFrame(rgb, depth, src.K, color_pose(src, spec.T_world_cam), t0_ns + int(round(i * 1e9 / fps)))
 
 
 def _intrinsics_arg(text: str) -> tuple[float, float, float, float]:

@@ -18,7 +18,6 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 import rclpy
-import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
@@ -368,8 +367,7 @@ class G2srNode(Node):
 
         t0 = time.monotonic()
         window = job.window
-        cams = [Camera(torch.as_tensor(k.K, dtype=torch.float32), torch.as_tensor(k.T_world_cam, dtype=torch.float32),
-                       k.rgb.shape[1], k.rgb.shape[0]) for k in window]
+        cams = [Camera.from_arrays(k.K, k.T_world_cam, k.rgb.shape[1], k.rgb.shape[0]) for k in window]
         try:
             # keyframe identity: 3-view pairs windows share a view pair with the previous window
             keys = [(k.stamp_ns, k.frame_id, k.T_world_cam.tobytes()) for k in window]

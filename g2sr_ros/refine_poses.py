@@ -34,7 +34,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from g2sr_ros.make_bag import Source, _extrinsic_arg, _intrinsics_arg, _K_from_values, _pose_ok, detect_layout, load_g2sr, load_tum
+from g2sr_ros.make_bag import (Source, _extrinsic_arg, _intrinsics_arg, _K_from_values, _pose_ok, color_pose, detect_layout,
+                                load_g2sr, load_tum)
 
 
 @dataclass
@@ -50,13 +51,7 @@ class RefinedPoses:
 
 def source_color_poses(src: Source) -> list[Optional[np.ndarray]]:
     """The folder's poses as colour camera-to-world (None where missing or not a rigid transform)."""
-    out = []
-    for spec in src.frames:
-        T = spec.T_world_cam if _pose_ok(spec.T_world_cam) else None
-        if T is not None and src.T_color_depth is not None:
-            T = T @ np.linalg.inv(src.T_color_depth)
-        out.append(T)
-    return out
+    return [color_pose(src, spec.T_world_cam) if _pose_ok(spec.T_world_cam) else None for spec in src.frames]
 
 
 def _import_pycolmap():

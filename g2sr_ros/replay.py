@@ -178,7 +178,7 @@ class FrameLoader:
             if rgb.shape[:2] != (h, w):
                 self.drops["image_size_mismatch"] += 1
                 continue
-            cam = Camera(torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(T, dtype=torch.float32), w, h)
+            cam = Camera.from_arrays(K, T, w, h)
             gt = None
             if depth_stamps.size:
                 j = int(np.abs(depth_stamps - stamp).argmin())
