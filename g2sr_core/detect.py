@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from g2sr_core.compiled import Kernels
 from g2sr_core.types import Splats2D
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -39,6 +40,7 @@ class DetectorConfig:
     weights_path: str | None = None  # None -> the weights shipped in g2sr_core/weights/
     device: str = "cpu"
     half_on_cuda: bool = True
+    compile_decoder: bool = True  # fuse the inference decoder with torch.compile (g2sr_core.compiled)
 
 
 class Detector(Protocol):
@@ -149,6 +151,7 @@ class SplatDetectorNet(nn.Module):
         with torch.no_grad():  # start exactly at the prior
             self.head[-1].weight.mul_(0.01)
             self.head[-1].bias.zero_()
+        self.kernels = Kernels(False)  # the inference decoder's compilation (LearnedDetector configures it)
 
     def _grid_prior(self) -> Tensor:
         T, gx, gy, s = self.splats_per_block, self.gx, self.gy, float(self.block_size)
@@ -234,21 +237,29 @@ class SplatDetectorNet(nn.Module):
         feat = self.encoder(x)  # [B, dim, Hb, Wb]
         Hb, Wb = feat.shape[-2:]
         feat = feat.permute(0, 2, 3, 1).reshape(B * Hb * Wb, 1, -1)  # [M, 1, dim], M = blocks
-        if fast:  # inference: same maths as below as plain batched ops (see _decode_fast)
-            tokens = self._decode_fast(feat[:, 0])
+        if fast:  # inference: same maths as below as plain batched ops (see _decode_fast), compiled when configured
+            raw = self.kernels.run(_decode_tokens, feat.shape[0], self, feat[:, 0])
         else:
             tokens = feat[:, :0]  # [M, 0, dim]
             for t in range(T):
                 new = self.make_token[t](feat + self.iter_embed[t])  # [M, 1, dim]
                 tokens = torch.cat([tokens, new], dim=1)
                 tokens = torch.cat([tokens[:, :t], self.steps[t](new, tokens)], dim=1)  # [M, t+1, dim]
-        raw = self.head(tokens).reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT) + self.token_prior
+            raw = self.head(tokens)  # [M, T, 10]
+        raw = raw.reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT) + self.token_prior
         # Colour skip: logit of each sub-cell's mean colour (area interpolation = box mean).
         cells = F.interpolate(images, size=(Hb * gy, Wb * gx), mode="area").clamp(0.02, 0.98)
         cells = cells.reshape(B, 3, Hb, gy, Wb, gx).permute(0, 2, 4, 3, 5, 1).reshape(B, Hb, Wb, T, 3)
         logit = torch.log(cells) - torch.log1p(-cells)
         skip = torch.cat([raw.new_zeros(B, Hb, Wb, T, 6), logit, raw.new_zeros(B, Hb, Wb, T, 1)], -1)
         return raw + skip
+
+
+def _decode_tokens(net: SplatDetectorNet, feat: Tensor) -> Tensor:
+    """Inference decoder and head: block features [M, dim] -> raw splat parameters [M, T, 10]
+    (before the prior and the colour skip). A free function so that one compiled program serves
+    every network instance (dynamo guards on the module it is given)."""
+    return net.head(net._decode_fast(feat))
 
 
 def decode_splats(raw: Tensor, block_size: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -288,10 +299,11 @@ def _split(means: Tensor, covs: Tensor, colors: Tensor, opacities: Tensor) -> li
 class LearnedDetector:
     """Φ with loaded weights; fp16 on CUDA when configured."""
 
-    def __init__(self, net: SplatDetectorNet, device: str = "cpu", half_on_cuda: bool = True):
+    def __init__(self, net: SplatDetectorNet, device: str = "cpu", half_on_cuda: bool = True, compile_decoder: bool = True):
         self.device = torch.device(device)
         self.half = half_on_cuda and self.device.type == "cuda"
         net = net.to(self.device).eval()
+        net.kernels = Kernels(compile_decoder)
         self.net = net.half() if self.half else net
         self.block_size = net.block_size
         self.splats_per_block = net.splats_per_block
@@ -389,5 +401,5 @@ def build_detector(config: DetectorConfig) -> Detector:
     if config.kind == "learned":
         path = Path(config.weights_path) if config.weights_path else default_weights_path(config.block_size, config.splats_per_block)
         net = load_detector_net(path, config.block_size, config.splats_per_block)
-        return LearnedDetector(net, config.device, config.half_on_cuda)
+        return LearnedDetector(net, config.device, config.half_on_cuda, config.compile_decoder)
     raise ValueError(f"unknown detector kind {config.kind!r}; expected 'learned' or 'grid'")

@@ -2,10 +2,9 @@
 
 Each kernel is elementwise over the splats: per-view quantities are ``[K, n]`` tensors, vectors and
 matrices are Python lists of them, so the whole residual, Jacobian, normal-equation and damped
-Cholesky solve is one straight-line tensor program. ``torch.compile`` (inductor) fuses such a
-program into a few loops over the splats — on CPU the loop body is the ~2k flops of one splat, where
-eager PyTorch streams hundreds of [K, n] temporaries through memory. Eager, the same code is only
-~25 % slower than a hand-batched version, so it is also the fallback.
+Cholesky solve is one straight-line tensor program, which ``g2sr_core.compiled`` fuses with
+torch.compile into a few loops over the splats (on CPU the loop body is the ~2k flops of one splat).
+Eager, the same code is only ~25 % slower than a hand-batched version, so it is also the fallback.
 
 Residual (DESIGN.md, "Backend"; derivation in ``triangulate``'s docstring): per view a 5-vector
 ``(W Δ / √8, (E₀₀, E₁₁, √2 E₀₁) / 4)`` with ``W = L⁻¹``, ``S̄ = L Lᵀ``, ``E = N Nᵀ − I``,
@@ -15,10 +14,6 @@ log-scales.
 from __future__ import annotations
 
 import math
-import os
-import threading
-import warnings
-from typing import Callable
 
 import torch
 from torch import Tensor
@@ -26,9 +21,6 @@ from torch import Tensor
 from g2sr_core.geometry import SURFEL_EPS_RATIO
 
 _INV_SQRT8 = 1.0 / math.sqrt(8.0)
-# G2SR_COMPILE_KERNELS=0 in the environment runs the kernels eagerly whatever the configuration
-# (debugging; the test suite sets it, see tests/conftest.py)
-COMPILE_ENV = "G2SR_COMPILE_KERNELS"
 
 
 def _dot3(x: list, y: list) -> Tensor:
@@ -196,42 +188,30 @@ def trial(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor, c: Te
     return (step, solved, mu_t, R_t, ls_t) + normal_equations(obs, usedf, Rcw, tcw, f, c, mu_t, R_t, ls_t)
 
 
-def will_compile(enabled: bool) -> bool:
-    """Whether kernels configured with ``compile_kernels=enabled`` get compiled in this process."""
-    return enabled and os.environ.get(COMPILE_ENV, "1") != "0" and Kernels._failed is None
+def lm_iteration(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor, c: Tensor,
+                 mu: Tensor, R: Tensor, log_s: Tensor, H: Tensor, g: Tensor, cost: Tensor, lam: Tensor,
+                 z: Tensor, uv: Tensor, S_hat: Tensor, act: Tensor, conv: Tensor,
+                 step_size: float, damping: float, ftol: float, cost_tol: float, max_damping: float, min_depth: float):
+    """One Levenberg–Marquardt iteration of every splat: the trial step, its acceptance and lambda.
 
-
-class Kernels:
-    """The kernels, compiled with torch.compile on first use when asked (one compiled program per
-    kernel; shapes are dynamic, so a new splat count does not recompile). If compiling fails (no C++
-    compiler, an unsupported backend) the kernels run eagerly from then on, with one warning.
-    ``G2SR_COMPILE_KERNELS=0`` in the environment turns compiling off."""
-
-    _lock = threading.Lock()
-    _compiled: dict[str, Callable] = {}
-    _failed: str | None = None
-
-    def __init__(self, compiled: bool):
-        self.compiled = compiled
-
-    def _call(self, fn: Callable, n: int, *args):
-        cls = Kernels
-        if not will_compile(self.compiled) or n < 2:  # sizes 0/1 would specialise the graph
-            return fn(*args)
-        try:
-            with cls._lock:
-                compiled = cls._compiled.get(fn.__name__)
-                if compiled is None:
-                    compiled = cls._compiled[fn.__name__] = torch.compile(fn, dynamic=True, fullgraph=True)
-            return compiled(*args)
-        except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, once, loudly
-            cls._failed = f"{type(exc).__name__}: {exc}"[:300]
-            warnings.warn(f"torch.compile of the triangulation kernels failed, running them eagerly ({cls._failed})",
-                          RuntimeWarning, stacklevel=3)
-            return fn(*args)
-
-    def normal_equations(self, *args):
-        return self._call(normal_equations, args[6].shape[0], *args)
-
-    def trial(self, *args):
-        return self._call(trial, args[6].shape[0], *args)
+    The state is (mu, R, log_s, H, g, cost, lam, z, uv, Ŝ) as ``normal_equations`` returns them,
+    plus act [n] (still iterating) and conv [n] (converged) -> the next state, same layout. A splat
+    stops when its predicted gain near the Gauss–Newton regime (λ at its initial value) or its
+    achieved gain falls below ftol of the cost, its cost below cost_tol, or λ beyond max_damping.
+    A trial is accepted when it lowers the cost and keeps the mean in front of every used camera.
+    """
+    step, solved, mu_t, R_t, ls_t, H_t, g_t, cost_t, z_t, uv_t, Sh_t = trial(
+        obs, usedf, Rcw, tcw, f, c, mu, R, log_s, H, g, lam, step_size)
+    solved = solved & act
+    flat = solved & (lam <= damping) & (-(g * step).sum(-1) <= ftol * cost)  # converged: no trial taken
+    conv, act = conv | flat, act & ~flat
+    in_front = ~((usedf.T > 0) & ~(z_t > min_depth)).any(1)
+    accept = act & solved & in_front & torch.isfinite(cost_t) & (cost_t < cost)
+    small = accept & ((cost - cost_t) <= ftol * cost)
+    a1, a2 = accept[:, None], accept[:, None, None]
+    mu, R, log_s = torch.where(a1, mu_t, mu), torch.where(a2, R_t, R), torch.where(a1, ls_t, log_s)
+    z, uv, S_hat = torch.where(a1, z_t, z), torch.where(a2, uv_t, uv), torch.where(a2, Sh_t, S_hat)
+    H, g, cost = torch.where(a2, H_t, H), torch.where(a1, g_t, g), torch.where(accept, cost_t, cost)
+    lam = torch.where(accept, (lam * (1 / 3)).clamp_min(1e-12), lam * 8)
+    done = act & (small | (cost < cost_tol) | (lam > max_damping))
+    return mu, R, log_s, H, g, cost, lam, z, uv, S_hat, act & ~done, conv | done

@@ -37,6 +37,7 @@ class ReconstructorConfig:
     # "joint": the reference tracked into both other views, one 3-observation triangulation per splat
     three_view_mode: str = "pairs"
     device: str = "cpu"
+    compile_detector: bool = True  # fuse the learned detector's decoder with torch.compile (g2sr_core.compiled)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
 
     def validate(self) -> None:
@@ -98,6 +99,7 @@ class Reconstructor:
                 splats_per_block=self.config.splats_per_block,
                 weights_path=self.config.weights_path,
                 device=self.config.device,
+                compile_decoder=self.config.compile_detector,
             )
         )
         self.flow = build_flow(FlowConfig(dis_preset=self.config.flow_preset))
@@ -106,12 +108,14 @@ class Reconstructor:
         self._problem_cache: OrderedDict[tuple, tuple[Surfels, int, int]] = OrderedDict()
 
     def warm_up(self, views: int = 2) -> float:
-        """Compile the triangulation kernels now rather than in the first real window: reconstructs
-        one small synthetic window of ``views`` views. -> seconds taken (0 when nothing compiles)."""
-        from g2sr_core.lm_kernels import will_compile
+        """Compile the detector's and the triangulation's kernels now rather than in the first real
+        window: reconstructs one small synthetic window of ``views`` views. -> seconds taken (0 when
+        nothing compiles)."""
+        from g2sr_core.compiled import will_compile
         from g2sr_core.synthetic import make_sequence
 
-        if not will_compile(self.config.triangulation.compile_kernels):
+        detector_compiles = self.config.detector == "learned" and will_compile(self.config.compile_detector)
+        if not (detector_compiles or will_compile(self.config.triangulation.compile_kernels)):
             return 0.0
         t0 = time.perf_counter()
         frames = make_sequence(2 * views - 1, width=16 * self.config.block_size, height=12 * self.config.block_size)[::2]

@@ -160,7 +160,7 @@ class CropSampler:
 def evaluate(net: SplatDetectorNet, images: list[Tensor], device: str = "cpu") -> dict:
     """Held-out PSNR and coverage (opacity >= 0.5) of learned vs grid detector, fixed order."""
     s, T = net.block_size, net.splats_per_block
-    dets = {"learned": LearnedDetector(net, device, half_on_cuda=False), "grid": GridDetector(s, T, device)}
+    dets = {"learned": LearnedDetector(net, device, half_on_cuda=False, compile_decoder=False), "grid": GridDetector(s, T, device)}
     out = {}
     for name, det in dets.items():
         ps, cov = [], []

@@ -9,8 +9,10 @@ norm is the second-order expansion of d_H²: with the observed covariance ``S̄ 
 
 since ``d_H² ≈ Δᵀ S̄⁻¹ Δ / 8 + ‖E‖²_F / 16`` near a match. Jacobians are analytic. The reported
 ``Surfels.residual`` is the exact squared-Hellinger objective summed over the splat's valid views.
-The per-splat residual, Jacobian and damped solve are the kernels of ``g2sr_core.lm_kernels``,
-fused by torch.compile where a compiler is available (``TriangulationConfig.compile_kernels``).
+The per-splat residual, Jacobian, damped solve and accept/reject are the kernels of
+``g2sr_core.lm_kernels``; they, the set-up (checks, initialisation) and the final checks are fused
+by torch.compile where a compiler is available (``TriangulationConfig.compile_kernels``,
+``g2sr_core.compiled``).
 
 Everything is batched over splats (and over the K ≤ 3 views); no Python loop touches splats.
 Input checks and the reported objective are float64; the solve runs in ``config.precision``
@@ -29,7 +31,8 @@ import torch
 from torch import Tensor
 
 from g2sr_core.geometry import rotmat_to_quat
-from g2sr_core.lm_kernels import Kernels
+from g2sr_core.compiled import Kernels
+from g2sr_core.lm_kernels import lm_iteration, normal_equations
 from g2sr_core.types import Camera, Surfels
 
 _F64 = torch.float64
@@ -72,33 +75,6 @@ class TriangulationConfig:
     compile_kernels: bool = True
 
 
-@dataclass
-class _Views:
-    """Per-view data of the splats being solved: splat-major ([n, K, ...]) for the checks, and
-    component-major copies (splats innermost) for the LM kernels."""
-
-    Rcw: Tensor  # [1, K, 3, 3]
-    tcw: Tensor  # [1, K, 3]
-    f: Tensor  # [1, K, 2] (fx, fy)
-    c: Tensor  # [1, K, 2] (cx, cy)
-    m: Tensor  # [n, K, 2] observed centres
-    S: Tensor  # [n, K, 3] observed covariances as (S00, S11, S01)
-    W: Tensor  # [n, K, 3] (w00, w10, w11) of W = L⁻¹, S̄ = L Lᵀ (lower triangular)
-    used: Tensor  # [n, K] bool
-    # the same, component-major for g2sr_core.lm_kernels (splats innermost: long vector loops)
-    obs: Tensor | None = None  # [5, K, n]: (m0, m1, w00, w10, w11)
-    usedf: Tensor | None = None  # [K, n] float
-
-    def __post_init__(self):
-        if self.obs is None:
-            self.obs = torch.cat([self.m, self.W], -1).permute(2, 1, 0).contiguous()
-            self.usedf = self.used.T.to(self.m.dtype).contiguous()
-
-    def take(self, idx: Tensor) -> "_Views":
-        return _Views(self.Rcw, self.tcw, self.f, self.c, self.m[idx], self.S[idx], self.W[idx], self.used[idx],
-                      self.obs[..., idx], self.usedf[:, idx])
-
-
 def _check_shapes(cameras: Sequence[Camera], means2d, covs2d, affines, valid, colors, opacities) -> None:
     K = len(cameras)
     if K not in (2, 3):
@@ -133,6 +109,21 @@ def _normalize(v: Tensor) -> Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(_tiny(v))
 
 
+def _first(mask: Tensor) -> Tensor:
+    """One-hot of the first True along dim 0: mask [K, N] bool -> [K, N] bool (no True: all False)."""
+    seen = torch.zeros_like(mask[0])
+    out = []
+    for k in range(mask.shape[0]):
+        out.append(mask[k] & ~seen)
+        seen = seen | mask[k]
+    return torch.stack(out)
+
+
+def _pick(onehot: Tensor, t: Tensor) -> Tensor:
+    """The selected view's entry: onehot [K, N] bool, t [K, N, ...] -> [N, ...]."""
+    return (onehot.to(t.dtype).view(onehot.shape + (1,) * (t.ndim - 2)) * t).sum(0)
+
+
 def _camera_stack(cameras: Sequence[Camera], device, dtype: torch.dtype, origin: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Rigid inverses formed in float64 (better than a general 4x4 inverse), returned in dtype, in a
     frame whose origin is ``origin`` [3] (float64, world; default the world origin): R_cw [K,3,3],
@@ -149,7 +140,7 @@ def _camera_stack(cameras: Sequence[Camera], device, dtype: torch.dtype, origin:
 
 
 def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
-    """Inhomogeneous DLT (X = (p, 1)) over the valid views.
+    """Inhomogeneous DLT (X = (p, 1)) over the valid views, normal equations solved in closed form.
 
     xn [K, N, 2] normalised image coords, Rcw [K, 3, 3], tcw [K, 3], w [K, N] view weights,
     ok [N] splats with a well-posed system -> p [N, 3] (zeros where not ok), ok [N] (solved).
@@ -161,19 +152,25 @@ def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> tuple[T
     t3 = tcw[:, None, 2:3]
     rhs = torch.stack([xn[..., 0] * t3[..., 0] - tcw[:, None, 0], xn[..., 1] * t3[..., 0] - tcw[:, None, 1]], 2)  # [K, N, 2]
     rows = rows * w[..., None, None]
-    H = torch.einsum("knri,knrj->nij", rows, rows)  # [N, 3, 3]
-    g = -torch.einsum("knri,knr->ni", rows, rhs * w[..., None])  # [N, 3]
-    eye = torch.eye(3, dtype=xn.dtype, device=xn.device)
-    H = torch.where(ok[:, None, None], H, eye)
-    p, info = torch.linalg.solve_ex(H, g[..., None])
-    p = p[..., 0]
-    good = ok & (info == 0) & torch.isfinite(p).all(-1)
+    H = (rows[..., :, None] * rows[..., None, :]).sum((0, 2))  # [N, 3, 3]
+    g = -(rows * (rhs * w[..., None])[..., None]).sum((0, 2))  # [N, 3]
+    # symmetric 3x3: p = adj(H) g / det(H); only a (numerically) singular H fails, as with an LU solve
+    # (the parallax check has already rejected the ill-conditioned rays)
+    h = [[H[:, i, j] for j in range(3)] for i in range(3)]
+    adj = [[h[(j + 1) % 3][(i + 1) % 3] * h[(j + 2) % 3][(i + 2) % 3] - h[(j + 1) % 3][(i + 2) % 3] * h[(j + 2) % 3][(i + 1) % 3]
+            for j in range(3)] for i in range(3)]
+    det = h[0][0] * adj[0][0] + h[0][1] * adj[1][0] + h[0][2] * adj[2][0]
+    scale = H.abs().amax((-1, -2))
+    solvable = ok & (det.abs() > torch.finfo(H.dtype).eps ** 2 * scale ** 3)
+    inv_det = 1.0 / torch.where(solvable, det, torch.ones_like(det))
+    p = torch.stack([(adj[i][0] * g[:, 0] + adj[i][1] * g[:, 1] + adj[i][2] * g[:, 2]) * inv_det for i in range(3)], -1)
+    good = solvable & torch.isfinite(p).all(-1)
     return torch.where(good[:, None], p, torch.zeros_like(p)), good
 
 
 def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
     """World Jacobians of the projection at X [N, 3] for every view -> Jw [K, N, 2, 3], z [K, N]."""
-    xc = torch.einsum("kij,nj->kni", Rcw, X) + tcw[:, None]  # [K, N, 3]
+    xc = (Rcw[:, None] * X[None, :, None, :]).sum(-1) + tcw[:, None]  # [K, N, 3]
     z = xc[..., 2]
     iz = 1.0 / torch.where(z.abs() < _tiny(z), torch.full_like(z, _tiny(z)), z)
     fx, fy = f[:, None, 0], f[:, None, 1]
@@ -181,6 +178,12 @@ def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[
     row0 = fx[..., None] * iz[..., None] * (R[..., 0, :] - (xc[..., 0] * iz)[..., None] * R[..., 2, :])
     row1 = fy[..., None] * iz[..., None] * (R[..., 1, :] - (xc[..., 1] * iz)[..., None] * R[..., 2, :])
     return torch.stack([row0, row1], -2), z
+
+
+def _mm(a: Tensor, b: Tensor) -> Tensor:
+    """Batched small matrix product as broadcast-multiply-sum (fuses under torch.compile, where a
+    bmm of [N, 2, 2] blocks would be a library call): [..., i, k] x [..., k, j] -> [..., i, j]."""
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
 
 
 def _init_normals(Jw: Tensor, A: Tensor, w: Tensor, view_dir: Tensor) -> Tensor:
@@ -191,14 +194,18 @@ def _init_normals(Jw: Tensor, A: Tensor, w: Tensor, view_dir: Tensor) -> Tensor:
     Ainv = _inv2(A)
     Ds = []
     for l, k in combinations(range(K), 2):  # at most 3 view pairs
-        D = (A[k] @ Ainv[l]) @ Jw[l] - Jw[k]  # [N, 2, 3]
+        D = _mm(_mm(A[k], Ainv[l]), Jw[l]) - Jw[k]  # [N, 2, 3]
         Ds.append(D * (w[l] * w[k])[:, None, None])
     D = torch.cat(Ds, 1)  # [N, 2P, 3]
-    M = D.transpose(1, 2) @ D  # [N, 3, 3], ideally rank 1: power iteration converges in a few steps
-    start = torch.take_along_dim(D, D.norm(dim=-1).argmax(-1)[:, None, None], 1)[:, 0]  # largest row
+    M = (D[..., :, None] * D[..., None, :]).sum(1)  # [N, 3, 3] = DᵀD, ideally rank 1: power iteration converges in a few steps
+    norms = (D * D).sum(-1)  # [N, 2P]
+    start, best = D[:, 0], norms[:, 0]  # start at the largest row
+    for r in range(1, D.shape[1]):
+        larger = norms[:, r] > best
+        start, best = torch.where(larger[:, None], D[:, r], start), torch.where(larger, norms[:, r], best)
     v = _normalize(start)
     for _ in range(4):
-        v = _normalize((M @ v[..., None])[..., 0])
+        v = _normalize((M * v[:, None, :]).sum(-1))
     degenerate = ~(v.norm(dim=-1) > 0.5)
     v = torch.where(degenerate[:, None], view_dir, v)
     return torch.where(((v * view_dir).sum(-1) < 0)[:, None], -v, v)
@@ -215,12 +222,12 @@ def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tens
     a = torch.where((n[:, 0].abs() < 0.9)[:, None], ex, ey)
     t1 = _normalize(torch.linalg.cross(n, a))
     t2 = torch.linalg.cross(n, t1)
-    B = J_ref @ torch.stack([t1, t2], -1)  # [N, 2, 2]
+    B = _mm(J_ref, torch.stack([t1, t2], -1))  # [N, 2, 2]
     dB = _det2(B)
     ok = dB.abs() > 1e-9 * (B * B).sum((-1, -2))  # grazing views make B singular
     B = torch.where(ok[:, None, None], B, torch.eye(2, dtype=n.dtype, device=n.device))
     Bi = _inv2(B)
-    C = Bi @ S_ref @ Bi.transpose(-1, -2)
+    C = _mm(_mm(Bi, S_ref), Bi.transpose(-1, -2))
     p, q, r = C[:, 0, 0], 0.5 * (C[:, 0, 1] + C[:, 1, 0]), C[:, 1, 1]
     phi = 0.5 * torch.atan2(2 * q, p - r)
     mid, rad = 0.5 * (p + r), torch.sqrt((0.5 * (p - r)) ** 2 + q * q)
@@ -243,69 +250,116 @@ def _whitening(S: Tensor) -> Tensor:
     return torch.stack([1 / l00, -l10 / (l00 * l11), 1 / l11], -1)
 
 
-def _levenberg_marquardt(views: _Views, mu: Tensor, R: Tensor, log_s: Tensor, active: Tensor, cfg: TriangulationConfig):
-    """Damped Gauss–Newton with a per-splat accept/reject and lambda. Splats that have converged
-    leave the working set, so late iterations only pay for the stragglers. The per-splat maths are
-    the kernels of ``g2sr_core.lm_kernels`` (compiled when ``cfg.compile_kernels``).
+def _parallax_ok(vis: Tensor, dirs: Tensor, cos_par: float) -> Tensor:
+    """vis [K, N], unit dirs [K, N, 3] -> [N]: some pair of used views wider than the minimum parallax."""
+    wide = torch.zeros_like(vis[0])
+    for l, k in combinations(range(vis.shape[0]), 2):
+        wide = wide | (vis[l] & vis[k] & ((dirs[l] * dirs[k]).sum(-1) < cos_par))
+    return wide
 
-    mu [N, 3], R [N, 3, 3], log_s [N, 2], active [N] -> refined (mu, R, log_s), converged [N],
-    and at the returned state: z [N, K], uv [N, K, 2], Ŝ [N, K, 3] as (00, 11, 01).
+
+def setup_problem(means2d: Tensor, covs2d: Tensor, affines: Tensor, valid: Tensor, colors: Tensor, opacities: Tensor,
+                  Rcw: Tensor, tcw: Tensor, f: Tensor, c: Tensor, centres: Tensor,
+                  min_cov_det_ratio: float, cos_par: float, min_depth: float):
+    """Input checks (float64) and initialisation (the cameras' dtype) of every splat; one kernel.
+
+    means2d [K, N, 2], covs2d, affines [K, N, 2, 2], valid [K, N], colors [N, 3], opacities [N];
+    cameras in the solve frame as ``_camera_stack`` -> ok [N] (can still be valid), vis [K, N]
+    (views used), the LM's observations obs [5, K, N] = (m0, m1, w00, w10, w11) and S3 [K, N, 3]
+    = (S00, S11, S01), the initial mu [N, 3], R [N, 3, 3], log_s [N, 2], the reference view ref
+    [K, N] (one-hot: first used view) and s_ref [N] (trace of its observed covariance).
     """
-    kernels = Kernels(cfg.compile_kernels)
+    dt = Rcw.dtype
+    eye2 = torch.eye(2, dtype=_F64, device=means2d.device)
+    m = means2d.to(_F64)
+    S = covs2d.to(_F64)
+    A = affines.to(_F64)
+    vis = valid
+    finite = torch.isfinite(m).all(-1) & torch.isfinite(S).flatten(2).all(-1) & torch.isfinite(A).flatten(2).all(-1)
+    S = 0.5 * (S + S.transpose(-1, -2))
+    s00, s11, detS = S[..., 0, 0], S[..., 1, 1], _det2(S)
+    pd = (s00 > 0) & (s11 > 0) & (detS > min_cov_det_ratio * (0.5 * (s00 + s11)) ** 2)
+    affine_ok = _det2(A).abs() > 1e-12
+    ok = ~(vis & ~(finite & pd & affine_ok)).any(0)
+    ok = ok & torch.isfinite(colors).all(-1) & torch.isfinite(opacities)
+    vis = vis & ok
+    # sanitise unused views so no NaN can leak into the batch
+    m = torch.where(vis[..., None], m, torch.zeros_like(m)).to(dt)
+    S = torch.where(vis[..., None, None], S, eye2).to(dt)
+    A = torch.where(vis[..., None, None], A, eye2).to(dt)
+    ok = ok & (vis.sum(0) >= 2)
+    vis = vis & ok
+    w = vis.to(dt)  # [K, N]
+
+    # observed rays: near-parallel rays (incl. zero baseline with equal pixels) are ill-posed
+    xn = (m - c[:, None]) / f[:, None]  # [K, N, 2] normalised coordinates
+    dirs_cam = torch.cat([xn, torch.ones_like(xn[..., :1])], -1)
+    rays = _normalize((Rcw.transpose(1, 2)[:, None] * dirs_cam[:, :, None, :]).sum(-1))  # world [K, N, 3]
+    ok = ok & _parallax_ok(vis, rays, cos_par)
+
+    # initialisation: DLT mean, affine normal, back-projected in-plane frame
+    mu, ok = _dlt(xn, Rcw, tcw, w * ok, ok)
+    Jw, z0 = _project_jacobians(mu, Rcw, tcw, f)
+    ok = ok & ~(vis & ~(z0 > min_depth)).any(0)
+    ref = _first(vis)  # view 0 unless it was dropped
+    S_ref = _pick(ref, S)
+    n = _init_normals(Jw, A, w * ok, _normalize(_pick(ref, centres[:, None].expand(-1, mu.shape[0], -1)) - mu))
+    R, log_s, ok_plane = _init_inplane(n, _pick(ref, Jw), S_ref)
+    ok = ok & ok_plane
+    vis = vis & ok
+    obs = torch.cat([m, _whitening(S)], -1).permute(2, 0, 1).contiguous()  # [5, K, N]
+    S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1)  # [K, N, 3]
+    return ok, vis, obs, S3, mu, R, log_s, ref, S_ref[:, 0, 0] + S_ref[:, 1, 1]
+
+
+def _levenberg_marquardt(kernels: Kernels, obs: Tensor, usedf: Tensor, cams: tuple, mu: Tensor, R: Tensor,
+                         log_s: Tensor, active: Tensor, cfg: TriangulationConfig):
+    """Damped Gauss–Newton with a per-splat accept/reject and lambda. Splats that have converged
+    leave the working set, so late iterations only pay for the stragglers. The per-splat maths and
+    the accept/reject are the kernels of ``g2sr_core.lm_kernels`` (compiled when configured).
+
+    obs [5, K, N], usedf [K, N], cams (Rcw, tcw, f, c); mu [N, 3], R [N, 3, 3], log_s [N, 2],
+    active [N] -> refined (mu, R, log_s), converged [N], and at the returned state: z [N, K],
+    uv [N, K, 2], Ŝ [N, K, 3] as (00, 11, 01).
+    """
     dev = mu.device
-    N, K = views.m.shape[:2]
+    N, K = mu.shape[0], usedf.shape[0]
     mu, R, log_s = mu.clone(), R.clone(), log_s.clone()
     converged = torch.zeros_like(active)
     z, uv, S_hat = (torch.zeros(N, K, *d, dtype=mu.dtype, device=dev) for d in ((), (2,), (3,)))
     idx = active.nonzero()[:, 0]
-    v = views.take(idx)
-    cams = (v.Rcw[0], v.tcw[0], v.f[0], v.c[0])
-    w_mu, w_R, w_ls = mu[idx], R[idx], log_s[idx]
-    H, g, cost, w_z, w_uv, w_Sh = kernels.normal_equations(v.obs, v.usedf, *cams, w_mu, w_R, w_ls)
+    v_obs, v_used = obs[..., idx], usedf[:, idx]
+    state = (mu[idx], R[idx], log_s[idx])
+    H, g, cost, w_z, w_uv, w_Sh = kernels.run(normal_equations, idx.numel(), v_obs, v_used, *cams, *state)
     lam = torch.full_like(cost, cfg.damping)
     # below ~1e3 ulp² the surrogate cost is rounding noise (float32: ~1e-11): trial steps would only chase it
     cost_tol = max(cfg.cost_tol, 1e3 * torch.finfo(mu.dtype).eps ** 2)
     act = ~(cost < cost_tol)
     conv = ~act
+    state = state + (H, g, cost, lam, w_z, w_uv, w_Sh, act, conv)
+    limits = (cfg.step_size, cfg.damping, cfg.ftol, cost_tol, cfg.max_damping, cfg.min_depth)
 
-    def write_back():
-        mu[idx], R[idx], log_s[idx], converged[idx] = w_mu, w_R, w_ls, conv
-        z[idx], uv[idx], S_hat[idx] = w_z, w_uv, w_Sh
+    def write_back(st):
+        mu[idx], R[idx], log_s[idx] = st[0], st[1], st[2]
+        z[idx], uv[idx], S_hat[idx], converged[idx] = st[7], st[8], st[9], st[11]
 
     n_stragglers = int(cfg.straggler_fraction * idx.numel())
+    moving = int(act.sum())
     for _ in range(cfg.max_iters):
-        if not bool(act.any()):
+        if moving == 0:
             break
-        # the step and the system at the moved estimate in one kernel (for the splats that stop
-        # below, the trial is wasted, but it costs less than a separate solve would)
-        step, solved, mu_t, R_t, ls_t, H_t, g_t, cost_t, z_t, uv_t, Sh_t = kernels.trial(
-            v.obs, v.usedf, *cams, w_mu, w_R, w_ls, H, g, lam, cfg.step_size)
-        solved = solved & act
-        # near the Gauss–Newton regime, a predicted gain below ftol means converged: no trial taken
-        flat = solved & (lam <= cfg.damping) & (-(g * step).sum(-1) <= cfg.ftol * cost)
-        conv, act = conv | flat, act & ~flat
-        if int(act.sum()) <= n_stragglers:  # the last few keep their current (improved, still descending) estimate
-            conv, act = conv | act, torch.zeros_like(act)
+        state = kernels.run(lm_iteration, idx.numel(), v_obs, v_used, *cams, *state, *limits)
+        act, conv = state[10], state[11]
+        moving = int(act.sum())
+        if moving <= n_stragglers:  # the last few keep their current (improved, still descending) estimate
+            state = state[:10] + (torch.zeros_like(act), conv | act)
             break
-        in_front = ~(v.used & ~(z_t > cfg.min_depth)).any(1)
-        accept = act & solved & in_front & torch.isfinite(cost_t) & (cost_t < cost)
-        small = accept & ((cost - cost_t) <= cfg.ftol * cost)
-        a1, a2 = accept[:, None], accept[:, None, None]
-        w_mu, w_R, w_ls = torch.where(a1, mu_t, w_mu), torch.where(a2, R_t, w_R), torch.where(a1, ls_t, w_ls)
-        w_z, w_uv, w_Sh = torch.where(a1, z_t, w_z), torch.where(a2, uv_t, w_uv), torch.where(a2, Sh_t, w_Sh)
-        H, g, cost = torch.where(a2, H_t, H), torch.where(a1, g_t, g), torch.where(accept, cost_t, cost)
-        lam = torch.where(accept, (lam * (1 / 3)).clamp_min(1e-12), lam * 8)
-        done = act & (small | (cost < cost_tol) | (lam > cfg.max_damping))
-        conv, act = conv | done, act & ~done
-        if int(act.sum()) < 0.9 * idx.numel():  # shrink the working set to the splats still moving
-            write_back()
+        if moving < 0.9 * idx.numel():  # shrink the working set to the splats still moving
+            write_back(state)
             keep = act.nonzero()[:, 0]
-            idx, v = idx[keep], v.take(keep)
-            cams = (v.Rcw[0], v.tcw[0], v.f[0], v.c[0])
-            w_mu, w_R, w_ls, w_z, w_uv, w_Sh, H, g, cost, lam, act, conv = (
-                t[keep] for t in (w_mu, w_R, w_ls, w_z, w_uv, w_Sh, H, g, cost, lam, act, conv)
-            )
-    write_back()
+            idx, v_obs, v_used = idx[keep], v_obs[..., keep], v_used[:, keep]
+            state = tuple(t[keep] for t in state)
+    write_back(state)
     return mu, R, log_s, converged, z, uv, S_hat
 
 
@@ -318,6 +372,43 @@ def _hellinger2(mu_a: Tensor, S_a: Tensor, mu_b: Tensor, S_b: Tensor) -> Tensor:
     quad = (d0 * d0 * Sm[..., 1] - 2 * d0 * d1 * Sm[..., 2] + d1 * d1 * Sm[..., 0]) / det(Sm)
     bc = (det(S_a).clamp_min(0) * det(S_b).clamp_min(0)).pow(0.25) / det(Sm).sqrt() * torch.exp(-quad / 8)
     return 1 - bc
+
+
+def finish_problem(ok: Tensor, vis: Tensor, obs: Tensor, S3: Tensor, ref: Tensor, s_ref: Tensor,
+                   mu: Tensor, R: Tensor, log_s: Tensor, converged: Tensor, z: Tensor, uv: Tensor, S_hat: Tensor,
+                   f: Tensor, centres: Tensor, origin: Tensor, colors: Tensor, opacities: Tensor,
+                   max_objective: float, max_stretch: float, min_depth: float, cos_par: float):
+    """Exact objective, final validity and the output rows; one kernel.
+
+    ``setup_problem``'s outputs, the LM's (z [N, K], uv [N, K, 2], Ŝ [N, K, 3]), f [K, 2] and
+    centres [K, 3] of the solve frame, whose world position is origin [3] (float64) -> means [N, 3]
+    (float64, world), quats [N, 4], scales [N, 2], colors [N, 3], opacities [N], valid [N],
+    objective [N]; invalid rows zero with quaternion (1, 0, 0, 0).
+    """
+    m_obs = obs[:2].permute(1, 2, 0)  # [K, N, 2]
+    objective = (_hellinger2(uv.transpose(0, 1).to(_F64), S_hat.transpose(0, 1).to(_F64), m_obs.to(_F64), S3.to(_F64)) * vis).sum(0)
+    z = z.T  # [K, N]
+    point_rays = _normalize(mu[None] - centres[:, None])  # [K, N, 3]
+    z_ref = (ref.to(z.dtype) * z).sum(0)  # [N]
+    f_ref = _pick(ref, f[:, None].expand(-1, mu.shape[0], -1)).prod(-1).sqrt()  # [N] geometric-mean focal length
+    fronto = z_ref * s_ref.clamp_min(0).sqrt() / f_ref  # [N] metres: the splat's extent back-projected face-on (trace >= largest eigenvalue)
+    scales = torch.exp(log_s)  # [N, 2]
+    valid = (
+        ok
+        & converged
+        & (objective <= max_objective)
+        & (scales.amax(-1) <= max_stretch * fronto)
+        & ~(vis & ~(z > min_depth)).any(0)
+        & _parallax_ok(vis, point_rays, cos_par)
+        & torch.isfinite(mu).all(-1)
+        & torch.isfinite(log_s).all(-1)
+        & torch.isfinite(objective)
+    )
+    v1 = valid[:, None]
+    quats = torch.where(v1, rotmat_to_quat(R), torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=R.dtype, device=R.device))
+    zero = lambda t: torch.where(v1 if t.ndim > 1 else valid, t, torch.zeros_like(t))  # noqa: E731
+    return (zero(mu.to(_F64) + origin), quats, zero(scales), zero(colors.to(_F64)), zero(opacities.to(_F64)),
+            valid, zero(objective))
 
 
 def triangulate_surfels(
@@ -345,110 +436,22 @@ def triangulate_surfels(
     if config.precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {config.precision!r}")
     dt = PRECISIONS[config.precision]
-    K, N = means2d.shape[:2]
     dev, out_dtype = means2d.device, means2d.dtype if means2d.is_floating_point() else torch.float32
-    eye2 = torch.eye(2, dtype=_F64, device=dev)
-
-    # ---- input validity; sanitise unused views so no NaN can leak into the batch -------------
-    m = means2d.to(_F64)
-    S = covs2d.to(_F64)
-    A = affines.to(dev, _F64)
-    vis = valid.to(dev, torch.bool)
-    finite = torch.isfinite(m).all(-1) & torch.isfinite(S).flatten(2).all(-1) & torch.isfinite(A).flatten(2).all(-1)
-    S = 0.5 * (S + S.transpose(-1, -2))
-    s00, s11, detS = S[..., 0, 0], S[..., 1, 1], _det2(S)
-    pd = (s00 > 0) & (s11 > 0) & (detS > config.min_cov_det_ratio * (0.5 * (s00 + s11)) ** 2)
-    detA = _det2(A)
-    affine_ok = detA.abs() > 1e-12
-    ok = ~(vis & ~(finite & pd & affine_ok)).any(0)
-    ok &= torch.isfinite(colors).all(-1).to(dev) & torch.isfinite(opacities).to(dev)
-    vis = vis & ok
-    m = torch.where(vis[..., None], m, torch.zeros_like(m))
-    S = torch.where(vis[..., None, None], S, eye2)
-    A = torch.where(vis[..., None, None], A, eye2)
-    ok &= vis.sum(0) >= 2
-    vis = vis & ok
-    m, S, A = m.to(dt), S.to(dt), A.to(dt)  # checked in float64; solved in the configured precision
-    w = vis.to(dt)  # [K, N]
-
+    kernels = Kernels(config.compile_kernels)
     # Solve around the cameras' mean centre: float32 keeps its precision wherever the map frame's
     # origin is (UTM-sized world coordinates would otherwise cost the solver its mantissa).
     origin = torch.stack([cam.T_world_cam[:3, 3].to(device=dev, dtype=_F64) for cam in cameras]).mean(0)  # [3]
     Rcw, tcw, f, c, centres = _camera_stack(cameras, dev, dt, origin)
-
-    # ---- observed rays: near-parallel rays (incl. zero baseline with equal pixels) are ill-posed
-    xn = (m - c[:, None]) / f[:, None]  # [K, N, 2] normalised coordinates
-    rays = _normalize(torch.einsum("kji,knj->kni", Rcw, torch.cat([xn, torch.ones_like(xn[..., :1])], -1)))  # world
     cos_par = math.cos(math.radians(config.min_parallax_deg))
-
-    def parallax_ok(dirs: Tensor) -> Tensor:  # dirs [K, N, 3] unit -> [N]: some used pair wide enough
-        wide = torch.zeros(N, dtype=torch.bool, device=dev)
-        for l, k in combinations(range(K), 2):
-            wide |= vis[l] & vis[k] & ((dirs[l] * dirs[k]).sum(-1) < cos_par)
-        return wide
-
-    ok &= parallax_ok(rays)
-
-    # ---- from here on only the splats that can still be valid are solved (scattered back at the end)
-    sel = ok.nonzero()[:, 0]  # [n]
-    N_all, N = N, int(sel.numel())
-    xn, m, S, A, vis, w = xn[:, sel], m[:, sel], S[:, sel], A[:, sel], vis[:, sel], w[:, sel]
-    ok = torch.ones(N, dtype=torch.bool, device=dev)
-
-    # ---- initialisation: DLT mean, affine normal, back-projected in-plane frame -----------------
-    mu, ok = _dlt(xn, Rcw, tcw, w * ok, ok)
-    Jw, z0 = _project_jacobians(mu, Rcw, tcw, f)
-    ok &= ~(vis & ~(z0 > config.min_depth)).any(0)
-    ref = vis.to(torch.int8).argmax(0)  # first used view per splat (view 0 unless it was dropped)
-    J_ref = torch.take_along_dim(Jw, ref[None, :, None, None], 0)[0]
-    S_ref = torch.take_along_dim(S, ref[None, :, None, None], 0)[0]
-    c_ref = centres[ref]  # [N, 3]
-    n = _init_normals(Jw, A, w * ok, _normalize(c_ref - mu))
-    R, log_s, ok_plane = _init_inplane(n, J_ref, S_ref)
-    ok &= ok_plane
-    vis = vis & ok
-
-    # ---- Levenberg–Marquardt on the whitened 5-vector residual per view ---------------------
-    S3 = torch.stack([S[..., 0, 0], S[..., 1, 1], S[..., 0, 1]], -1)  # [K, N, 3]
-    tr = lambda t: t.transpose(0, 1).contiguous()  # noqa: E731  [K, N, ...] -> [N, K, ...]
-    views = _Views(Rcw[None], tcw[None], f[None], c[None], tr(m), tr(S3), tr(_whitening(S)), tr(vis))
-    mu, R, log_s, converged, z, uv, S_hat = _levenberg_marquardt(views, mu, R, log_s, ok, config)
-
-    # ---- exact objective and final validity ----------------------------------------------------
-    objective = (_hellinger2(*(t.to(_F64) for t in (uv, S_hat, views.m, views.S))) * views.used).sum(1)  # [N]
-    z = z.T
-    point_rays = _normalize(mu[None] - centres[:, None])  # [K, N, 3]
-    z_ref = torch.take_along_dim(z, ref[None], 0)[0]  # [N]
-    f_ref = f[ref].prod(-1).sqrt()  # [N] geometric-mean focal length of the reference view
-    s_ref = S_ref.diagonal(dim1=-2, dim2=-1).sum(-1)  # [N] trace >= largest eigenvalue
-    fronto = z_ref * s_ref.clamp_min(0).sqrt() / f_ref  # [N] metres: the splat's extent back-projected face-on
-    scales = torch.exp(log_s)  # [N, 2]
-    valid_out = (
-        ok
-        & converged
-        & (objective <= config.max_objective)
-        & (scales.amax(-1) <= config.max_stretch * fronto)
-        & ~(vis & ~(z > config.min_depth)).any(0)
-        & parallax_ok(point_rays)
-        & torch.isfinite(mu).all(-1)
-        & torch.isfinite(log_s).all(-1)
-        & torch.isfinite(objective)
-    )
-    quats = rotmat_to_quat(R)
-
-    def full(t: Tensor) -> Tensor:  # [n, ...] solved rows -> [N_all, ...]: zeros where invalid
-        out = torch.zeros((N_all,) + tuple(t.shape[1:]), dtype=t.dtype, device=dev)
-        out[sel] = torch.where(valid_out.view((-1,) + (1,) * (t.ndim - 1)), t, torch.zeros_like(t))
-        return out.to(out_dtype) if t.is_floating_point() else out
-
-    quats = full(quats)
-    quats[:, 0] = torch.where(full(valid_out), quats[:, 0], torch.ones_like(quats[:, 0]))  # invalid: identity (1, 0, 0, 0)
-    return Surfels(
-        means=full(mu.to(_F64) + origin),
-        quats=quats,
-        scales=full(scales),
-        colors=full(colors.to(dev, _F64)[sel]),
-        opacities=full(opacities.to(dev, _F64)[sel]),
-        valid=full(valid_out),
-        residual=full(objective),
-    )
+    colors, opacities = colors.to(dev), opacities.to(dev)
+    ok, vis, obs, S3, mu, R, log_s, ref, s_ref = kernels.run(
+        setup_problem, means2d.shape[1], means2d, covs2d.to(dev), affines.to(dev), valid.to(dev, torch.bool), colors,
+        opacities, Rcw, tcw, f, c, centres, config.min_cov_det_ratio, cos_par, config.min_depth)
+    usedf = vis.to(dt)
+    mu, R, log_s, converged, z, uv, S_hat = _levenberg_marquardt(kernels, obs, usedf, (Rcw, tcw, f, c), mu, R, log_s, ok, config)
+    means, quats, scales, colors, opacities, valid_out, objective = kernels.run(
+        finish_problem, means2d.shape[1], ok, vis, obs, S3, ref, s_ref, mu, R, log_s, converged, z, uv, S_hat, f, centres,
+        origin, colors, opacities, config.max_objective, config.max_stretch, config.min_depth, cos_par)
+    cast = lambda t: t.to(out_dtype)  # noqa: E731
+    return Surfels(means=cast(means), quats=cast(quats), scales=cast(scales), colors=cast(colors),
+                   opacities=cast(opacities), valid=valid_out, residual=cast(objective))

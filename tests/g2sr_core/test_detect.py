@@ -203,3 +203,20 @@ def test_fast_inference_path_equals_module_path(s, T, shipped):
     # detections are ordinary (not inference-mode) tensors: callers may edit them in place
     det = LearnedDetector(net).detect(img)[0]
     det.means.add_(0.0)
+
+
+def test_compiled_decoder_matches_eager(monkeypatch):
+    import g2sr_core.compiled as CK
+
+    monkeypatch.setenv(CK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
+    monkeypatch.setattr(CK.Kernels, "_compiled", {})
+    monkeypatch.setattr(CK.Kernels, "_failed", None)
+    net = load_detector_net(default_weights_path(8, 4))
+    img = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(4))
+    eager = LearnedDetector(net, compile_decoder=False).detect(img)[0]
+    compiled = LearnedDetector(net, compile_decoder=True).detect(img)[0]
+    assert CK.Kernels._failed is None, CK.Kernels._failed
+    assert "g2sr_core.detect._decode_tokens" in CK.Kernels._compiled
+    for a, b in ((eager.means, compiled.means), (eager.covs, compiled.covs), (eager.colors, compiled.colors),
+                 (eager.opacities, compiled.opacities)):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)

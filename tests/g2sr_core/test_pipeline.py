@@ -141,8 +141,8 @@ def test_sliding_pairs_windows_reuse_the_shared_pair(frames):
         rec.reconstruct([a.rgb, b.rgb], [_camera(a), _camera(b)], keys=["a"])
 
 
-def test_warm_up_runs_both_kernels_and_is_skipped_when_nothing_compiles(reconstructor, monkeypatch):
-    import g2sr_core.lm_kernels as LK
+def test_warm_up_runs_every_kernel_and_is_skipped_when_nothing_compiles(reconstructor, monkeypatch):
+    import g2sr_core.compiled as LK
 
     assert reconstructor.warm_up() == 0.0  # tests/conftest.py turns compiling off
     monkeypatch.setenv(LK.COMPILE_ENV, "1")
@@ -150,4 +150,10 @@ def test_warm_up_runs_both_kernels_and_is_skipped_when_nothing_compiles(reconstr
     monkeypatch.setattr(LK.Kernels, "_failed", None)
     monkeypatch.setattr(LK.torch, "compile", lambda fn, **kwargs: fn)  # stands in for the (slow) real compiler
     assert reconstructor.warm_up(3) > 0.0
-    assert set(LK.Kernels._compiled) == {"normal_equations", "trial"}
+    assert set(LK.Kernels._compiled) == {
+        "g2sr_core.detect._decode_tokens",
+        "g2sr_core.triangulate.setup_problem",
+        "g2sr_core.lm_kernels.normal_equations",
+        "g2sr_core.lm_kernels.lm_iteration",
+        "g2sr_core.triangulate.finish_problem",
+    }

@@ -1,0 +1,55 @@
+"""torch.compile for the small tensor programs of the hot path, with an eager fallback.
+
+The triangulation's per-splat kernels (``g2sr_core.lm_kernels``, ``g2sr_core.triangulate``) and the
+detector's decoder are straight-line programs over a large batch dimension (splats, blocks). Inductor
+fuses them into a few loops over that dimension (a C++ compiler on CPU, triton on CUDA), where eager
+PyTorch streams hundreds of batch-sized temporaries through memory. Each function is compiled once
+per process (torch caches the result on disk); with ``dynamic=True`` a new batch size does not
+recompile. If compiling fails (no C++ compiler, an unsupported backend), everything runs eagerly
+from then on, after one warning. ``G2SR_COMPILE_KERNELS=0`` in the environment turns compiling off
+(debugging; the test suite sets it, see tests/conftest.py).
+"""
+from __future__ import annotations
+
+import os
+import threading
+import warnings
+from typing import Callable
+
+import torch
+
+COMPILE_ENV = "G2SR_COMPILE_KERNELS"
+
+
+def will_compile(enabled: bool) -> bool:
+    """Whether kernels configured with ``enabled`` get compiled in this process."""
+    return enabled and os.environ.get(COMPILE_ENV, "1") != "0" and Kernels._failed is None
+
+
+class Kernels:
+    """Runs functions compiled on first use when ``enabled`` (see the module docstring)."""
+
+    _lock = threading.Lock()
+    _compiled: dict[str, Callable] = {}  # "module.qualname" -> compiled function
+    _failed: str | None = None
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+
+    def run(self, fn: Callable, n: int, *args):
+        """fn(*args), compiled when enabled; n is the size of the batch dimension (dynamic)."""
+        cls = Kernels
+        if not will_compile(self.enabled) or n < 2:  # sizes 0/1 would specialise the graph
+            return fn(*args)
+        name = f"{fn.__module__}.{fn.__qualname__}"
+        try:
+            with cls._lock:
+                compiled = cls._compiled.get(name)
+                if compiled is None:
+                    compiled = cls._compiled[name] = torch.compile(fn, dynamic=True, fullgraph=True)
+            return compiled(*args)
+        except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, once, loudly
+            cls._failed = f"{type(exc).__name__}: {exc}"[:300]
+            warnings.warn(f"torch.compile of {name} failed, running the kernels eagerly ({cls._failed})",
+                          RuntimeWarning, stacklevel=3)
+            return fn(*args)
