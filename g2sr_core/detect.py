@@ -201,30 +201,32 @@ class SplatDetectorNet(nn.Module):
         M, D = feat.shape
         T = self.splats_per_block
         H = self.steps[0].attn.num_heads
-        X = feat.new_empty(M, T, D)  # normalised (no affine) tokens the next step attends to
-        out = feat.new_empty(M, T, D)
+        X: list[Tensor] = []  # normalised (no affine) tokens [M, D] the next step attends to
+        out: list[Tensor] = []
         for t in range(T):
             mt, step = self.make_token[t], self.steps[t]
             h = F.layer_norm(feat + self.iter_embed[t], (D,), mt[0].weight, mt[0].bias, mt[0].eps)
             new = mt[3](F.gelu(mt[1](h)))  # [M, D]
-            eps = step.norm_kv.eps
-            X[:, t] = F.layer_norm(new, (D,), None, None, eps)
+            X.append(F.layer_norm(new, (D,), None, None, step.norm_kv.eps))
             A, a, G, c = self._fold_step(step)
             if t == 0:  # one token: softmax weight 1 in every head
-                att = torch.addmm(c, X[:, 0], G.view(D, H, D).sum(1).T)
+                att = torch.addmm(c, X[0], G.view(D, H, D).sum(1).T)
             else:
-                Xt = X[:, : t + 1]  # [M, t+1, D]
                 qn = F.layer_norm(new, (D,), step.norm_q.weight, step.norm_q.bias, step.norm_q.eps)
                 qt = torch.addmm(a, qn, A).view(M, H, D)  # [M, H, D]
-                w = torch.softmax(torch.bmm(qt, Xt.transpose(1, 2)), -1)  # [M, H, t+1]
-                y = torch.bmm(w, Xt)  # [M, H, D]
-                att = torch.addmm(c, y.view(M, H * D), G.T)
+                # t+1 <= T keys: per-key dot products rather than a bmm (fuses into one loop when
+                # compiled; an attention kernel is all overhead at this sequence length)
+                w = torch.softmax(torch.stack([(qt * Xj[:, None]).sum(-1) for Xj in X], -1), -1)  # [M, H, t+1]
+                y = w[..., 0, None] * X[0][:, None]
+                for j in range(1, t + 1):
+                    y = y + w[..., j, None] * X[j][:, None]  # [M, H, D]
+                att = torch.addmm(c, y.reshape(M, H * D), G.T)
             x = new + att
             x = x + step.mlp(F.layer_norm(x, (D,), step.norm2.weight, step.norm2.bias, step.norm2.eps))
-            out[:, t] = x
+            out.append(x)
             if t + 1 < T:  # the finished token replaces the new one in the next step's keys
-                X[:, t] = F.layer_norm(x, (D,), None, None, self.steps[t + 1].norm_kv.eps)
-        return out  # [M, T, D]
+                X[t] = F.layer_norm(x, (D,), None, None, self.steps[t + 1].norm_kv.eps)
+        return torch.stack(out, 1)  # [M, T, D]
 
     def forward(self, images: Tensor) -> Tensor:
         _check_images(images, self.block_size)

@@ -2,7 +2,9 @@
 
     g2sr-bench [--bag BAG] --views 2|3 --width 512 --height 384 --device cpu|cuda [--json OUT]
 
-Runs windows of a bag (the generated demo bag by default) after a warm-up and prints medians:
+Compiles the kernels first (``Reconstructor.warm_up``, as the node does; its time and peak memory
+are reported apart), then runs windows of a bag (the generated demo bag by default) after a
+warm-up and prints medians:
 RPS of the whole step, per-stage ms (detector, flow fwd+bwd, tracking, triangulation, rendering,
 TSDF), peak memory (CUDA: peak allocated; CPU: peak resident growth), weights size, splats per
 window — and, in the same run, the dense per-pixel flow-triangulation baseline.
@@ -46,6 +48,10 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
     plan = [plan[i % len(plan)] for i in range(warmup + windows)]
     cfg = ReconstructorConfig(detector=detector, device=device, three_view_mode=three_view_mode)
     rec = Reconstructor(cfg)
+    # as the node does at start-up: compile the kernels first, so that the first window's peak is a
+    # reconstruction's working set, not the compiler's
+    with PeakMemory(device) as pm_compile:
+        compile_s = rec.warm_up(views)
     dense = DenseFlowTriangulator(cfg.flow_preset, device=device)
     tsdf = TsdfMap(TsdfConfig())
     stages: dict[str, list[float]] = {}
@@ -98,6 +104,8 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         "per_stage_ms": {k: _median(v) for k, v in stages.items()},
         "peak_mem_mb": max(peaks),
         "peak_mem_mb_warm_median": _median(peaks[warmup:]),
+        "compile_s": compile_s,
+        "compile_peak_mem_mb": pm_compile.peak_mb,
         "weights_mb": wpath.stat().st_size / 2**20 if detector == "learned" and wpath.exists() else 0.0,
         "splats_per_window": n_tri,
         "triangulated_surfels_per_s": n_tri / (_median(stages["triangulate"]) / 1e3),
@@ -106,7 +114,8 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
     }
 
 
-def print_report(r: dict, out=sys.stdout) -> None:
+def print_report(r: dict, out=None) -> None:
+    out = out or sys.stdout  # looked up per call: a default bound at import would miss a redirected stdout
     print(f"g2sr-bench  {r['views']}-view {r['size']}  device {r['device']} ({r['machine']})  detector {r['detector']}", file=out)
     print(f"{'stage':<24}{'median ms':>12}", file=out)
     for k, v in r["per_stage_ms"].items():
@@ -114,6 +123,7 @@ def print_report(r: dict, out=sys.stdout) -> None:
     rows = [
         ("RPS (detect-track-triangulate)", f"{r['rps']:.2f}"),
         ("peak memory [MB] (cold / warm median)", f"{r['peak_mem_mb']:.1f} / {r['peak_mem_mb_warm_median']:.1f}"),
+        ("kernel compilation first [s / MB]", f"{r['compile_s']:.1f} / {r['compile_peak_mem_mb']:.0f}"),
         ("weights [MB]", f"{r['weights_mb']:.2f}"),
         ("surfels per window", f"{r['splats_per_window']:.0f}"),
         ("triangulated surfels / s", f"{r['triangulated_surfels_per_s']:.0f}"),

@@ -1,0 +1,19 @@
+import json
+
+from g2sr_ros.bench import main
+from g2sr_ros.demo import ensure_demo_bag
+
+
+def test_bench_reports_every_stage_and_the_baseline(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["--bag", str(ensure_demo_bag()), "--views", "2", "--width", "128", "--height", "96",
+                 "--windows", "2", "--warmup", "1", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["per_stage_ms"]) >= {"detect", "flow", "track", "triangulate", "total", "render", "tsdf"}
+    assert r["windows"] == 2 and r["size"] == "128x96" and r["rps"] > 0
+    assert abs(r["rps"] - 1e3 / r["per_stage_ms"]["total"]) < 1e-9
+    assert r["splats_per_window"] > 100 and r["weights_mb"] > 0
+    assert r["compile_s"] == 0.0  # tests/conftest.py turns compiling off: nothing to warm up
+    assert r["dense_baseline"]["rps"] > 0
+    printed = capsys.readouterr().out
+    assert "RPS (detect-track-triangulate)" in printed and "dense baseline RPS" in printed
