@@ -73,10 +73,13 @@ def _to_grey_u8(image: Tensor) -> np.ndarray:
 
 
 def _grey_np(image: Tensor) -> np.ndarray:
-    """_grey of a CPU image as float32 numpy [H, W] (about 10x faster than the torch path on CPU)."""
-    a = image.detach().to(torch.float32).numpy()
-    a = np.fmin(np.fmax(a, 0.0), 1.0)  # fmax/fmin drop NaN: same as nan_to_num(0).clamp(0, 1)
-    return (np.float32(0.299) * a[0] + np.float32(0.587) * a[1] + np.float32(0.114) * a[2]).astype(np.float32, copy=False)
+    """_grey of a CPU image as float32 numpy [H, W] (OpenCV: about 10x faster than torch or numpy)."""
+    t = image.detach().to(torch.float32)
+    lo, hi = torch.aminmax(t)
+    a = t.numpy()
+    if not (lo >= 0 and hi <= 1):  # NaN or out of range (rare): clamp first, as _grey does
+        a = np.fmin(np.fmax(a, 0.0), 1.0)  # fmax/fmin drop NaN: same as nan_to_num(0).clamp(0, 1)
+    return cv2.scaleAdd(a[2], 0.114, cv2.addWeighted(a[0], 0.299, a[1], 0.587, 0.0))
 
 
 def _grey_u8_np(grey: np.ndarray) -> np.ndarray:

@@ -208,3 +208,15 @@ def test_photometric_residual_cpu_path_matches_torch_maths():
     rho = photometric_residual(a, b, flow, 5.0)
     assert rho.shape == (120, 160) and rho.dtype == torch.float32
     assert (rho - expected).abs().max() < 0.02 and (rho - expected).abs().mean() < 2e-3
+
+
+def test_grey_cpu_path_matches_torch_including_nan_and_out_of_range():
+    from g2sr_core.flow import _grey, _grey_np
+
+    img = torch.rand(3, 31, 47, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(torch.from_numpy(_grey_np(img)), _grey(img), atol=1e-6, rtol=0)
+    bad = img.clone()
+    bad[0, 3, 4], bad[1, 5, 6], bad[2, 7, 8] = float("nan"), 1.7, -0.4  # clamped (NaN -> 0) first
+    out = _grey_np(bad)
+    assert np.isfinite(out).all()
+    torch.testing.assert_close(torch.from_numpy(out), _grey(bad), atol=1e-6, rtol=0)
