@@ -41,6 +41,9 @@ class DetectorConfig:
     device: str = "cpu"
     half_on_cuda: bool = True
     compile_decoder: bool = True  # fuse the inference decoder with torch.compile (g2sr_core.compiled)
+    # bfloat16 autocast on CPUs with native bf16 arithmetic (AVX512-BF16 / AMX): ~2x faster, replay
+    # accuracy unchanged (README); elsewhere float32 (emulated bf16 would be slower)
+    bf16_on_cpu: bool = True
 
 
 class Detector(Protocol):
@@ -298,12 +301,27 @@ def _split(means: Tensor, covs: Tensor, colors: Tensor, opacities: Tensor) -> li
     return [Splats2D(means[b], covs[b], colors[b], opacities[b]) for b in range(means.shape[0])]
 
 
-class LearnedDetector:
-    """Φ with loaded weights; fp16 on CUDA when configured."""
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU has bfloat16 arithmetic (AVX512-BF16 or AMX-BF16; Linux /proc/cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool(flags & {"avx512_bf16", "amx_bf16"})
+    except OSError:
+        pass
+    return False
 
-    def __init__(self, net: SplatDetectorNet, device: str = "cpu", half_on_cuda: bool = True, compile_decoder: bool = True):
+
+class LearnedDetector:
+    """Φ with loaded weights; fp16 on CUDA, bf16 autocast on CPUs with native bf16, when configured."""
+
+    def __init__(self, net: SplatDetectorNet, device: str = "cpu", half_on_cuda: bool = True, compile_decoder: bool = True,
+                 bf16_on_cpu: bool = True):
         self.device = torch.device(device)
         self.half = half_on_cuda and self.device.type == "cuda"
+        self.bf16 = bf16_on_cpu and self.device.type == "cpu" and cpu_has_native_bf16()
         net = net.to(self.device).eval()
         net.kernels = Kernels(compile_decoder)
         self.net = net.half() if self.half else net
@@ -314,7 +332,7 @@ class LearnedDetector:
     def detect(self, images: Tensor) -> list[Splats2D]:
         _check_images(images, self.block_size)
         x = images.to(self.device, torch.float16 if self.half else torch.float32)
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             raw = self.net(x)
         # decoded outside inference mode: the returned splats are ordinary tensors (in-place safe)
         return _split(*decode_splats(raw, self.block_size))
@@ -403,5 +421,5 @@ def build_detector(config: DetectorConfig) -> Detector:
     if config.kind == "learned":
         path = Path(config.weights_path) if config.weights_path else default_weights_path(config.block_size, config.splats_per_block)
         net = load_detector_net(path, config.block_size, config.splats_per_block)
-        return LearnedDetector(net, config.device, config.half_on_cuda, config.compile_decoder)
+        return LearnedDetector(net, config.device, config.half_on_cuda, config.compile_decoder, config.bf16_on_cpu)
     raise ValueError(f"unknown detector kind {config.kind!r}; expected 'learned' or 'grid'")

@@ -38,6 +38,7 @@ class ReconstructorConfig:
     three_view_mode: str = "pairs"
     device: str = "cpu"
     compile_detector: bool = True  # fuse the learned detector's decoder with torch.compile (g2sr_core.compiled)
+    detector_bf16: bool = True  # bfloat16 detector on CPUs with native bf16 (DetectorConfig.bf16_on_cpu)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
 
     def validate(self) -> None:
@@ -100,6 +101,7 @@ class Reconstructor:
                 weights_path=self.config.weights_path,
                 device=self.config.device,
                 compile_decoder=self.config.compile_detector,
+                bf16_on_cpu=self.config.detector_bf16,
             )
         )
         self.flow = build_flow(FlowConfig(dis_preset=self.config.flow_preset))

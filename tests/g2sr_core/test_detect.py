@@ -220,3 +220,24 @@ def test_compiled_decoder_matches_eager(monkeypatch):
     for a, b in ((eager.means, compiled.means), (eager.covs, compiled.covs), (eager.colors, compiled.colors),
                  (eager.opacities, compiled.opacities)):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_bf16_on_cpu_only_where_native_and_close_to_float32(monkeypatch):
+    import g2sr_core.detect as D
+
+    net = load_detector_net(default_weights_path(8, 4))
+    monkeypatch.setattr(D, "cpu_has_native_bf16", lambda: False)
+    assert not LearnedDetector(net, bf16_on_cpu=True).bf16  # emulated bf16 would be slower: float32
+    monkeypatch.setattr(D, "cpu_has_native_bf16", lambda: True)
+    assert not LearnedDetector(net, bf16_on_cpu=False).bf16
+    fast = LearnedDetector(net, bf16_on_cpu=True)
+    assert fast.bf16
+    img = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(5))
+    ref = LearnedDetector(net, bf16_on_cpu=False).detect(img)[0]
+    got = fast.detect(img)[0]
+    assert got.means.dtype == torch.float32 and len(got) == len(ref)
+    err = (got.means - ref.means).norm(dim=-1)
+    assert err.median() < 0.05 and err.max() < 1.0  # pixels
+    sig = lambda c: c.diagonal(dim1=-2, dim2=-1).sqrt()  # noqa: E731
+    assert ((sig(got.covs) - sig(ref.covs)).abs() / sig(ref.covs)).median() < 0.02
+    assert (got.colors - ref.colors).abs().median() < 0.01 and (got.opacities - ref.opacities).abs().median() < 0.01
