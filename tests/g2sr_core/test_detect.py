@@ -213,8 +213,8 @@ def test_compiled_decoder_matches_eager(monkeypatch):
     monkeypatch.setattr(CK.Kernels, "_failed", None)
     net = load_detector_net(default_weights_path(8, 4))
     img = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(4))
-    eager = LearnedDetector(net, compile_decoder=False).detect(img)[0]
-    compiled = LearnedDetector(net, compile_decoder=True).detect(img)[0]
+    eager = LearnedDetector(net, compile_decoder=False, bf16_on_cpu=False).detect(img)[0]
+    compiled = LearnedDetector(net, compile_decoder=True, bf16_on_cpu=False).detect(img)[0]
     assert CK.Kernels._failed is None, CK.Kernels._failed
     assert "g2sr_core.detect._decode_tokens" in CK.Kernels._compiled
     for a, b in ((eager.means, compiled.means), (eager.covs, compiled.covs), (eager.colors, compiled.colors),
