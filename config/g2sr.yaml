@@ -41,6 +41,7 @@ g2sr:
     fb_threshold_px: 3.0          # forward-backward flow check: tracks returning farther than this are rejected
     border_margin_px: 8.0         # tracks with a sigma point this close to an image border are rejected (DIS flow is biased there)
     three_view_mode: pairs        # window_size 3 only: pairs ((1,2) + (2,3), measured better) | joint (reference tracked into both)
+    detector_bf16: true           # learned detector in bfloat16 on CPUs with native bf16 (AVX512-BF16/AMX; ~2x faster); float32 elsewhere
     device: cpu                   # [restart] cpu | cuda | cuda:N
 
     # ---------------------------------------------------------------- outputs and memory bounds

@@ -56,6 +56,7 @@ class NodeConfig:
     fb_threshold_px: float = 3.0
     border_margin_px: float = 8.0
     three_view_mode: str = "pairs"
+    detector_bf16: bool = True
     device: str = "cpu"
     # outputs
     publish_depth: bool = True
@@ -160,6 +161,7 @@ class NodeConfig:
             fb_threshold_px=self.fb_threshold_px,
             border_margin_px=self.border_margin_px,
             three_view_mode=self.three_view_mode,
+            detector_bf16=self.detector_bf16,
             device=self.device,
         )
 
@@ -175,7 +177,8 @@ class NodeConfig:
 
 
 RECONSTRUCTOR_FIELDS = frozenset({"detector", "weights_path", "block_size", "splats_per_block", "flow_preset",
-                                  "fb_threshold_px", "border_margin_px", "three_view_mode", "device"})
+                                  "fb_threshold_px", "border_margin_px", "three_view_mode", "detector_bf16",
+                                  "device"})
 TSDF_FIELDS = frozenset({"tsdf_voxel_size_m", "tsdf_sdf_trunc_m", "tsdf_max_depth_m", "tsdf_clear_radius_m"})
 
 

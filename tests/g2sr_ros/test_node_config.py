@@ -61,9 +61,10 @@ def test_T_pose_camera_matrix():
 
 def test_maps_onto_core_configs():
     c = NodeConfig.from_mapping({"detector": "grid", "block_size": 16, "weights_path": "", "tsdf_clear_radius_m": 0.0,
-                                 "border_margin_px": 4.0})
+                                 "border_margin_px": 4.0, "detector_bf16": False})
     rc = c.reconstructor_config()
     assert (rc.detector, rc.block_size, rc.weights_path, rc.fb_threshold_px, rc.border_margin_px) == ("grid", 16, None, 3.0, 4.0)
+    assert rc.detector_bf16 is False and NodeConfig().reconstructor_config().detector_bf16 is True
     rc.validate()
     tc = c.tsdf_config()
     assert tc.clear_radius_m is None and tc.voxel_size == c.tsdf_voxel_size_m
