@@ -109,15 +109,21 @@ class Reconstructor:
         # pairs mode over sliding keyframe windows recomputes every pair once otherwise)
         self._problem_cache: OrderedDict[tuple, tuple[Surfels, int, int]] = OrderedDict()
 
+    @property
+    def compiles_kernels(self) -> bool:
+        """Whether this reconstructor's detector or triangulation kernels get compiled (see warm_up)."""
+        from g2sr_core.compiled import will_compile
+
+        detector_compiles = self.config.detector == "learned" and will_compile(self.config.compile_detector)
+        return detector_compiles or will_compile(self.config.triangulation.compile_kernels)
+
     def warm_up(self, views: int = 2) -> float:
         """Compile the detector's and the triangulation's kernels now rather than in the first real
         window: reconstructs one small synthetic window of ``views`` views. -> seconds taken (0 when
         nothing compiles)."""
-        from g2sr_core.compiled import will_compile
         from g2sr_core.synthetic import make_sequence
 
-        detector_compiles = self.config.detector == "learned" and will_compile(self.config.compile_detector)
-        if not (detector_compiles or will_compile(self.config.triangulation.compile_kernels)):
+        if not self.compiles_kernels:
             return 0.0
         t0 = time.perf_counter()
         frames = make_sequence(2 * views - 1, width=16 * self.config.block_size, height=12 * self.config.block_size)[::2]

@@ -314,6 +314,12 @@ def run_replay(opts: ReplayOptions) -> dict:
         windows = windows[: opts.max_windows]
     map_every = opts.map_every or opts.context_gap or 1
     replay = Replay(opts)
+    if replay.reconstructor is not None and replay.reconstructor.compiles_kernels:  # before the progress bar, saying so
+        if opts.progress:
+            print("compiling kernels (once per process; minutes the first time on a machine) ...", file=sys.stderr, flush=True)
+        seconds = replay.reconstructor.warm_up(opts.views)
+        if opts.progress:
+            print(f"kernels compiled in {seconds:.1f} s", file=sys.stderr)
     tsdf = TsdfMap(opts.tsdf)
     bag_path = out / "output"
     writer = BagWriter(bag_path, overwrite=True) if opts.write_bag else None
