@@ -336,6 +336,7 @@ def _levenberg_marquardt(kernels: Kernels, obs: Tensor, usedf: Tensor, cams: tup
     cost_tol = max(cfg.cost_tol, 1e3 * torch.finfo(mu.dtype).eps ** 2)
     act = ~(cost < cost_tol)
     conv = ~act
+    # the working set's state, in lm_iteration's layout: (mu, R, log_s, H, g, cost, lam, z, uv, Ŝ, act, conv)
     state = state + (H, g, cost, lam, w_z, w_uv, w_Sh, act, conv)
     limits = (cfg.step_size, cfg.damping, cfg.ftol, cost_tol, cfg.max_damping, cfg.min_depth)
 

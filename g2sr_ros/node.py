@@ -24,6 +24,7 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data,
                        qos_profile_system_default)
@@ -551,6 +552,11 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # SIGINT may land anywhere, even during start-up
+    except _rclpy.RCLError:
+        # SIGINT's shutdown of the context can land between the executor's check of the context and
+        # its building a wait set on it, which then fails with "context is not valid": a clean stop
+        if rclpy.ok():
+            raise
     finally:
         executor.shutdown()
         if node is not None:

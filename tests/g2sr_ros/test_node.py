@@ -347,6 +347,28 @@ def test_module_entry_point_takes_ros_args_and_stops_on_sigint(tmp_path):
     assert bad.returncode == 2 and "window_size must be 2 or 3" in bad.stderr
 
 
+def test_main_treats_the_sigint_shutdown_race_as_a_clean_stop(monkeypatch):
+    """SIGINT shuts the context down; if that lands while the executor builds its wait set, rclpy
+    raises RCLError ("context is not valid"): a clean stop. The same error on a live context is not."""
+    import g2sr_ros.node as N
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    def spin_into_shutdown(self):
+        rclpy.shutdown()  # what the SIGINT handler does
+        raise _rclpy.RCLError("failed to initialize wait set: the given context is not valid")
+
+    monkeypatch.setattr(N.MultiThreadedExecutor, "spin", spin_into_shutdown)
+    assert N.main(["--ros-args", "-p", "detector:=grid"]) == 0
+
+    def spin_fails(self):
+        raise _rclpy.RCLError("a real failure")
+
+    monkeypatch.setattr(N.MultiThreadedExecutor, "spin", spin_fails)
+    with pytest.raises(_rclpy.RCLError, match="a real failure"):
+        N.main(["--ros-args", "-p", "detector:=grid"])
+    assert not rclpy.ok()  # shut down on the way out all the same
+
+
 def test_bad_input_is_counted_and_the_node_survives(rig_factory, frames):
     rig = rig_factory({"sync_timeout_s": 0.3, "pose_wait_s": 0.3})
     f0, f1 = frames[0], frames[-1]
