@@ -158,7 +158,7 @@ class G2srNode(Node):
         self._last_warn_s = self._last_diag_s = self._start_s
         self._rate_snapshot = (self._start_s, 0, 0)
         self._stop = False
-        self._warming_up = True  # until the worker has compiled the triangulation kernels (diagnostics say so)
+        self._warming_up = True  # until the worker has compiled the detector and triangulation kernels (diagnostics say so)
         self._worker = threading.Thread(target=self._worker_loop, name="g2sr-worker", daemon=True)
         try:
             self._worker.start()
@@ -331,8 +331,8 @@ class G2srNode(Node):
 
     # ------------------------------------------------------------------ worker
     def _warm_up(self) -> None:
-        """Compile the triangulation kernels before the first window needs them (the callbacks keep
-        queueing, and dropping when the queue is full, meanwhile)."""
+        """Compile the detector and triangulation kernels before the first window needs them (the
+        callbacks keep queueing, and dropping when the queue is full, meanwhile)."""
         warm_up = getattr(self._reconstructor, "warm_up", None)
         try:
             seconds = warm_up(self.config.window_size) if warm_up is not None else 0.0
@@ -342,7 +342,7 @@ class G2srNode(Node):
         finally:
             self._warming_up = False
         if seconds > 0:
-            self.get_logger().info(f"triangulation kernels compiled in {seconds:.1f} s")
+            self.get_logger().info(f"detector and triangulation kernels compiled in {seconds:.1f} s")
 
     def _worker_loop(self) -> None:
         self._warm_up()
