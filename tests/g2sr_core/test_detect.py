@@ -222,7 +222,7 @@ def test_compiled_decoder_matches_eager(monkeypatch):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
 
-def test_bf16_on_cpu_only_where_native_and_close_to_float32(monkeypatch):
+def test_bf16_on_cpu_only_where_native(monkeypatch):
     import g2sr_core.detect as D
 
     net = load_detector_net(default_weights_path(8, 4))
@@ -230,8 +230,23 @@ def test_bf16_on_cpu_only_where_native_and_close_to_float32(monkeypatch):
     assert not LearnedDetector(net, bf16_on_cpu=True).bf16  # emulated bf16 would be slower: float32
     monkeypatch.setattr(D, "cpu_has_native_bf16", lambda: True)
     assert not LearnedDetector(net, bf16_on_cpu=False).bf16
+    assert LearnedDetector(net, bf16_on_cpu=True).bf16
+
+
+def _cpu_runs_bf16() -> bool:
+    try:  # oneDNN's bf16 convolutions need AVX512 (or AVX-NE-CONVERT); elsewhere torch refuses them
+        return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+@pytest.mark.skipif(not _cpu_runs_bf16(), reason="this CPU cannot run bf16 convolutions")
+def test_bf16_detections_are_close_to_float32(monkeypatch):
+    import g2sr_core.detect as D
+
+    net = load_detector_net(default_weights_path(8, 4))
+    monkeypatch.setattr(D, "cpu_has_native_bf16", lambda: True)  # also where bf16 is emulated (slow but exact enough)
     fast = LearnedDetector(net, bf16_on_cpu=True)
-    assert fast.bf16
     img = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(5))
     ref = LearnedDetector(net, bf16_on_cpu=False).detect(img)[0]
     got = fast.detect(img)[0]
