@@ -390,7 +390,7 @@ def finish_problem(ok: Tensor, vis: Tensor, obs: Tensor, S3: Tensor, ref: Tensor
     objective = (_hellinger2(uv.transpose(0, 1).to(_F64), S_hat.transpose(0, 1).to(_F64), m_obs.to(_F64), S3.to(_F64)) * vis).sum(0)
     z = z.T  # [K, N]
     point_rays = _normalize(mu[None] - centres[:, None])  # [K, N, 3]
-    z_ref = (ref.to(z.dtype) * z).sum(0)  # [N]
+    z_ref = _pick(ref, z)  # [N]
     f_ref = _pick(ref, f[:, None].expand(-1, mu.shape[0], -1)).prod(-1).sqrt()  # [N] geometric-mean focal length
     fronto = z_ref * s_ref.clamp_min(0).sqrt() / f_ref  # [N] metres: the splat's extent back-projected face-on (trace >= largest eigenvalue)
     scales = torch.exp(log_s)  # [N, 2]
