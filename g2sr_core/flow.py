@@ -140,9 +140,10 @@ def photometric_residual(image0: Tensor, image1: Tensor, flow: Tensor, sigma: fl
     g0, g1 = _grey(image0), _grey(image1)
     w1 = warp_backward(g1[None], flow)[0]
     e = w1 - g0
-    m = _gaussian_blur(torch.stack([e, e * e, g0, g0 * g0, w1, w1 * w1]), sigma)
-    var = lambda i: (m[i + 1] - m[i] ** 2).clamp_min(0.0)  # noqa: E731
-    return var(0) / (var(2) + var(4) + _PHOTOMETRIC_VAR_FLOOR)
+    m = _gaussian_blur(torch.stack([g0, g0 * g0, w1, w1 * w1, e * e]), sigma)
+    var0, var1 = (m[1] - m[0] ** 2).clamp_min(0.0), (m[3] - m[2] ** 2).clamp_min(0.0)
+    var_e = (m[4] - (m[2] - m[0]) ** 2).clamp_min(0.0)  # the blur is linear: mean(e) = mean(w1) - mean(g0)
+    return var_e / (var0 + var1 + _PHOTOMETRIC_VAR_FLOOR)
 
 
 _GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
@@ -174,16 +175,17 @@ def _photometric_residual_np(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, s
     r = max(1, int(3.0 * sigma))
     blur = lambda m: cv2.GaussianBlur(m, (2 * r + 1, 2 * r + 1), sigma, borderType=cv2.BORDER_REPLICATE)  # noqa: E731
 
-    def var(x: np.ndarray) -> np.ndarray:
-        mean = blur(x)
+    def var(x: np.ndarray, mean: np.ndarray) -> np.ndarray:
         out = blur(x * x)
         out -= mean * mean
         return np.maximum(out, 0.0, out=out)
 
-    den = var(g0)
-    den += var(w1)
+    mean0, mean1 = blur(g0), blur(w1)
+    den = var(g0, mean0)
+    den += var(w1, mean1)
     den += np.float32(_PHOTOMETRIC_VAR_FLOOR)
-    num = var(e)
+    mean1 -= mean0  # the blur is linear: mean(e) = mean(w1) - mean(g0), one blur fewer
+    num = var(e, mean1)
     num /= den
     return num
 

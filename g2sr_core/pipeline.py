@@ -149,13 +149,18 @@ class Reconstructor:
                 raise ValueError(f"view {i}: camera has non-finite intrinsics or pose")
             t = to_rgb_float(img, device=self.device)  # [3, H, W]
             t, c = fit_to_multiple(t, cam.to(self.device), self.config.block_size)
+            if out_imgs and t.shape != out_imgs[0].shape:
+                raise ValueError(f"view {i} is {w}x{h} but view 0 is {int(images[0].shape[1])}x{int(images[0].shape[0])}: "
+                                 "the views of a window must have one size")
             out_imgs.append(t)
             out_cams.append(c)
         return out_imgs, out_cams
 
-    def _detect(self, image: Tensor) -> Splats2D:
-        splats = self.detector.detect(image[None])[0]
-        return splats.select(splats.opacities >= self.config.min_splat_opacity)
+    def _detect(self, images: list[Tensor]) -> list[Splats2D]:
+        """Detect in each [3, H, W] image, one batched call (3-view pairs: both references at once)."""
+        if not images:
+            return []
+        return [s.select(s.opacities >= self.config.min_splat_opacity) for s in self.detector.detect(torch.stack(images))]
 
     def _triangulate_tracks(self, cams: list[Camera], ref: Splats2D, tracks: list) -> Surfels:
         n = len(ref)
@@ -182,33 +187,32 @@ class Reconstructor:
             joint = len(imgs) == 2 or self.config.three_view_mode == "joint"
             # (reference index, tracked view indices) per triangulation problem
             problems = [(0, list(range(1, len(imgs))))] if joint else [(0, [1]), (1, [2])]
-            parts, new_parts, n_det, n_trk = [], [], 0, 0
-            flows: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
-            for ref_i, others in problems:
+            parts: list[Surfels | None] = [None] * len(problems)
+            new_parts, todo, n_det, n_trk = [], [], 0, 0
+            for p, (ref_i, others) in enumerate(problems):
                 key = None if keys is None else (keys[ref_i], tuple(keys[k] for k in others))
                 if key in self._problem_cache:
                     self._problem_cache.move_to_end(key)
-                    surfels, det, trk = self._problem_cache[key]
-                    parts.append(surfels)
+                    parts[p], det, trk = self._problem_cache[key]
                     n_det, n_trk = n_det + det, n_trk + trk
-                    continue
-                with timer("detect"):
-                    ref = self._detect(imgs[ref_i])
-                det = len(ref)
+                else:
+                    todo.append((p, key, ref_i, others))
+            with timer("detect"):
+                refs = self._detect([imgs[ref_i] for _, _, ref_i, _ in todo])
+            for (p, key, ref_i, others), ref in zip(todo, refs):
                 with timer("flow"):
-                    for k in others:
-                        flows[(ref_i, k)] = flow_forward_backward(self.flow, imgs[ref_i], imgs[k])
+                    flows = [flow_forward_backward(self.flow, imgs[ref_i], imgs[k]) for k in others]
                 with timer("track"):
-                    tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px,
-                                           border_margin_px=self.config.border_margin_px) for k in others]
+                    tracks = [track_splats(ref, *fb, fb_threshold_px=self.config.fb_threshold_px,
+                                           border_margin_px=self.config.border_margin_px) for fb in flows]
                     trk = int(torch.stack([t.valid for t in tracks]).any(0).sum())
                 with timer("triangulate"):
                     surfels = self._triangulate_tracks([cams[ref_i]] + [cams[k] for k in others], ref, tracks).only_valid()
-                parts.append(surfels)
+                parts[p] = surfels
                 new_parts.append(surfels)
-                n_det, n_trk = n_det + det, n_trk + trk
+                n_det, n_trk = n_det + len(ref), n_trk + trk
                 if key is not None:
-                    self._problem_cache[key] = (surfels, det, trk)
+                    self._problem_cache[key] = (surfels, len(ref), trk)
                     while len(self._problem_cache) > self.PROBLEM_CACHE_SIZE:
                         self._problem_cache.popitem(last=False)
             out = Surfels.cat(parts)

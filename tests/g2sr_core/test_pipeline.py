@@ -75,6 +75,9 @@ def test_bad_windows_raise_clear_errors(frames, reconstructor):
         reconstructor.reconstruct([f0.rgb, f1.rgb], cams[:1])
     with pytest.raises(ValueError, match="view 1: image is"):
         reconstructor.reconstruct([f0.rgb, f1.rgb[:100]], cams)
+    small = Camera(cams[1].K, cams[1].T_world_cam, W, H - 8)
+    with pytest.raises(ValueError, match="one size"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb[: H - 8]], [cams[0], small])
     T = torch.from_numpy(f1.T_world_cam).clone()
     T[0, 3] = math.nan
     with pytest.raises(ValueError, match="non-finite"):
