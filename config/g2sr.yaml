@@ -38,6 +38,7 @@ g2sr:
     block_size: 8                 # detector block size s (pixels): one set of splats per s x s block
     splats_per_block: 4           # detector splats per block T
     flow_preset: medium           # OpenCV DIS optical-flow preset: ultrafast | fast | medium
+    flow_finest_scale: -1         # DIS finest pyramid level: -1 = the preset's (medium: 1 = half resolution); 0 = full resolution, more accurate, ~3x the flow time
     fb_threshold_px: 3.0          # forward-backward flow check: tracks returning farther than this are rejected
     border_margin_px: 8.0         # tracks with a sigma point this close to an image border are rejected (DIS flow is biased there)
     three_view_mode: pairs        # window_size 3 only: pairs ((1,2) + (2,3), measured better) | joint (reference tracked into both)

@@ -30,6 +30,9 @@ class ReconstructorConfig:
     block_size: int = 8  # s
     splats_per_block: int = 4  # T
     flow_preset: str = "medium"  # OpenCV DIS preset
+    # DIS finest pyramid level, None = the preset's (medium: 1, half resolution). 0 (full resolution) is
+    # more accurate on real data and ~3x the flow time (README, "Accuracy knobs")
+    flow_finest_scale: int | None = None
     fb_threshold_px: float = 3.0  # forward-backward check
     border_margin_px: float = BORDER_MARGIN_PX  # sigma points closer to an image border: DIS flow unreliable there
     min_splat_opacity: float = 0.05  # near-transparent detections are not worth triangulating
@@ -50,6 +53,8 @@ class ReconstructorConfig:
             raise ValueError(f"three_view_mode must be one of {THREE_VIEW_MODES}, got {self.three_view_mode!r}")
         if self.fb_threshold_px <= 0:
             raise ValueError(f"fb_threshold_px must be > 0, got {self.fb_threshold_px}")
+        if self.flow_finest_scale is not None and self.flow_finest_scale < 0:
+            raise ValueError(f"flow_finest_scale must be None or >= 0, got {self.flow_finest_scale}")
         if self.border_margin_px < 0:
             raise ValueError(f"border_margin_px must be >= 0, got {self.border_margin_px}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -104,7 +109,7 @@ class Reconstructor:
                 bf16_on_cpu=self.config.detector_bf16,
             )
         )
-        self.flow = build_flow(FlowConfig(dis_preset=self.config.flow_preset))
+        self.flow = build_flow(FlowConfig(dis_preset=self.config.flow_preset, finest_scale=self.config.flow_finest_scale))
         # (reference key, tracked keys) -> valid surfels, for windows that share a view pair (3-view
         # pairs mode over sliding keyframe windows recomputes every pair once otherwise)
         self._problem_cache: OrderedDict[tuple, tuple[Surfels, int, int]] = OrderedDict()

@@ -53,6 +53,7 @@ class NodeConfig:
     block_size: int = 8
     splats_per_block: int = 4
     flow_preset: str = "medium"
+    flow_finest_scale: int = -1  # -1: the preset's (ROS parameters have no None)
     fb_threshold_px: float = 3.0
     border_margin_px: float = 8.0
     three_view_mode: str = "pairs"
@@ -111,6 +112,8 @@ class NodeConfig:
                       ("max_map_splats", 1), ("max_triangles", 1)):
             if getattr(self, n) < lo:
                 e.append(f"{n} must be >= {lo}, got {getattr(self, n)}")
+        if self.flow_finest_scale < -1:
+            e.append(f"flow_finest_scale must be -1 (the preset's) or >= 0, got {self.flow_finest_scale}")
         if self.tsdf_sdf_trunc_m < self.tsdf_voxel_size_m:
             e.append(f"tsdf_sdf_trunc_m ({self.tsdf_sdf_trunc_m}) must be >= tsdf_voxel_size_m ({self.tsdf_voxel_size_m})")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
@@ -158,6 +161,7 @@ class NodeConfig:
             block_size=self.block_size,
             splats_per_block=self.splats_per_block,
             flow_preset=self.flow_preset,
+            flow_finest_scale=None if self.flow_finest_scale == -1 else self.flow_finest_scale,
             fb_threshold_px=self.fb_threshold_px,
             border_margin_px=self.border_margin_px,
             three_view_mode=self.three_view_mode,
@@ -177,7 +181,7 @@ class NodeConfig:
 
 
 RECONSTRUCTOR_FIELDS = frozenset({"detector", "weights_path", "block_size", "splats_per_block", "flow_preset",
-                                  "fb_threshold_px", "border_margin_px", "three_view_mode", "detector_bf16",
+                                  "flow_finest_scale", "fb_threshold_px", "border_margin_px", "three_view_mode", "detector_bf16",
                                   "device"})
 TSDF_FIELDS = frozenset({"tsdf_voxel_size_m", "tsdf_sdf_trunc_m", "tsdf_max_depth_m", "tsdf_clear_radius_m"})
 

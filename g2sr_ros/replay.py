@@ -208,7 +208,8 @@ class Replay:
         self.render_cfg = RenderConfig()
         self.reconstructor = Reconstructor(opts.reconstructor) if opts.method == "g2sr" else None
         self.dense = (
-            DenseFlowTriangulator(opts.reconstructor.flow_preset, device=opts.device) if opts.method == "dense" else None
+            DenseFlowTriangulator(opts.reconstructor.flow_preset, device=opts.device, flow_finest_scale=opts.reconstructor.flow_finest_scale)
+            if opts.method == "dense" else None
         )
         self.metrics: list[DepthMetrics] = []
         self.stage_ms: dict[str, list[float]] = {}
@@ -384,6 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None, help="detector weights (default: shipped)")
     p.add_argument("--three-view-mode", choices=("joint", "pairs"), default=ReconstructorConfig.three_view_mode)
     p.add_argument("--flow-preset", default=ReconstructorConfig.flow_preset)
+    p.add_argument("--flow-finest-scale", type=int, default=None,
+                   help="DIS finest pyramid level (default: the preset's; 0 = full resolution, more accurate, ~3x the flow time)")
     p.add_argument("--map-every", type=int, default=None, help="add every n-th window to splats.ply/mesh.ply (default: context gap)")
     p.add_argument("--voxel-size", type=float, default=TsdfConfig.voxel_size)
     p.add_argument("--no-output-bag", action="store_true")
@@ -402,7 +405,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         width=a.width, height=a.height, device=a.device, max_windows=a.max_windows, method=a.method,
         map_every=a.map_every, write_bag=not a.no_output_bag, progress=not a.quiet,
         reconstructor=ReconstructorConfig(detector=a.detector, weights_path=a.weights, three_view_mode=a.three_view_mode,
-                                          flow_preset=a.flow_preset, device=a.device),
+                                          flow_preset=a.flow_preset, flow_finest_scale=a.flow_finest_scale, device=a.device),
         tsdf=TsdfConfig(voxel_size=a.voxel_size, sdf_trunc=4 * a.voxel_size),
     )
     try:

@@ -98,11 +98,21 @@ def test_zero_baseline_gives_no_surfels_and_no_error(frames, reconstructor):
         ({"fb_threshold_px": 0.0}, "fb_threshold_px"),
         ({"border_margin_px": -1.0}, "border_margin_px"),
         ({"block_size": 1}, "block_size"),
+        ({"flow_finest_scale": -1}, "flow_finest_scale"),
     ],
 )
 def test_config_is_validated(changes, match):
     with pytest.raises(ValueError, match=match):
         Reconstructor(ReconstructorConfig(**changes))
+
+
+def test_full_resolution_flow_is_selectable(frames, reconstructor):
+    rec = Reconstructor(ReconstructorConfig(flow_finest_scale=0))
+    assert rec.flow.estimator._instance().getFinestScale() == 0
+    assert reconstructor.flow.estimator._instance().getFinestScale() == 1  # DIS medium's
+    ctx = [frames[0], frames[GAP]]
+    m = _score(rec.reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx]).surfels, frames[GAP // 2])
+    assert m.abs_rel < 0.03 and m.coverage > 0.6, m
 
 
 def test_grid_detector_is_selectable_and_needs_no_weights(frames):

@@ -44,6 +44,7 @@ def test_from_mapping_coerces_ints_for_doubles_but_not_strings():
         ({"device": "tpu"}, "device must be"),
         ({"sync_timeout_s": float("nan")}, "sync_timeout_s must be > 0"),
         ({"border_margin_px": -1.0}, "border_margin_px must be >= 0"),
+        ({"flow_finest_scale": -2}, "flow_finest_scale must be -1"),
     ],
 )
 def test_bad_values_are_refused_with_a_reason(changes, match):
@@ -65,6 +66,8 @@ def test_maps_onto_core_configs():
     rc = c.reconstructor_config()
     assert (rc.detector, rc.block_size, rc.weights_path, rc.fb_threshold_px, rc.border_margin_px) == ("grid", 16, None, 3.0, 4.0)
     assert rc.detector_bf16 is False and NodeConfig().reconstructor_config().detector_bf16 is True
+    assert rc.flow_finest_scale is None  # -1: the preset's
+    assert NodeConfig.from_mapping({"flow_finest_scale": 0}).reconstructor_config().flow_finest_scale == 0
     rc.validate()
     tc = c.tsdf_config()
     assert tc.clear_radius_m is None and tc.voxel_size == c.tsdf_voxel_size_m

@@ -75,6 +75,17 @@ def test_dense_baseline_runs_on_the_same_windows(bag, tmp_path):
     assert summary["abs_rel"] < 0.2
 
 
+def test_cli_maps_reconstruction_options(monkeypatch, bag, tmp_path):
+    import g2sr_ros.replay as replay
+
+    seen = {}
+    monkeypatch.setattr(replay, "run_replay", lambda opts: seen.setdefault("opts", opts) and {})
+    monkeypatch.setattr(replay, "print_table", lambda summary: None)
+    main([str(bag), "--out", str(tmp_path / "o"), "--flow-finest-scale", "0", "--three-view-mode", "joint", "--detector", "grid"])
+    rc = seen["opts"].reconstructor
+    assert (rc.flow_finest_scale, rc.three_view_mode, rc.detector) == (0, "joint", "grid")
+
+
 def test_missing_topic_names_the_topics_the_bag_has(bag, tmp_path, capsys):
     rc = main([str(bag), "--out", str(tmp_path / "x"), "--pose-topic", "/odom", "--quiet"])
     err = capsys.readouterr().err
