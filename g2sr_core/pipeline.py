@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Hashable, Iterator, Sequence
 
 import numpy as np
@@ -59,6 +59,51 @@ class ReconstructorConfig:
             raise ValueError(f"border_margin_px must be >= 0, got {self.border_margin_px}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device {self.device!r} requested but CUDA is not available")
+
+
+def _parse_setting(name: str, kind: str, text: str):
+    """text -> a value of the field annotation ``kind`` ("float", "int | None", ...)."""
+    if "None" in kind and text.lower() == "none":
+        return None
+    base = kind.split("|")[0].strip()
+    if base == "bool":
+        if text.lower() in ("true", "1", "yes"):
+            return True
+        if text.lower() in ("false", "0", "no"):
+            return False
+        raise ValueError(f"{name}: expected true or false, got {text!r}")
+    try:
+        return {"int": int, "float": float, "str": str}[base](text)
+    except (KeyError, ValueError):
+        raise ValueError(f"{name}: cannot read {text!r} as {kind}") from None
+
+
+def override_config(config: "ReconstructorConfig", settings: Sequence[str]) -> "ReconstructorConfig":
+    """A copy of config with NAME=VALUE settings applied (command lines: ``--set``). NAME is a field of
+    ReconstructorConfig or ``triangulation.FIELD``; VALUE is read by the field's type ("none" for
+    optional fields). Unknown names and unreadable values raise ValueError naming what can be set."""
+    top = {f.name: str(f.type) for f in fields(ReconstructorConfig) if f.name != "triangulation"}
+    tri = {f.name: str(f.type) for f in fields(TriangulationConfig)}
+    changes: dict[str, object] = {}
+    tri_changes: dict[str, object] = {}
+    for item in settings:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep:
+            raise ValueError(f"setting {item!r} is not NAME=VALUE")
+        if name.startswith("triangulation.") and name[len("triangulation."):] in tri:
+            key = name[len("triangulation."):]
+            tri_changes[key] = _parse_setting(name, tri[key], text.strip())
+        elif name in top:
+            changes[name] = _parse_setting(name, top[name], text.strip())
+        else:
+            names = sorted(top) + sorted(f"triangulation.{k}" for k in tri)
+            raise ValueError(f"unknown setting {name!r}; settable: {', '.join(names)}")
+    out = replace(config, **changes)
+    if tri_changes:
+        out = replace(out, triangulation=replace(out.triangulation, **tri_changes))
+    out.validate()
+    return out
 
 
 @dataclass

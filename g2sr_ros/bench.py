@@ -24,7 +24,7 @@ import torch
 
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
 from g2sr_core.detect import default_weights_path
-from g2sr_core.pipeline import Reconstructor, ReconstructorConfig
+from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.profiling import PeakMemory
 from g2sr_core.render import render_surfels
 from g2sr_core.tsdf import TsdfConfig, TsdfMap
@@ -40,14 +40,15 @@ def machine_description(device: str) -> str:
 
 def run_bench(bag: Path, views: int, width: int, height: int, device: str, windows: int, warmup: int, gap: int,
               detector: str = "learned", three_view_mode: str = ReconstructorConfig.three_view_mode,
-              flow_finest_scale: int | None = None) -> dict:
+              flow_finest_scale: int | None = None, settings: Sequence[str] = ()) -> dict:
+    cfg = override_config(ReconstructorConfig(detector=detector, device=device, three_view_mode=three_view_mode,
+                                              flow_finest_scale=flow_finest_scale), settings)
     opts = ReplayOptions(bag=bag, out=Path("."), views=views, width=width, height=height, device=device, progress=False)
     frames = FrameLoader(opts).load()
     plan = plan_windows(len(frames), views, gap)
     if not plan:
         raise ValueError(f"{bag} has {len(frames)} usable frames: too few for {views} views at gap {gap}")
     plan = [plan[i % len(plan)] for i in range(warmup + windows)]
-    cfg = ReconstructorConfig(detector=detector, device=device, three_view_mode=three_view_mode, flow_finest_scale=flow_finest_scale)
     rec = Reconstructor(cfg)
     # as the node does at start-up: compile the kernels first, so that the first window's peak is a
     # reconstruction's working set, not the compiler's
@@ -149,14 +150,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--detector", choices=("learned", "grid"), default="learned")
     p.add_argument("--three-view-mode", choices=("joint", "pairs"), default=ReconstructorConfig.three_view_mode)
     p.add_argument("--flow-finest-scale", type=int, default=None, help="DIS finest pyramid level (default: the preset's)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a reconstruction setting (as g2sr-replay --set)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     a = p.parse_args(argv)
     if a.device.startswith("cuda") and not torch.cuda.is_available():
         print("g2sr-bench: CUDA requested but not available", file=sys.stderr)
         return 1
     bag = a.bag or ensure_demo_bag()
-    r = run_bench(bag, a.views, a.width, a.height, a.device, a.windows, a.warmup, a.context_gap, a.detector, a.three_view_mode,
-                  a.flow_finest_scale)
+    try:
+        r = run_bench(bag, a.views, a.width, a.height, a.device, a.windows, a.warmup, a.context_gap, a.detector,
+                      a.three_view_mode, a.flow_finest_scale, a.set)
+    except ValueError as exc:
+        print(f"g2sr-bench: {exc}", file=sys.stderr)
+        return 2
     print_report(r)
     if a.json:
         a.json.write_text(json.dumps(r, indent=2) + "\n")

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
 from g2sr_core.image import resize_and_crop
 from g2sr_core.metrics import DepthMetrics, depth_metrics, mean_metrics
-from g2sr_core.pipeline import Reconstructor, ReconstructorConfig
+from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.ply import write_splat_ply
 from g2sr_core.profiling import PeakMemory
 from g2sr_core.render import RenderConfig, render_surfels
@@ -387,6 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flow-preset", default=ReconstructorConfig.flow_preset)
     p.add_argument("--flow-finest-scale", type=int, default=None,
                    help="DIS finest pyramid level (default: the preset's; 0 = full resolution, more accurate, ~3x the flow time)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="any reconstruction setting, e.g. fb_threshold_px=2 or triangulation.min_parallax_deg=1 (repeatable)")
     p.add_argument("--map-every", type=int, default=None, help="add every n-th window to splats.ply/mesh.ply (default: context gap)")
     p.add_argument("--voxel-size", type=float, default=TsdfConfig.voxel_size)
     p.add_argument("--no-output-bag", action="store_true")
@@ -399,13 +401,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if (a.width is None) != (a.height is None):
         print("g2sr-replay: --width and --height go together", file=sys.stderr)
         return 2
+    try:
+        reconstructor = override_config(
+            ReconstructorConfig(detector=a.detector, weights_path=a.weights, three_view_mode=a.three_view_mode,
+                                flow_preset=a.flow_preset, flow_finest_scale=a.flow_finest_scale, device=a.device), a.set)
+    except ValueError as exc:
+        print(f"g2sr-replay: {exc}", file=sys.stderr)
+        return 2
     opts = ReplayOptions(
         bag=a.bag, out=a.out, image_topic=a.image_topic, camera_info_topic=a.camera_info_topic, pose_topic=a.pose_topic,
         gt_depth_topic=a.gt_depth_topic, views=a.views, context_gap=a.context_gap, window_stride=a.window_stride,
         width=a.width, height=a.height, device=a.device, max_windows=a.max_windows, method=a.method,
         map_every=a.map_every, write_bag=not a.no_output_bag, progress=not a.quiet,
-        reconstructor=ReconstructorConfig(detector=a.detector, weights_path=a.weights, three_view_mode=a.three_view_mode,
-                                          flow_preset=a.flow_preset, flow_finest_scale=a.flow_finest_scale, device=a.device),
+        reconstructor=reconstructor,
         tsdf=TsdfConfig(voxel_size=a.voxel_size, sdf_trunc=4 * a.voxel_size),
     )
     try:

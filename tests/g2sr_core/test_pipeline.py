@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from g2sr_core.metrics import depth_metrics
-from g2sr_core.pipeline import Reconstructor, ReconstructorConfig
+from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.render import render_surfels
 from g2sr_core.synthetic import make_sequence
 from g2sr_core.types import Camera
@@ -104,6 +104,24 @@ def test_zero_baseline_gives_no_surfels_and_no_error(frames, reconstructor):
 def test_config_is_validated(changes, match):
     with pytest.raises(ValueError, match=match):
         Reconstructor(ReconstructorConfig(**changes))
+
+
+def test_override_config_reads_settings_by_field_type():
+    base = ReconstructorConfig()
+    c = override_config(base, ["fb_threshold_px=2", "triangulation.min_parallax_deg=1", "flow_finest_scale=0",
+                               "detector_bf16=false", "three_view_mode=joint", "weights_path=none"])
+    assert (c.fb_threshold_px, c.triangulation.min_parallax_deg, c.flow_finest_scale) == (2.0, 1.0, 0)
+    assert (c.detector_bf16, c.three_view_mode, c.weights_path) == (False, "joint", None)
+    assert base.fb_threshold_px == 3.0 and base.triangulation.min_parallax_deg == 0.5  # a copy
+    assert override_config(c, ["flow_finest_scale=none"]).flow_finest_scale is None
+    with pytest.raises(ValueError, match="unknown setting 'nope'; settable: .*triangulation.max_stretch"):
+        override_config(base, ["nope=1"])
+    with pytest.raises(ValueError, match="cannot read 'x' as float"):
+        override_config(base, ["fb_threshold_px=x"])
+    with pytest.raises(ValueError, match="not NAME=VALUE"):
+        override_config(base, ["fb_threshold_px"])
+    with pytest.raises(ValueError, match="fb_threshold_px must be > 0"):  # validated
+        override_config(base, ["fb_threshold_px=0"])
 
 
 def test_full_resolution_flow_is_selectable(frames, reconstructor):

@@ -17,3 +17,8 @@ def test_bench_reports_every_stage_and_the_baseline(tmp_path, capsys):
     assert r["dense_baseline"]["rps"] > 0
     printed = capsys.readouterr().out
     assert "RPS (detect-track-triangulate)" in printed and "dense baseline RPS" in printed
+
+
+def test_bench_refuses_an_unknown_setting_before_running(capsys):
+    assert main(["--bag", str(ensure_demo_bag()), "--set", "nope=1", "--windows", "1"]) == 2
+    assert "unknown setting 'nope'" in capsys.readouterr().err

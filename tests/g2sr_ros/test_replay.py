@@ -81,9 +81,12 @@ def test_cli_maps_reconstruction_options(monkeypatch, bag, tmp_path):
     seen = {}
     monkeypatch.setattr(replay, "run_replay", lambda opts: seen.setdefault("opts", opts) and {})
     monkeypatch.setattr(replay, "print_table", lambda summary: None)
-    main([str(bag), "--out", str(tmp_path / "o"), "--flow-finest-scale", "0", "--three-view-mode", "joint", "--detector", "grid"])
+    main([str(bag), "--out", str(tmp_path / "o"), "--flow-finest-scale", "0", "--three-view-mode", "joint", "--detector", "grid",
+          "--set", "fb_threshold_px=2", "--set", "triangulation.min_parallax_deg=1"])
     rc = seen["opts"].reconstructor
     assert (rc.flow_finest_scale, rc.three_view_mode, rc.detector) == (0, "joint", "grid")
+    assert (rc.fb_threshold_px, rc.triangulation.min_parallax_deg) == (2.0, 1.0)
+    assert main([str(bag), "--out", str(tmp_path / "o"), "--set", "nope=1"]) == 2
 
 
 def test_missing_topic_names_the_topics_the_bag_has(bag, tmp_path, capsys):
