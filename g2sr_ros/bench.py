@@ -40,12 +40,15 @@ def machine_description(device: str) -> str:
 
 def run_bench(bag: Path, views: int, width: int, height: int, device: str, windows: int, warmup: int, gap: int,
               detector: str = "learned", three_view_mode: str = ReconstructorConfig.three_view_mode,
-              flow_finest_scale: int | None = None, settings: Sequence[str] = ()) -> dict:
+              flow_finest_scale: int | None = None, settings: Sequence[str] = (), sliding: bool = False) -> dict:
+    """sliding: windows of consecutive keyframes (i, i+gap, i+2gap for i = 0, gap, 2gap, ...) with their
+    frame indices as keys, as the node runs them: a view pair the previous window solved is reused (3-view
+    pairs mode), so each window pays for what its new keyframe adds."""
     cfg = override_config(ReconstructorConfig(detector=detector, device=device, three_view_mode=three_view_mode,
                                               flow_finest_scale=flow_finest_scale), settings)
     opts = ReplayOptions(bag=bag, out=Path("."), views=views, width=width, height=height, device=device, progress=False)
     frames = FrameLoader(opts).load()
-    plan = plan_windows(len(frames), views, gap)
+    plan = plan_windows(len(frames), views, gap, stride=gap if sliding else 1)
     if not plan:
         raise ValueError(f"{bag} has {len(frames)} usable frames: too few for {views} views at gap {gap}")
     plan = [plan[i % len(plan)] for i in range(warmup + windows)]
@@ -57,7 +60,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
     dense = DenseFlowTriangulator(cfg.flow_preset, device=device, flow_finest_scale=flow_finest_scale)
     tsdf = TsdfMap(TsdfConfig())
     stages: dict[str, list[float]] = {}
-    peaks, counts, dense_ms, dense_render_ms = [], [], [], []
+    peaks, counts, new_counts, dense_ms, dense_render_ms = [], [], [], [], []
 
     def add(name: str, ms: float) -> None:
         stages.setdefault(name, []).append(ms)
@@ -66,7 +69,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         ctx = [frames[j] for j in win.context]
         imgs, cams = [f.rgb for f in ctx], [f.camera for f in ctx]
         with PeakMemory(device) as pm:
-            out = rec.reconstruct(imgs, cams)
+            out = rec.reconstruct(imgs, cams, keys=list(win.context) if sliding else None)
         tgt = frames[win.targets[0]].camera.to(device)
         t0 = time.perf_counter()
         r = render_surfels(tgt, out.surfels)
@@ -89,6 +92,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         add("render", 1e3 * (t1 - t0))
         add("tsdf", 1e3 * (t2 - t1))
         counts.append(len(out.surfels))
+        new_counts.append(len(out.new_surfels))
         dense_ms.append(1e3 * (d1 - d0))
         dense_render_ms.append(1e3 * (d2 - d1))
     total = _median(stages["total"])
@@ -99,6 +103,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         "device": device,
         "views": views,
         "three_view_mode": three_view_mode if views == 3 else None,
+        "sliding": sliding,
         "size": f"{width}x{height}",
         "detector": detector,
         "windows": windows,
@@ -110,6 +115,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         "compile_peak_mem_mb": pm_compile.peak_mb,
         "weights_mb": wpath.stat().st_size / 2**20 if detector == "learned" and wpath.exists() else 0.0,
         "splats_per_window": n_tri,
+        "new_splats_per_window": _median([float(c) for c in new_counts]),  # solved in this window (sliding: < all)
         "triangulated_surfels_per_s": n_tri / (_median(stages["triangulate"]) / 1e3),
         "dense_baseline": {"rps": 1e3 / _median(dense_ms), "total_ms": _median(dense_ms), "render_ms": _median(dense_render_ms)},
         "g2sr_over_dense_rps": _median(dense_ms) / total,
@@ -119,6 +125,8 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
 def print_report(r: dict, out=None) -> None:
     out = out or sys.stdout  # looked up per call: a default bound at import would miss a redirected stdout
     print(f"g2sr-bench  {r['views']}-view {r['size']}  device {r['device']} ({r['machine']})  detector {r['detector']}", file=out)
+    if r.get("sliding"):
+        print("sliding keyframe windows: a view pair solved in the previous window is reused", file=out)
     print(f"{'stage':<24}{'median ms':>12}", file=out)
     for k, v in r["per_stage_ms"].items():
         print(f"{k:<24}{v:>12.2f}", file=out)
@@ -151,6 +159,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--three-view-mode", choices=("joint", "pairs"), default=ReconstructorConfig.three_view_mode)
     p.add_argument("--flow-finest-scale", type=int, default=None, help="DIS finest pyramid level (default: the preset's)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a reconstruction setting (as g2sr-replay --set)")
+    p.add_argument("--sliding", action="store_true",
+                   help="consecutive keyframe windows with keys, as the node runs them (3-view pairs reuse the shared pair)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     a = p.parse_args(argv)
     if a.device.startswith("cuda") and not torch.cuda.is_available():
@@ -159,7 +169,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     bag = a.bag or ensure_demo_bag()
     try:
         r = run_bench(bag, a.views, a.width, a.height, a.device, a.windows, a.warmup, a.context_gap, a.detector,
-                      a.three_view_mode, a.flow_finest_scale, a.set)
+                      a.three_view_mode, a.flow_finest_scale, a.set, a.sliding)
     except ValueError as exc:
         print(f"g2sr-bench: {exc}", file=sys.stderr)
         return 2
