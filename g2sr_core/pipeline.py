@@ -59,6 +59,7 @@ class ReconstructorConfig:
             raise ValueError(f"border_margin_px must be >= 0, got {self.border_margin_px}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device {self.device!r} requested but CUDA is not available")
+        self.triangulation.validate()
 
 
 def _parse_setting(name: str, kind: str, text: str):

@@ -74,6 +74,25 @@ class TriangulationConfig:
     # once per process, cached on disk by torch); eager, with a warning, where compiling fails
     compile_kernels: bool = True
 
+    def validate(self) -> None:
+        """ValueError naming the first setting out of its range."""
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {self.precision!r}")
+        if not self.max_iters >= 1:
+            raise ValueError(f"max_iters must be >= 1, got {self.max_iters}")
+        if not 0 <= self.min_parallax_deg < 90:
+            raise ValueError(f"min_parallax_deg must be in [0, 90), got {self.min_parallax_deg}")
+        if not 0 <= self.straggler_fraction < 1:
+            raise ValueError(f"straggler_fraction must be in [0, 1), got {self.straggler_fraction}")
+        if not self.max_stretch >= 1:
+            raise ValueError(f"max_stretch must be >= 1, got {self.max_stretch}")
+        for name in ("step_size", "damping", "max_objective", "max_damping", "min_depth"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("ftol", "cost_tol", "min_cov_det_ratio"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
 
 def _check_shapes(cameras: Sequence[Camera], means2d, covs2d, affines, valid, colors, opacities) -> None:
     K = len(cameras)
@@ -434,8 +453,7 @@ def triangulate_surfels(
     Raises ValueError only for inconsistent shapes or K not in {2, 3}.
     """
     _check_shapes(cameras, means2d, covs2d, affines, valid, colors, opacities)
-    if config.precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {config.precision!r}")
+    config.validate()
     dt = PRECISIONS[config.precision]
     dev, out_dtype = means2d.device, means2d.dtype if means2d.is_floating_point() else torch.float32
     kernels = Kernels(config.compile_kernels)

@@ -57,7 +57,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
     # reconstruction's working set, not the compiler's
     with PeakMemory(device) as pm_compile:
         compile_s = rec.warm_up(views)
-    dense = DenseFlowTriangulator(cfg.flow_preset, device=device, flow_finest_scale=flow_finest_scale)
+    dense = DenseFlowTriangulator(cfg.flow_preset, device=device, flow_finest_scale=cfg.flow_finest_scale)  # the same flow
     tsdf = TsdfMap(TsdfConfig())
     stages: dict[str, list[float]] = {}
     peaks, counts, new_counts, dense_ms, dense_render_ms = [], [], [], [], []
@@ -102,10 +102,10 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         "machine": machine_description(device),
         "device": device,
         "views": views,
-        "three_view_mode": three_view_mode if views == 3 else None,
+        "three_view_mode": cfg.three_view_mode if views == 3 else None,
         "sliding": sliding,
         "size": f"{width}x{height}",
-        "detector": detector,
+        "detector": cfg.detector,
         "windows": windows,
         "rps": 1e3 / total,
         "per_stage_ms": {k: _median(v) for k, v in stages.items()},
@@ -113,7 +113,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         "peak_mem_mb_warm_median": _median(peaks[warmup:]),
         "compile_s": compile_s,
         "compile_peak_mem_mb": pm_compile.peak_mb,
-        "weights_mb": wpath.stat().st_size / 2**20 if detector == "learned" and wpath.exists() else 0.0,
+        "weights_mb": wpath.stat().st_size / 2**20 if cfg.detector == "learned" and wpath.exists() else 0.0,
         "splats_per_window": n_tri,
         "new_splats_per_window": _median([float(c) for c in new_counts]),  # solved in this window (sliding: < all)
         "triangulated_surfels_per_s": n_tri / (_median(stages["triangulate"]) / 1e3),

@@ -122,6 +122,8 @@ def test_override_config_reads_settings_by_field_type():
         override_config(base, ["fb_threshold_px"])
     with pytest.raises(ValueError, match="fb_threshold_px must be > 0"):  # validated
         override_config(base, ["fb_threshold_px=0"])
+    with pytest.raises(ValueError, match="min_parallax_deg must be in"):  # the triangulation's settings too
+        override_config(base, ["triangulation.min_parallax_deg=-1"])
 
 
 def test_full_resolution_flow_is_selectable(frames, reconstructor):

@@ -297,6 +297,17 @@ def test_bad_shapes_raise():
         triangulate_surfels(cams, *args, sc["valid"], sc["colors"], sc["opacities"], TriangulationConfig(precision="float16"))
 
 
+@pytest.mark.parametrize("changes, match", [
+    ({"max_iters": 0}, "max_iters"), ({"min_parallax_deg": 90.0}, "min_parallax_deg"),
+    ({"straggler_fraction": 1.0}, "straggler_fraction"), ({"max_stretch": 0.5}, "max_stretch"),
+    ({"max_objective": 0.0}, "max_objective"), ({"min_depth": float("nan")}, "min_depth"), ({"ftol": -1.0}, "ftol"),
+])
+def test_config_out_of_range_is_refused_by_name(changes, match):
+    TriangulationConfig().validate()
+    with pytest.raises(ValueError, match=match):
+        TriangulationConfig(**changes).validate()
+
+
 def test_empty_input():
     sc = make_scene(4, 2, seed=71)
     e = lambda t: t[:, :0] if t.ndim > 1 and t.shape[0] == 2 else t[:0]  # noqa: E731
