@@ -68,7 +68,7 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
         os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     result = E2EResult(rate)
     ctx = Context()
-    rclpy.init(context=ctx)
+    rclpy.init(args=[], context=ctx)  # not sys.argv: '-p key:=value' there would read as a remap rule
     node_cmd = [sys.executable, "-m", "g2sr_ros.node", "--ros-args", *NODE_TOPIC_REMAPS, *sum((["-p", p] for p in params), [])]
     node_proc = subprocess.Popen(node_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     play_proc = None

@@ -136,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"g2sr-play: error: {err}", file=sys.stderr)
         return 2
     context = Context()  # private context: embedding callers (tests, launch files) keep their own
-    rclpy.init(context=context)
+    rclpy.init(args=[], context=context)  # not sys.argv: '--remap FROM:=TO' there would read as a ROS remap rule
     node = rclpy.create_node("g2sr_play", context=context)
     published: Counter = Counter()
     interrupted = False

@@ -1,5 +1,6 @@
 """BagReader/BagWriter over MCAP directories, sqlite3 bags and lone .mcap files; g2sr-play end to end."""
 import os
+import sys
 import shutil
 import threading
 from collections import Counter
@@ -190,8 +191,10 @@ def test_play_publishes_to_a_subscriber(tmp_path, monkeypatch, capsys):
     write_mcap_dir(tmp_path / "bag", msgs)
     domain = 100 + os.getpid() % 100  # a domain of our own: parallel test runs do not cross-talk
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    # the process's own command line is not ROS arguments: read as a remap rule, this would move the poses
+    monkeypatch.setattr(sys, "argv", ["g2sr-play", "/camera/pose:=/elsewhere"])
     ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain)
+    rclpy.init(args=[], context=ctx, domain_id=domain)
     node = rclpy.create_node("play_test_sub", context=ctx)
     images, poses = [], []
     node.create_subscription(Image, "/remapped/image", images.append, 10)
