@@ -450,7 +450,7 @@ def triangulate_surfels(
     a used view (or non-finite colour/opacity), near-parallel rays, a mean at or behind a used
     camera, a failed or non-converged fit, an objective above ``config.max_objective``, or a surfel
     seen nearly edge-on from its reference view (``config.max_stretch``).
-    Raises ValueError only for inconsistent shapes or K not in {2, 3}.
+    Raises ValueError only for inconsistent shapes, K not in {2, 3} or a config setting out of range.
     """
     _check_shapes(cameras, means2d, covs2d, affines, valid, colors, opacities)
     config.validate()
