@@ -15,7 +15,7 @@ from __future__ import annotations
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable, Optional, Protocol
+from typing import Callable, Optional, Protocol, Sequence
 
 import cv2
 import numpy as np
@@ -284,32 +284,46 @@ def _fast_parts(estimator: FlowEstimator) -> Optional[tuple[DISFlow, Optional[Ph
     return None
 
 
-# Run the two directions of DIS concurrently (cv2 releases the GIL). Off: sequential, same results.
+# Run the directions of DIS concurrently on the pool (cv2 releases the GIL). Off: sequential, same results.
 PARALLEL_FORWARD_BACKWARD = True
 
 
 def flow_forward_backward(estimator: FlowEstimator, image0: Tensor, image1: Tensor) -> tuple[Tensor, Tensor]:
-    """(fwd [H, W, 2]: image0 -> image1, bwd [H, W, 2]: image1 -> image0), one estimate per direction.
+    """(fwd [H, W, 2]: image0 -> image1, bwd [H, W, 2]: image1 -> image0), one estimate per direction."""
+    return flows_forward_backward(estimator, [(image0, image1)])[0]
 
-    For DIS (bare or photometrically checked) on CPU tensors the grey images are made once and the
-    two directions run concurrently on a small thread pool; other estimators are called twice.
+
+def flows_forward_backward(estimator: FlowEstimator, pairs: Sequence[tuple[Tensor, Tensor]]) -> list[tuple[Tensor, Tensor]]:
+    """flow_forward_backward of each (image0, image1) pair -> [(fwd, bwd), ...] in the pairs' order.
+
+    For DIS (bare or photometrically checked) on CPU tensors each image's grey version is made once
+    (an image shared by two pairs, e.g. the middle view of 3-view pairs, too) and all directions of all
+    pairs queue on a small thread pool, so no core idles while the last direction of a pair finishes;
+    other estimators are called twice per pair.
     """
-    check_pair(image0, image1, "flow_forward_backward")
+    for image0, image1 in pairs:
+        check_pair(image0, image1, "flow_forward_backward")
     parts = _fast_parts(estimator)
-    if parts is None or image0.device.type != "cpu" or image1.device.type != "cpu":
-        return estimator(image0, image1), estimator(image1, image0)
+    if parts is None or any(im.device.type != "cpu" for pair in pairs for im in pair):
+        return [(estimator(a, b), estimator(b, a)) for a, b in pairs]
     dis, check = parts
-    g0, g1 = _grey_np(image0), _grey_np(image1)
-    u0, u1 = _grey_u8_np(g0), _grey_u8_np(g1)
+    greys: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id(image) -> (float grey, uint8 grey)
+    for im in (im for pair in pairs for im in pair):
+        if id(im) not in greys:
+            g = _grey_np(im)
+            greys[id(im)] = (g, _grey_u8_np(g))
 
-    def one(a: np.ndarray, b: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> Tensor:
+    def one(a: Tensor, b: Tensor) -> Tensor:
+        (ga, ua), (gb, ub) = greys[id(a)], greys[id(b)]
         flow = dis.calc_grey(ua, ub)
         if check is not None:
-            flow = check.check_np(a, b, flow)
+            flow = check.check_np(ga, gb, flow)
         return torch.from_numpy(flow)
 
+    directions = [d for a, b in pairs for d in ((a, b), (b, a))]
     if PARALLEL_FORWARD_BACKWARD:
-        bwd = _pool().submit(one, g1, g0, u1, u0)
-        fwd = one(g0, g1, u0, u1)
-        return fwd, bwd.result()
-    return one(g0, g1, u0, u1), one(g1, g0, u1, u0)
+        futures = [_pool().submit(one, a, b) for a, b in directions]
+        flows = [f.result() for f in futures]
+    else:
+        flows = [one(a, b) for a, b in directions]
+    return [(flows[2 * i], flows[2 * i + 1]) for i in range(len(pairs))]

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from g2sr_core.detect import DetectorConfig, build_detector
-from g2sr_core.flow import FlowConfig, build_flow, flow_forward_backward
+from g2sr_core.flow import FlowConfig, build_flow, flows_forward_backward
 from g2sr_core.image import fit_to_multiple, to_rgb_float
 from g2sr_core.track import BORDER_MARGIN_PX, track_splats
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
@@ -250,12 +250,13 @@ class Reconstructor:
                     todo.append((p, key, ref_i, others))
             with timer("detect"):
                 refs = self._detect([imgs[ref_i] for _, _, ref_i, _ in todo])
+            with timer("flow"):  # every view pair of every problem at once: the flow pool stays busy
+                pairs = [(ref_i, k) for _, _, ref_i, others in todo for k in others]
+                flows = dict(zip(pairs, flows_forward_backward(self.flow, [(imgs[r], imgs[k]) for r, k in pairs])))
             for (p, key, ref_i, others), ref in zip(todo, refs):
-                with timer("flow"):
-                    flows = [flow_forward_backward(self.flow, imgs[ref_i], imgs[k]) for k in others]
                 with timer("track"):
-                    tracks = [track_splats(ref, *fb, fb_threshold_px=self.config.fb_threshold_px,
-                                           border_margin_px=self.config.border_margin_px) for fb in flows]
+                    tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px,
+                                           border_margin_px=self.config.border_margin_px) for k in others]
                     trk = int(torch.stack([t.valid for t in tracks]).any(0).sum())
                 with timer("triangulate"):
                     surfels = self._triangulate_tracks([cams[ref_i]] + [cams[k] for k in others], ref, tracks).only_valid()

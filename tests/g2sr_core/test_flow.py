@@ -172,6 +172,25 @@ def test_registry_is_pluggable(monkeypatch):
     assert calls == ["constant", "constant"] and fwd.shape == (8, 9, 2)
 
 
+def test_several_pairs_at_once_match_one_pair_at_a_time(monkeypatch):
+    """flows_forward_backward (3-view: a middle image shared by two pairs) = flow_forward_backward per pair."""
+    from g2sr_core.flow import flows_forward_backward
+
+    a, b = _shifted_pair(3.0, -2.0, seed=8)
+    c = torch.roll(b, shifts=(2, -3), dims=(1, 2))
+    est = build_flow(FlowConfig())
+    for parallel in (True, False):
+        monkeypatch.setattr(flow_mod, "PARALLEL_FORWARD_BACKWARD", parallel)
+        got = flows_forward_backward(est, [(a, b), (b, c)])
+        assert len(got) == 2
+        for (fwd, bwd), (x, y) in zip(got, [(a, b), (b, c)]):
+            torch.testing.assert_close(fwd, est(x, y), equal_nan=True, rtol=0, atol=0)
+            torch.testing.assert_close(bwd, est(y, x), equal_nan=True, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="differ in size"):
+        flows_forward_backward(est, [(a, b), (b, torch.rand(3, 10, 10))])
+    assert flows_forward_backward(est, []) == []
+
+
 def test_fast_forward_backward_matches_two_estimator_calls(monkeypatch):
     """The CPU fast path (greys made once, both directions on the pool) gives the estimator's own flows."""
     a, b = _shifted_pair(3.0, -2.0, seed=8)
