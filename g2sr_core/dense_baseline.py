@@ -39,9 +39,8 @@ def _rays(cam: Camera, uv: Tensor) -> tuple[Tensor, Tensor]:
 
 
 class DenseFlowTriangulator:
-    def __init__(self, flow_preset: str = "medium", fb_threshold_px: float = 1.0, min_parallax_deg: float = 0.5, device: str = "cpu",
-                 flow_finest_scale: int | None = None):
-        self.flow = build_flow(FlowConfig(dis_preset=flow_preset, finest_scale=flow_finest_scale))
+    def __init__(self, flow: FlowConfig | None = None, fb_threshold_px: float = 1.0, min_parallax_deg: float = 0.5, device: str = "cpu"):
+        self.flow = build_flow(flow or FlowConfig())
         self.fb = fb_threshold_px
         self.min_cos = float(np.cos(np.deg2rad(min_parallax_deg)))
         self.device = torch.device(device)

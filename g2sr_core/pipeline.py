@@ -61,6 +61,10 @@ class ReconstructorConfig:
             raise ValueError(f"device {self.device!r} requested but CUDA is not available")
         self.triangulation.validate()
 
+    def flow_config(self) -> FlowConfig:
+        """The flow these settings ask for (the dense baseline takes it too, to share the flow)."""
+        return FlowConfig(dis_preset=self.flow_preset, finest_scale=self.flow_finest_scale)
+
 
 def _parse_setting(name: str, kind: str, text: str):
     """text -> a value of the field annotation ``kind`` ("float", "int | None", ...)."""
@@ -155,7 +159,7 @@ class Reconstructor:
                 bf16_on_cpu=self.config.detector_bf16,
             )
         )
-        self.flow = build_flow(FlowConfig(dis_preset=self.config.flow_preset, finest_scale=self.config.flow_finest_scale))
+        self.flow = build_flow(self.config.flow_config())
         # (reference key, tracked keys) -> valid surfels, for windows that share a view pair (3-view
         # pairs mode over sliding keyframe windows recomputes every pair once otherwise)
         self._problem_cache: OrderedDict[tuple, tuple[Surfels, int, int]] = OrderedDict()

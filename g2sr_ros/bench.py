@@ -46,6 +46,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
     pairs mode), so each window pays for what its new keyframe adds."""
     cfg = override_config(ReconstructorConfig(detector=detector, device=device, three_view_mode=three_view_mode,
                                               flow_finest_scale=flow_finest_scale), settings)
+    device = cfg.device  # after --set
     opts = ReplayOptions(bag=bag, out=Path("."), views=views, width=width, height=height, device=device, progress=False)
     frames = FrameLoader(opts).load()
     plan = plan_windows(len(frames), views, gap, stride=gap if sliding else 1)
@@ -57,7 +58,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
     # reconstruction's working set, not the compiler's
     with PeakMemory(device) as pm_compile:
         compile_s = rec.warm_up(views)
-    dense = DenseFlowTriangulator(cfg.flow_preset, device=device, flow_finest_scale=cfg.flow_finest_scale)  # the same flow
+    dense = DenseFlowTriangulator(cfg.flow_config(), device=device)  # the same flow
     tsdf = TsdfMap(TsdfConfig())
     stages: dict[str, list[float]] = {}
     peaks, counts, new_counts, dense_ms, dense_render_ms = [], [], [], [], []

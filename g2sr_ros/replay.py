@@ -208,8 +208,7 @@ class Replay:
         self.render_cfg = RenderConfig()
         self.reconstructor = Reconstructor(opts.reconstructor) if opts.method == "g2sr" else None
         self.dense = (
-            DenseFlowTriangulator(opts.reconstructor.flow_preset, device=opts.device, flow_finest_scale=opts.reconstructor.flow_finest_scale)
-            if opts.method == "dense" else None
+            DenseFlowTriangulator(opts.reconstructor.flow_config(), device=opts.device) if opts.method == "dense" else None
         )
         self.metrics: list[DepthMetrics] = []
         self.stage_ms: dict[str, list[float]] = {}
@@ -411,7 +410,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     opts = ReplayOptions(
         bag=a.bag, out=a.out, image_topic=a.image_topic, camera_info_topic=a.camera_info_topic, pose_topic=a.pose_topic,
         gt_depth_topic=a.gt_depth_topic, views=a.views, context_gap=a.context_gap, window_stride=a.window_stride,
-        width=a.width, height=a.height, device=a.device, max_windows=a.max_windows, method=a.method,
+        width=a.width, height=a.height, device=reconstructor.device, max_windows=a.max_windows, method=a.method,
         map_every=a.map_every, write_bag=not a.no_output_bag, progress=not a.quiet,
         reconstructor=reconstructor,
         tsdf=TsdfConfig(voxel_size=a.voxel_size, sdf_trunc=4 * a.voxel_size),

@@ -79,13 +79,19 @@ def test_cli_maps_reconstruction_options(monkeypatch, bag, tmp_path):
     import g2sr_ros.replay as replay
 
     seen = {}
-    monkeypatch.setattr(replay, "run_replay", lambda opts: seen.setdefault("opts", opts) and {})
+    def run_replay(opts):
+        seen["opts"] = opts
+        return {}
+
+    monkeypatch.setattr(replay, "run_replay", run_replay)
     monkeypatch.setattr(replay, "print_table", lambda summary: None)
     main([str(bag), "--out", str(tmp_path / "o"), "--flow-finest-scale", "0", "--three-view-mode", "joint", "--detector", "grid",
           "--set", "fb_threshold_px=2", "--set", "triangulation.min_parallax_deg=1"])
     rc = seen["opts"].reconstructor
     assert (rc.flow_finest_scale, rc.three_view_mode, rc.detector) == (0, "joint", "grid")
     assert (rc.fb_threshold_px, rc.triangulation.min_parallax_deg) == (2.0, 1.0)
+    main([str(bag), "--out", str(tmp_path / "o"), "--device", "cuda", "--set", "device=cpu"])  # --set comes last
+    assert seen["opts"].device == seen["opts"].reconstructor.device == "cpu"  # one device for all of the replay
     assert main([str(bag), "--out", str(tmp_path / "o"), "--set", "nope=1"]) == 2
 
 
