@@ -8,6 +8,8 @@ import time
 import torch
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
+_CLEAR_REFS = "/proc/self/clear_refs"
+_STATUS = "/proc/self/status"
 
 
 def resident_bytes() -> int:
@@ -15,26 +17,57 @@ def resident_bytes() -> int:
         return int(f.read().split()[1]) * _PAGE
 
 
+def _status_kib(field: str) -> int:
+    with open(_STATUS) as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise OSError(f"{_STATUS} has no {field}")
+
+
+def reset_peak_resident() -> bool:
+    """Reset the kernel's resident high-water mark (VmHWM) to the current resident set (Linux >= 4.0:
+    ``5`` to /proc/self/clear_refs). -> whether it could."""
+    try:
+        with open(_CLEAR_REFS, "w") as f:
+            f.write("5")
+        _status_kib("VmHWM")
+        return True
+    except OSError:
+        return False
+
+
+def peak_resident_bytes() -> int:
+    """VmHWM: the largest resident set since the process started or since ``reset_peak_resident``."""
+    return _status_kib("VmHWM") * 1024
+
+
 class PeakMemory:
     """``with PeakMemory(device) as pm: ...`` then ``pm.peak_mb``.
 
-    CUDA: ``torch.cuda.max_memory_allocated`` above the allocation at entry. CPU: the resident set
-    is sampled every ``interval_s`` by a thread; peak minus resident at entry (allocator caches
-    make repeated steps cheaper, so warm up before measuring).
+    CUDA: ``torch.cuda.max_memory_allocated`` above the allocation at entry. CPU: the kernel's
+    resident high-water mark, reset at entry, minus the resident set at entry: exact and free, where
+    the kernel offers it (Linux). Elsewhere the resident set is sampled every ``interval_s`` by a
+    thread, which misses short peaks and, on a machine with few cores, slows the step it measures
+    (~7 % on two cores: the sampler's wake-ups preempt the compute threads). Not reentrant: the
+    high-water mark is the process's. Allocator caches make repeated steps cheaper, so warm up first.
     """
 
     def __init__(self, device: torch.device | str = "cpu", interval_s: float = 0.001):
         self.device = torch.device(device)
         self.interval_s = interval_s
         self.peak_mb = 0.0
+        self.method = "cuda" if self.device.type == "cuda" else "high-water mark"
 
     def __enter__(self) -> "PeakMemory":
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             self._base = torch.cuda.memory_allocated(self.device)
             torch.cuda.reset_peak_memory_stats(self.device)
-        else:
-            self._base = resident_bytes()
+            return self
+        self._base = resident_bytes()
+        if not reset_peak_resident():
+            self.method = "sampled"
             self._peak = self._base
             self._stop = threading.Event()
             self._thread = threading.Thread(target=self._sample, daemon=True)
@@ -50,8 +83,10 @@ class PeakMemory:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             peak = torch.cuda.max_memory_allocated(self.device)
-        else:
+        elif self.method == "sampled":
             self._stop.set()
             self._thread.join()
             peak = max(self._peak, resident_bytes())
+        else:
+            peak = peak_resident_bytes()
         self.peak_mb = max(0.0, (peak - self._base) / 2**20)
