@@ -218,6 +218,10 @@ class Reconstructor:
         return [s.select(s.opacities >= self.config.min_splat_opacity) for s in self.detector.detect(torch.stack(images))]
 
     def _triangulate_tracks(self, cams: list[Camera], ref: Splats2D, tracks: list) -> Surfels:
+        """The valid surfels of the reference splats tracked into at least one other view (the rest
+        cannot triangulate; on real pairs they are ~40 %, and the solver's set-up would pay for them)."""
+        seen = torch.stack([t.valid for t in tracks]).any(0)  # [N]
+        ref, tracks = ref.select(seen), [t.select(seen) for t in tracks]
         n = len(ref)
         eye = torch.eye(2, dtype=ref.covs.dtype, device=ref.covs.device).expand(n, 2, 2)
         means2d = torch.stack([ref.means] + [t.splats.means for t in tracks])  # [K, N, 2]

@@ -33,6 +33,10 @@ class TrackResult:
     affines: Tensor  # [N, 2, 2] A: reference offsets -> other-view offsets
     valid: Tensor  # [N] bool
 
+    def select(self, mask: Tensor) -> "TrackResult":
+        """The tracks where mask [N] (bool or indices) selects."""
+        return TrackResult(self.splats.select(mask), self.affines[mask], self.valid[mask])
+
 
 def _check_flow(flow: Tensor, name: str) -> None:
     if flow.ndim != 3 or flow.shape[-1] != 2:

@@ -90,6 +90,59 @@ def test_zero_baseline_gives_no_surfels_and_no_error(frames, reconstructor):
     assert len(out.surfels) == 0
 
 
+
+def test_only_tracked_splats_are_triangulated_with_the_same_surfels(frames, reconstructor, monkeypatch):
+    """Splats tracked into no other view are left out of the solve; the surfels are those of solving all."""
+    import g2sr_core.pipeline as pipeline
+
+    f0, f1 = frames[0], frames[GAP]
+    imgs, cams = [f0.rgb, f1.rgb], [_camera(f0), _camera(f1)]
+    solved, full = [], []
+    real = pipeline.triangulate_surfels
+
+    def spy(cameras, means2d, covs2d, affines, valid, colors, opacities, config):
+        solved.append(valid)
+        return real(cameras, means2d, covs2d, affines, valid, colors, opacities, config)
+
+    monkeypatch.setattr(pipeline, "triangulate_surfels", spy)
+    out = reconstructor.reconstruct(imgs, cams)
+    assert solved[0][1].all() and 0 < solved[0].shape[1]  # every splat solved has its tracked view
+    # the same window with nothing left out: wrap the tracker so that every splat looks tracked...
+    real_track = pipeline.track_splats
+
+    def track_all(*args, **kwargs):
+        t = real_track(*args, **kwargs)
+        full.append(t.valid.clone())
+        t.valid[:] = True  # ...except that the solver is told which views are really valid below
+        return t
+
+    monkeypatch.setattr(pipeline, "track_splats", track_all)
+    monkeypatch.setattr(pipeline, "triangulate_surfels",
+                        lambda c, m, S, A, v, col, op, cfg: real(c, m, S, A, torch.stack([v[0], full[0]]), col, op, cfg))
+    everything = reconstructor.reconstruct(imgs, cams)
+    assert (~full[0]).any()  # some splats were untracked, so the first call did leave some out
+    assert len(out.surfels) == len(everything.surfels) > 0
+    # equal up to float32 rounding (eager transcendental functions differ in the last bit between
+    # vectorised and tail elements, and the splats sit at other positions of the batch)
+    torch.testing.assert_close(out.surfels.means, everything.surfels.means, rtol=0, atol=1e-6)
+    torch.testing.assert_close(out.surfels.scales, everything.surfels.scales, rtol=1e-5, atol=1e-7)
+
+
+def test_a_window_where_nothing_tracks_gives_no_surfels_and_no_error(frames, reconstructor, monkeypatch):
+    import g2sr_core.pipeline as pipeline
+
+    real_track = pipeline.track_splats
+
+    def track_none(*args, **kwargs):
+        t = real_track(*args, **kwargs)
+        t.valid[:] = False
+        return t
+
+    monkeypatch.setattr(pipeline, "track_splats", track_none)
+    f0, f1 = frames[0], frames[GAP]
+    out = reconstructor.reconstruct([f0.rgb, f1.rgb], [_camera(f0), _camera(f1)])
+    assert len(out.surfels) == 0 and out.num_tracked == 0
+
 @pytest.mark.parametrize(
     "changes, match",
     [
