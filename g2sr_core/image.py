@@ -63,13 +63,15 @@ def to_rgb_float(image: np.ndarray | Tensor, device=None) -> Tensor:
         raise ValueError(f"to_rgb_float: empty image of shape {tuple(image.shape)}")
 
     t = t.to(device=device if device is not None else t.device)
+    # channel-first in the float conversion itself: a later .contiguous() of the permuted float image
+    # would be a second, strided pass (3x slower for a camera image)
+    t = t.to(torch.float32, memory_format=torch.contiguous_format)
     if full is None:
-        t = t.to(torch.float32)
         if not torch.isfinite(t).all():
             raise ValueError("to_rgb_float: image contains NaN or inf")
         t = t.clamp(0.0, 1.0)
     else:
-        t = t.to(torch.float32) / full
+        t = t.div_(full)  # an integer image: the float conversion was a copy, so in place is safe
     if t.shape[0] == 4:
         t = t[:3]
     elif t.shape[0] == 1:
