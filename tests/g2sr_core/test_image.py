@@ -161,3 +161,20 @@ def test_resize_and_crop_nearest_keeps_depth_values_unblended():
     finite = out[np.isfinite(out)]
     assert out.shape == (40, 40) and (cam2.width, cam2.height) == (40, 40)
     assert set(np.unique(finite).tolist()) <= {2.0, 4.0}
+
+
+@pytest.mark.parametrize("kind", ["uint8 array", "uint8 tensor", "float tensor, channel-first"])
+def test_to_rgb_float_leaves_its_input_alone(kind):
+    rng = np.random.default_rng(0)
+    if kind == "float tensor, channel-first":
+        image = torch.from_numpy(rng.random((3, 8, 10), dtype=np.float32))
+    else:
+        image = rng.integers(0, 256, (8, 10, 3), dtype=np.uint8)
+        image = torch.from_numpy(image) if kind == "uint8 tensor" else image
+    before = image.copy() if isinstance(image, np.ndarray) else image.clone()
+    out = to_rgb_float(image)
+    assert out.shape == (3, 8, 10) and out.is_contiguous()
+    if isinstance(image, np.ndarray):
+        np.testing.assert_array_equal(image, before)
+    else:
+        assert torch.equal(image, before)
