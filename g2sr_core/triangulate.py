@@ -128,6 +128,17 @@ def _normalize(v: Tensor) -> Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(_tiny(v))
 
 
+def _finite(t: Tensor, trailing: int = 1) -> Tensor:
+    """isfinite of every entry of the last ``trailing`` (small) dims: [..., *small] -> [...]. One AND per
+    component: compiled with dynamic shapes, ``.all(-1)`` over a tiny trailing dim becomes a masked
+    vector loop per splat (alone 15x slower; ``finish_problem`` 2.16 -> 1.82 ms on a demo window)."""
+    flat = t.reshape(t.shape[: t.ndim - trailing] + (math.prod(t.shape[t.ndim - trailing:]),)) if trailing != 1 else t
+    out = torch.isfinite(flat[..., 0])
+    for i in range(1, flat.shape[-1]):
+        out = out & torch.isfinite(flat[..., i])
+    return out
+
+
 def _first(mask: Tensor) -> Tensor:
     """One-hot of the first True along dim 0: mask [K, N] bool -> [K, N] bool (no True: all False)."""
     seen = torch.zeros_like(mask[0])
@@ -183,7 +194,7 @@ def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> tuple[T
     solvable = ok & (det.abs() > torch.finfo(H.dtype).eps ** 2 * scale ** 3)
     inv_det = 1.0 / torch.where(solvable, det, torch.ones_like(det))
     p = torch.stack([(adj[i][0] * g[:, 0] + adj[i][1] * g[:, 1] + adj[i][2] * g[:, 2]) * inv_det for i in range(3)], -1)
-    good = solvable & torch.isfinite(p).all(-1)
+    good = solvable & _finite(p)
     return torch.where(good[:, None], p, torch.zeros_like(p)), good
 
 
@@ -257,7 +268,7 @@ def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tens
     R = torch.stack([tu, tv, n], -1)
     lam1 = lam1.clamp_min(_tiny(lam1))
     log_s = 0.5 * torch.log(torch.stack([lam1, lam2.clamp_min(1e-12 * lam1)], -1))
-    ok = ok & torch.isfinite(log_s).all(-1)
+    ok = ok & _finite(log_s)
     return R, torch.where(ok[:, None], log_s, torch.zeros_like(log_s)), ok
 
 
@@ -294,13 +305,13 @@ def setup_problem(means2d: Tensor, covs2d: Tensor, affines: Tensor, valid: Tenso
     S = covs2d.to(_F64)
     A = affines.to(_F64)
     vis = valid
-    finite = torch.isfinite(m).all(-1) & torch.isfinite(S).flatten(2).all(-1) & torch.isfinite(A).flatten(2).all(-1)
+    finite = _finite(m) & _finite(S, 2) & _finite(A, 2)
     S = 0.5 * (S + S.transpose(-1, -2))
     s00, s11, detS = S[..., 0, 0], S[..., 1, 1], _det2(S)
     pd = (s00 > 0) & (s11 > 0) & (detS > min_cov_det_ratio * (0.5 * (s00 + s11)) ** 2)
     affine_ok = _det2(A).abs() > 1e-12
     ok = ~(vis & ~(finite & pd & affine_ok)).any(0)
-    ok = ok & torch.isfinite(colors).all(-1) & torch.isfinite(opacities)
+    ok = ok & _finite(colors) & torch.isfinite(opacities)
     vis = vis & ok
     # sanitise unused views so no NaN can leak into the batch
     m = torch.where(vis[..., None], m, torch.zeros_like(m)).to(dt)
@@ -420,8 +431,8 @@ def finish_problem(ok: Tensor, vis: Tensor, obs: Tensor, S3: Tensor, ref: Tensor
         & (scales.amax(-1) <= max_stretch * fronto)
         & ~(vis & ~(z > min_depth)).any(0)
         & _parallax_ok(vis, point_rays, cos_par)
-        & torch.isfinite(mu).all(-1)
-        & torch.isfinite(log_s).all(-1)
+        & _finite(mu)
+        & _finite(log_s)
         & torch.isfinite(objective)
     )
     v1 = valid[:, None]
