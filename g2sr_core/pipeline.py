@@ -218,10 +218,6 @@ class Reconstructor:
         return [s.select(s.opacities >= self.config.min_splat_opacity) for s in self.detector.detect(torch.stack(images))]
 
     def _triangulate_tracks(self, cams: list[Camera], ref: Splats2D, tracks: list) -> Surfels:
-        """The valid surfels of the reference splats tracked into at least one other view (the rest
-        cannot triangulate; on real pairs they are ~40 %, and the solver's set-up would pay for them)."""
-        seen = torch.stack([t.valid for t in tracks]).any(0)  # [N]
-        ref, tracks = ref.select(seen), [t.select(seen) for t in tracks]
         n = len(ref)
         eye = torch.eye(2, dtype=ref.covs.dtype, device=ref.covs.device).expand(n, 2, 2)
         means2d = torch.stack([ref.means] + [t.splats.means for t in tracks])  # [K, N, 2]
@@ -265,9 +261,13 @@ class Reconstructor:
                 with timer("track"):
                     tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px,
                                            border_margin_px=self.config.border_margin_px) for k in others]
-                    trk = int(torch.stack([t.valid for t in tracks]).any(0).sum())
+                    seen = torch.stack([t.valid for t in tracks]).any(0)  # [N] tracked into some other view
+                    trk = int(seen.sum())
                 with timer("triangulate"):
-                    surfels = self._triangulate_tracks([cams[ref_i]] + [cams[k] for k in others], ref, tracks).only_valid()
+                    # only the tracked splats: the rest cannot triangulate (on the 7-Scenes pairs ~45 % of
+                    # the detections), and the solver's set-up would pay for them
+                    surfels = self._triangulate_tracks([cams[ref_i]] + [cams[k] for k in others], ref.select(seen),
+                                                       [t.select(seen) for t in tracks]).only_valid()
                 parts[p] = surfels
                 new_parts.append(surfels)
                 n_det, n_trk = n_det + len(ref), n_trk + trk
