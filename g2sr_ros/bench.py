@@ -6,8 +6,9 @@ Compiles the kernels first (``Reconstructor.warm_up``, as the node does; its tim
 are reported apart), then runs windows of a bag (the generated demo bag by default) after a
 warm-up and prints medians:
 RPS of the whole step, per-stage ms (detector, flow fwd+bwd, tracking, triangulation, rendering,
-TSDF), peak memory (CUDA: peak allocated; CPU: peak resident growth), weights size, splats per
-window — and, in the same run, the dense per-pixel flow-triangulation baseline.
+TSDF), peak memory (CUDA: peak allocated; CPU: peak resident growth, from the kernel's high-water
+mark where it has one), weights size, splats per window — and, in the same run, the dense per-pixel
+flow-triangulation baseline.
 """
 from __future__ import annotations
 
@@ -111,6 +112,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         "rps": 1e3 / total,
         "per_stage_ms": {k: _median(v) for k, v in stages.items()},
         "peak_mem_mb": max(peaks),
+        "peak_mem_method": pm.method,  # "cuda", "high-water mark" (exact) or "sampled" (1 ms thread: misses short peaks)
         "peak_mem_mb_warm_median": _median(peaks[warmup:]),
         "compile_s": compile_s,
         "compile_peak_mem_mb": pm_compile.peak_mb,
@@ -134,6 +136,7 @@ def print_report(r: dict, out=None) -> None:
     rows = [
         ("RPS (detect-track-triangulate)", f"{r['rps']:.2f}"),
         ("peak memory [MB] (cold / warm median)", f"{r['peak_mem_mb']:.1f} / {r['peak_mem_mb_warm_median']:.1f}"),
+        ("peak memory measured by", r["peak_mem_method"]),
         ("kernel compilation first [s / MB]", f"{r['compile_s']:.1f} / {r['compile_peak_mem_mb']:.0f}"),
         ("weights [MB]", f"{r['weights_mb']:.2f}"),
         ("surfels per window", f"{r['splats_per_window']:.0f}"),

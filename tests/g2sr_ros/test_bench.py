@@ -15,6 +15,7 @@ def test_bench_reports_every_stage_and_the_baseline(tmp_path, capsys):
     assert r["splats_per_window"] > 100 and r["weights_mb"] > 0
     assert r["compile_s"] == 0.0  # tests/conftest.py turns compiling off: nothing to warm up
     assert r["dense_baseline"]["rps"] > 0
+    assert r["peak_mem_method"] in ("high-water mark", "sampled") and r["peak_mem_mb"] >= 0
     printed = capsys.readouterr().out
     assert "RPS (detect-track-triangulate)" in printed and "dense baseline RPS" in printed
 
