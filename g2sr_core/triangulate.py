@@ -132,7 +132,7 @@ def _finite(t: Tensor, trailing: int = 1) -> Tensor:
     """isfinite of every entry of the last ``trailing`` (small) dims: [..., *small] -> [...]. One AND per
     component: compiled with dynamic shapes, ``.all(-1)`` over a tiny trailing dim becomes a masked
     vector loop per splat (alone 15x slower; ``finish_problem`` 2.16 -> 1.82 ms on a demo window)."""
-    flat = t.reshape(t.shape[: t.ndim - trailing] + (math.prod(t.shape[t.ndim - trailing:]),)) if trailing != 1 else t
+    flat = t.flatten(t.ndim - trailing)
     out = torch.isfinite(flat[..., 0])
     for i in range(1, flat.shape[-1]):
         out = out & torch.isfinite(flat[..., i])
