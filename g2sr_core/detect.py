@@ -12,6 +12,7 @@ block, which is what ``g2sr_core.raster2d`` expects.
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,6 +156,7 @@ class SplatDetectorNet(nn.Module):
             self.head[-1].weight.mul_(0.01)
             self.head[-1].bias.zero_()
         self.kernels = Kernels(False)  # the inference decoder's compilation (LearnedDetector configures it)
+        self.frozen_folds: list[tuple[Tensor, Tensor, Tensor, Tensor]] | None = None  # see freeze_for_inference
 
     def _grid_prior(self) -> Tensor:
         T, gx, gy, s = self.splats_per_block, self.gx, self.gy, float(self.block_size)
@@ -193,6 +195,19 @@ class SplatDetectorNet(nn.Module):
         c = Wo @ (Wv @ b + bv) + attn.out_proj.bias  # softmax weights sum to 1
         return A, a, G, c
 
+    def freeze_for_inference(self, bf16: bool = False) -> None:
+        """Fix the weights of an inference-only copy: the attention folds are computed once here rather
+        than in every forward pass, and with ``bf16`` (bfloat16 autocast on CPU) the convolutions' and
+        linear layers' weights are stored in bfloat16, which autocast would otherwise cast on every call
+        (the same values: a cast rounds the same way). The network must not be trained afterwards."""
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            self.frozen_folds = [self._fold_step(step) for step in self.steps]
+        if bf16:
+            for m in self.modules():
+                if isinstance(m, (nn.Conv2d, nn.Linear)):
+                    m.to(torch.bfloat16)
+        self.requires_grad_(False)
+
     def _decode_fast(self, feat: Tensor) -> Tensor:
         """Inference decoder with the same numerics as the module path, as plain batched ops.
 
@@ -211,7 +226,7 @@ class SplatDetectorNet(nn.Module):
             h = F.layer_norm(feat + self.iter_embed[t], (D,), mt[0].weight, mt[0].bias, mt[0].eps)
             new = mt[3](F.gelu(mt[1](h)))  # [M, D]
             X.append(F.layer_norm(new, (D,), None, None, step.norm_kv.eps))
-            A, a, G, c = self._fold_step(step)
+            A, a, G, c = self._fold_step(step) if self.frozen_folds is None else self.frozen_folds[t]
             if t == 0:  # one token: softmax weight 1 in every head
                 att = torch.addmm(c, X[0], G.view(D, H, D).sum(1).T)
             else:
@@ -322,9 +337,12 @@ class LearnedDetector:
         self.device = torch.device(device)
         self.half = half_on_cuda and self.device.type == "cuda"
         self.bf16 = bf16_on_cpu and self.device.type == "cpu" and cpu_has_native_bf16()
-        net = net.to(self.device).eval()
+        net = copy.deepcopy(net).to(self.device).eval()  # its own copy: its weights get frozen below
+        if self.half:
+            net = net.half()
+        net.freeze_for_inference(bf16=self.bf16)
         net.kernels = Kernels(compile_decoder)
-        self.net = net.half() if self.half else net
+        self.net = net
         self.block_size = net.block_size
         self.splats_per_block = net.splats_per_block
 

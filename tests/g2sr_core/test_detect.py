@@ -256,3 +256,25 @@ def test_bf16_detections_are_close_to_float32(monkeypatch):
     sig = lambda c: c.diagonal(dim1=-2, dim2=-1).sqrt()  # noqa: E731
     assert ((sig(got.covs) - sig(ref.covs)).abs() / sig(ref.covs)).median() < 0.02
     assert (got.colors - ref.colors).abs().median() < 0.01 and (got.opacities - ref.opacities).abs().median() < 0.01
+
+
+@pytest.mark.parametrize("bf16", [False, pytest.param(True, marks=pytest.mark.skipif(not _cpu_runs_bf16(), reason="no bf16 convolutions"))])
+def test_inference_copy_is_frozen_once_with_the_same_output_and_the_network_untouched(bf16, monkeypatch):
+    import g2sr_core.detect as D
+
+    monkeypatch.setattr(D, "cpu_has_native_bf16", lambda: True)
+    net = load_detector_net(default_weights_path(8, 4)).eval()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    img = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(6))
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        expected = net(img)  # the folds computed inside the forward pass, weights cast by autocast
+    det = LearnedDetector(net, compile_decoder=False, bf16_on_cpu=bf16)
+    assert det.bf16 == bf16 and det.net is not net and det.net.frozen_folds is not None
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        got = det.net(img)
+    assert torch.equal(got, expected)  # folded and cast once: the same values
+    if bf16:
+        assert det.net.encoder[0].weight.dtype == torch.bfloat16
+    # the caller's network is not frozen, cast or changed
+    assert net.frozen_folds is None and all(p.dtype == torch.float32 for p in net.parameters())
+    assert all(torch.equal(v, before[k]) for k, v in net.state_dict().items())
