@@ -16,7 +16,7 @@ from g2sr_core.flow import FlowConfig, build_flow, flows_forward_backward
 from g2sr_core.image import fit_to_multiple, to_rgb_float
 from g2sr_core.track import BORDER_MARGIN_PX, track_splats
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
-from g2sr_core.types import Camera, Splats2D, Surfels
+from g2sr_core.types import Camera, Splats2D, Surfels, as_index
 
 THREE_VIEW_MODES = ("joint", "pairs")
 
@@ -261,8 +261,8 @@ class Reconstructor:
                 with timer("track"):
                     tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px,
                                            border_margin_px=self.config.border_margin_px) for k in others]
-                    seen = torch.stack([t.valid for t in tracks]).any(0)  # [N] tracked into some other view
-                    trk = int(seen.sum())
+                    seen = as_index(torch.stack([t.valid for t in tracks]).any(0))  # splats tracked into some other view
+                    trk = seen.numel()
                 with timer("triangulate"):
                     # only the tracked splats: the rest cannot triangulate (on the 7-Scenes pairs ~45 % of
                     # the detections), and the solver's set-up would pay for them

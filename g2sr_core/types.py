@@ -73,6 +73,16 @@ class Camera:
         return Camera(K, self.T_world_cam, width, height)
 
 
+def as_index(mask: Tensor) -> Tensor:
+    """A selection as indices: bool [N] -> the indices where True (searched once, where indexing each
+    field with the mask would search it per field); integer indices pass through."""
+    if mask.dtype != torch.bool:
+        return mask
+    if mask.ndim != 1:
+        raise ValueError(f"a selection mask must be [N], got shape {tuple(mask.shape)}")
+    return mask.nonzero()[:, 0]
+
+
 @dataclass
 class Splats2D:
     """2D Gaussian splats in one image."""
@@ -89,7 +99,9 @@ class Splats2D:
         return _move(self, device, dtype)
 
     def select(self, mask: Tensor) -> "Splats2D":
-        return Splats2D(self.means[mask], self.covs[mask], self.colors[mask], self.opacities[mask])
+        """The splats where mask [N] (bool or indices) selects."""
+        idx = as_index(mask)
+        return Splats2D(self.means[idx], self.covs[idx], self.colors[idx], self.opacities[idx])
 
 
 @dataclass
@@ -115,14 +127,16 @@ class Surfels:
         return _move(self, device, dtype)
 
     def select(self, mask: Tensor) -> "Surfels":
+        """The surfels where mask [N] (bool or indices) selects."""
+        idx = as_index(mask)
         return Surfels(
-            self.means[mask],
-            self.quats[mask],
-            self.scales[mask],
-            self.colors[mask],
-            self.opacities[mask],
-            None if self.valid is None else self.valid[mask],
-            None if self.residual is None else self.residual[mask],
+            self.means[idx],
+            self.quats[idx],
+            self.scales[idx],
+            self.colors[idx],
+            self.opacities[idx],
+            None if self.valid is None else self.valid[idx],
+            None if self.residual is None else self.residual[idx],
         )
 
     def only_valid(self) -> "Surfels":

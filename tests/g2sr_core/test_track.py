@@ -319,3 +319,19 @@ def test_curved_flow_matches_explicit_sigma_point_least_squares():
     torch.testing.assert_close(res.affines.double(), A, atol=2e-5, rtol=1e-5)
     torch.testing.assert_close(res.splats.means.double(), Wp[:, 0], atol=1e-4, rtol=0)
     torch.testing.assert_close(res.splats.covs.double(), A @ S @ A.transpose(1, 2), atol=1e-4, rtol=1e-5)
+
+
+def test_track_result_select_by_mask_or_indices():
+    from g2sr_core.track import TrackResult
+
+    n = 6
+    splats = Splats2D(torch.arange(2 * n, dtype=torch.float32).view(n, 2), torch.eye(2).expand(n, 2, 2) * 4.0,
+                      torch.rand(n, 3), torch.rand(n))
+    tracks = TrackResult(splats, torch.arange(4 * n, dtype=torch.float32).view(n, 2, 2), torch.tensor([1, 0, 1, 1, 0, 0], dtype=torch.bool))
+    mask = torch.tensor([0, 1, 1, 0, 0, 1], dtype=torch.bool)
+    by_mask, by_index = tracks.select(mask), tracks.select(torch.tensor([1, 2, 5]))
+    for got in (by_mask, by_index):
+        assert torch.equal(got.splats.means, splats.means[[1, 2, 5]]) and torch.equal(got.affines, tracks.affines[[1, 2, 5]])
+        assert got.valid.tolist() == [False, True, False]
+    with pytest.raises(ValueError, match=r"\[N\]"):
+        tracks.select(torch.ones(n, 1, dtype=torch.bool))
