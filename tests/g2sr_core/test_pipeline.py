@@ -238,6 +238,7 @@ def test_warm_up_runs_every_kernel_and_is_skipped_when_nothing_compiles(reconstr
     assert reconstructor.warm_up(3) > 0.0
     assert set(LK.Kernels._compiled) == {
         "g2sr_core.detect._decode_tokens",
+        "g2sr_core.detect.decode_splats",
         "g2sr_core.triangulate.setup_problem",
         "g2sr_core.lm_kernels.normal_equations",
         "g2sr_core.lm_kernels.lm_iteration",
