@@ -136,7 +136,7 @@ def photometric_residual(image0: Tensor, image1: Tensor, flow: Tensor, sigma: fl
     """
     if image0.device.type == "cpu" and flow.device.type == "cpu":
         rho = _photometric_residual_np(_grey_np(image0), _grey_np(image1), flow.detach().to(torch.float32).numpy(), sigma)
-        return torch.from_numpy(rho).to(flow.dtype)
+        return torch.from_numpy(rho.copy()).to(flow.dtype)  # rho is a scratch buffer
     g0, g1 = _grey(image0), _grey(image1)
     w1 = warp_backward(g1[None], flow)[0]
     e = w1 - g0
@@ -160,32 +160,50 @@ def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     return g
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch(h: int, w: int) -> list[np.ndarray]:
+    """Six float32 [H, W] work buffers of the calling thread, kept between calls. Fresh ones per call
+    cost little in one thread but, with both flow directions checked at once, the two threads' page
+    faults on new arrays serialise: 15.6 -> 11.6 ms for two concurrent checks (README)."""
+    bufs = getattr(_SCRATCH, "bufs", None)
+    if bufs is None or bufs[0].shape != (h, w):
+        bufs = _SCRATCH.bufs = [np.empty((h, w), np.float32) for _ in range(6)]
+    return bufs
+
+
 def _photometric_residual_np(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, sigma: float) -> np.ndarray:
     """photometric_residual on grey float32 numpy images [H, W] and flow [H, W, 2] (CPU, OpenCV).
 
-    Same maths; the warp is cv2.remap (bilinear, replicated borders, 1/32 px interpolation grid)."""
+    Same maths; the warp is cv2.remap (bilinear, replicated borders, 1/32 px interpolation grid).
+    The result is one of the calling thread's scratch buffers: valid until its next call."""
     h, w = g0.shape
     u, v = _pixel_grid(h, w)
-    mx, my = u + flow[..., 0], v + flow[..., 1]
+    tmp, den, w1, e, mean0, mean1 = _scratch(h, w)
+    mx, my = np.add(u, flow[..., 0], out=tmp), np.add(v, flow[..., 1], out=den)  # both free after the warp
     bad = ~(np.isfinite(mx) & np.isfinite(my))
     if bad.any():  # as warp_backward: a non-finite target samples the image centre
         mx[bad], my[bad] = 0.5 * (w - 1), 0.5 * (h - 1)
-    w1 = cv2.remap(g1, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    e = w1 - g0
+    cv2.remap(g1, mx, my, cv2.INTER_LINEAR, dst=w1, borderMode=cv2.BORDER_REPLICATE)
+    np.subtract(w1, g0, out=e)
     r = max(1, int(3.0 * sigma))
-    blur = lambda m: cv2.GaussianBlur(m, (2 * r + 1, 2 * r + 1), sigma, borderType=cv2.BORDER_REPLICATE)  # noqa: E731
 
-    def var(x: np.ndarray, mean: np.ndarray) -> np.ndarray:
-        out = blur(x * x)
-        out -= mean * mean
+    def blur(src: np.ndarray, dst: np.ndarray) -> None:
+        cv2.GaussianBlur(src, (2 * r + 1, 2 * r + 1), sigma, dst=dst, borderType=cv2.BORDER_REPLICATE)
+
+    def var(x: np.ndarray, mean: np.ndarray, out: np.ndarray) -> np.ndarray:  # out may be x
+        blur(np.multiply(x, x, out=tmp), out)
+        out -= np.multiply(mean, mean, out=tmp)
         return np.maximum(out, 0.0, out=out)
 
-    mean0, mean1 = blur(g0), blur(w1)
-    den = var(g0, mean0)
-    den += var(w1, mean1)
+    blur(g0, mean0)
+    blur(w1, mean1)
+    var(g0, mean0, den)
+    den += var(w1, mean1, w1)  # the warped image is not needed after its variance
     den += np.float32(_PHOTOMETRIC_VAR_FLOOR)
     mean1 -= mean0  # the blur is linear: mean(e) = mean(w1) - mean(g0), one blur fewer
-    num = var(e, mean1)
+    num = var(e, mean1, e)
     num /= den
     return num
 

@@ -229,6 +229,29 @@ def test_photometric_residual_cpu_path_matches_torch_maths():
     assert (rho - expected).abs().max() < 0.02 and (rho - expected).abs().mean() < 2e-3
 
 
+def test_photometric_residual_scratch_buffers_do_not_leak_between_calls_threads_or_sizes():
+    """The CPU path reuses per-thread work buffers: a returned residual must survive later calls, two
+    threads checking at once must get what one thread alone gets, and a new image size must not reuse
+    the old buffers."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pairs = [_shifted_pair(1.0, 0.5, seed=s) for s in (3, 4)]
+    flows = [torch.full((120, 160, 2), 0.75) for _ in pairs]
+    flows[1][40:60, 50:80] = float("nan")
+    alone = [photometric_residual(a, b, f, 5.0) for (a, b), f in zip(pairs, flows)]
+    assert not torch.equal(alone[0], alone[1])
+    first = alone[0].clone()
+    photometric_residual(*pairs[1], flows[1], 5.0)
+    assert torch.equal(alone[0], first)  # not a view of the buffer the next call overwrote
+    with ThreadPoolExecutor(2) as pool:
+        for _ in range(3):
+            both = list(pool.map(lambda i: photometric_residual(*pairs[i], flows[i], 5.0), [0, 1]))
+            assert all(torch.equal(x, y) for x, y in zip(both, alone))
+    small = photometric_residual(pairs[0][0][:, :64, :96], pairs[0][1][:, :64, :96], flows[0][:64, :96].contiguous(), 5.0)
+    assert small.shape == (64, 96) and torch.isfinite(small).all()
+    assert torch.equal(photometric_residual(*pairs[0], flows[0], 5.0), alone[0])
+
+
 def test_grey_cpu_path_matches_torch_including_nan_and_out_of_range():
     from g2sr_core.flow import _grey, _grey_np
 
