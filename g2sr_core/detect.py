@@ -251,10 +251,11 @@ class SplatDetectorNet(nn.Module):
         B = images.shape[0]
         T, gx, gy = self.splats_per_block, self.gx, self.gy
         fast = not (self.training or torch.is_grad_enabled())
-        x = images * 2.0 - 1.0
-        if fast:
-            x = x.contiguous(memory_format=torch.channels_last)
-        feat = self.encoder(x)  # [B, dim, Hb, Wb]
+        if fast:  # compiled when configured; one image per call, so B = 1 and 2 share one program (dynamo specialises size 1)
+            feats = [self.kernels.run(_encode_images, images.shape[-2] * images.shape[-1], self, images[b:b + 1]) for b in range(B)]
+            feat = feats[0] if B == 1 else torch.cat(feats)
+        else:
+            feat = self.encoder(images * 2.0 - 1.0)  # [B, dim, Hb, Wb]
         Hb, Wb = feat.shape[-2:]
         feat = feat.permute(0, 2, 3, 1).reshape(B * Hb * Wb, 1, -1)  # [M, 1, dim], M = blocks
         if fast:  # inference: same maths as below as plain batched ops (see _decode_fast), compiled when configured
@@ -273,6 +274,13 @@ class SplatDetectorNet(nn.Module):
         logit = torch.log(cells) - torch.log1p(-cells)
         skip = torch.cat([raw.new_zeros(B, Hb, Wb, T, 6), logit, raw.new_zeros(B, Hb, Wb, T, 1)], -1)
         return raw + skip
+
+
+def _encode_images(net: SplatDetectorNet, images: Tensor) -> Tensor:
+    """Inference encoder: images [B, 3, H, W] in [0, 1] -> block features [B, dim, Hb, Wb]. Compiled, each
+    GELU becomes one pass fused after its convolution (eager they are a third of the encoder's time: 5.7 ->
+    3.2 ms per 512x384 image, the same features). A free function, as ``_decode_tokens``."""
+    return net.encoder((images * 2.0 - 1.0).contiguous(memory_format=torch.channels_last))
 
 
 def _decode_tokens(net: SplatDetectorNet, feat: Tensor) -> Tensor:

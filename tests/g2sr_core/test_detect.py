@@ -205,21 +205,26 @@ def test_fast_inference_path_equals_module_path(s, T, shipped):
     det.means.add_(0.0)
 
 
-def test_compiled_decoder_matches_eager(monkeypatch):
+def test_compiled_encoder_and_decoder_match_eager(monkeypatch):
     import g2sr_core.compiled as CK
 
     monkeypatch.setenv(CK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
     monkeypatch.setattr(CK.Kernels, "_compiled", {})
     monkeypatch.setattr(CK.Kernels, "_failed", None)
     net = load_detector_net(default_weights_path(8, 4))
-    img = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(4))
-    eager = LearnedDetector(net, compile_decoder=False, bf16_on_cpu=False).detect(img)[0]
-    compiled = LearnedDetector(net, compile_decoder=True, bf16_on_cpu=False).detect(img)[0]
+    imgs = torch.rand(2, 3, 96, 128, generator=torch.Generator().manual_seed(4))
+    eager = LearnedDetector(net, compile_decoder=False, bf16_on_cpu=False).detect(imgs)
+    det = LearnedDetector(net, compile_decoder=True, bf16_on_cpu=False)
+    compiled = det.detect(imgs)  # the encoder runs image by image: a batch of 2 is the batch of each alone
     assert CK.Kernels._failed is None, CK.Kernels._failed
-    assert "g2sr_core.detect._decode_tokens" in CK.Kernels._compiled
-    for a, b in ((eager.means, compiled.means), (eager.covs, compiled.covs), (eager.colors, compiled.colors),
-                 (eager.opacities, compiled.opacities)):
-        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    assert {"g2sr_core.detect._encode_images", "g2sr_core.detect._decode_tokens"} <= set(CK.Kernels._compiled)
+    for b in range(2):
+        alone = det.detect(imgs[b:b + 1])[0]
+        for a, c, d in ((eager[b].means, compiled[b].means, alone.means), (eager[b].covs, compiled[b].covs, alone.covs),
+                        (eager[b].colors, compiled[b].colors, alone.colors),
+                        (eager[b].opacities, compiled[b].opacities, alone.opacities)):
+            torch.testing.assert_close(a, c, atol=1e-4, rtol=1e-4)
+            assert torch.equal(c, d)
 
 
 def test_bf16_on_cpu_only_where_native(monkeypatch):

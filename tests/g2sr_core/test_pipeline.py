@@ -237,6 +237,7 @@ def test_warm_up_runs_every_kernel_and_is_skipped_when_nothing_compiles(reconstr
     monkeypatch.setattr(LK.torch, "compile", lambda fn, **kwargs: fn)  # stands in for the (slow) real compiler
     assert reconstructor.warm_up(3) > 0.0
     assert set(LK.Kernels._compiled) == {
+        "g2sr_core.detect._encode_images",
         "g2sr_core.detect._decode_tokens",
         "g2sr_core.detect.decode_splats",
         "g2sr_core.triangulate.setup_problem",
