@@ -361,8 +361,11 @@ class LearnedDetector:
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             raw = self.net(x)
         # decoded outside inference mode: the returned splats are ordinary tensors (in-place safe); one
-        # fused kernel when compiling (eager it is ~20 passes over the splats: 1.9 -> 0.7 ms per image)
-        return _split(*self.net.kernels.run(decode_splats, raw.shape[0] * raw.shape[1] * raw.shape[2], raw, self.block_size))
+        # fused kernel when compiling (eager it is ~20 passes over the splats: 1.9 -> 0.7 ms per image),
+        # image by image as the encoder: a batch of 1 would compile again (3-view pairs in sliding windows
+        # detect in 2 references, then in 1: a 0.65 s stall in the second window)
+        n = raw.shape[1] * raw.shape[2]
+        return [s for b in range(raw.shape[0]) for s in _split(*self.net.kernels.run(decode_splats, n, raw[b:b + 1], self.block_size))]
 
 
 class GridDetector:

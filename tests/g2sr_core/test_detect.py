@@ -227,6 +227,28 @@ def test_compiled_encoder_and_decoder_match_eager(monkeypatch):
             assert torch.equal(c, d)
 
 
+def test_compiled_detector_kernels_see_one_image_per_call(monkeypatch):
+    """Batches of 1 and 2 images (3-view pairs: both references, then in sliding windows only the new
+    one) must share the compiled programs: dynamo specialises a size-1 dim, so the kernels whose batch
+    dim is the image get one image at a time."""
+    import g2sr_core.compiled as CK
+
+    seen: dict[str, set] = {}
+    run = CK.Kernels.run
+
+    def spy(self, fn, n, *args):
+        if fn.__name__ in ("_encode_images", "decode_splats"):
+            seen.setdefault(fn.__name__, set()).add(args[1].shape[0] if fn.__name__ == "_encode_images" else args[0].shape[0])
+        return run(self, fn, n, *args)
+
+    monkeypatch.setattr(CK.Kernels, "run", spy)
+    det = LearnedDetector(load_detector_net(default_weights_path(8, 4)))
+    imgs = torch.rand(2, 3, 48, 64, generator=torch.Generator().manual_seed(1))
+    both, first = det.detect(imgs), det.detect(imgs[:1])
+    assert seen == {"_encode_images": {1}, "decode_splats": {1}}
+    assert len(both) == 2 and torch.equal(both[0].means, first[0].means) and not torch.equal(both[0].means, both[1].means)
+
+
 def test_bf16_on_cpu_only_where_native(monkeypatch):
     import g2sr_core.detect as D
 
