@@ -278,8 +278,8 @@ class SplatDetectorNet(nn.Module):
 
 def _encode_images(net: SplatDetectorNet, images: Tensor) -> Tensor:
     """Inference encoder: images [B, 3, H, W] in [0, 1] -> block features [B, dim, Hb, Wb]. Compiled, each
-    GELU becomes one pass fused after its convolution (eager they are a third of the encoder's time: 5.7 ->
-    3.2 ms per 512x384 image, the same features). A free function, as ``_decode_tokens``."""
+    GELU becomes one pass fused after its convolution (eager, the GELUs were a third of the encoder's time:
+    4.5 -> 3.5 ms per 512x384 image in bf16, the same features). A free function, as ``_decode_tokens``."""
     return net.encoder((images * 2.0 - 1.0).contiguous(memory_format=torch.channels_last))
 
 
