@@ -141,10 +141,12 @@ class Rig:
         return last()
 
     def close(self):
+        # spinning stops before the nodes go: a callback still dispatched while its node is destroyed fails
+        # with "cannot use Destroyable because destruction was requested" (printed at exit, never raised)
         self.executor.shutdown()
+        self._spin.join(timeout=5.0)
         self.node.destroy_node()
         self.peer.destroy_node()
-        self._spin.join(timeout=5.0)
 
 
 @pytest.fixture
