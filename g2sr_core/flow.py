@@ -164,9 +164,10 @@ _SCRATCH = threading.local()
 
 
 def _scratch(h: int, w: int) -> list[np.ndarray]:
-    """Six float32 [H, W] work buffers of the calling thread, kept between calls. Fresh ones per call
-    cost little in one thread but, with both flow directions checked at once, the two threads' page
-    faults on new arrays serialise: 15.6 -> 11.6 ms for two concurrent checks (README)."""
+    """Six float32 [H, W] work buffers of the calling thread, kept between calls. Fresh arrays are only
+    cheap while the allocator recycles freed ones: where it hands them back to the kernel (a process that
+    only computes flow) each check page-faulted ~3,500 times and a pair's flow took 0.91x as long with
+    the buffers (README). They also lower a reconstruction's peak memory by a few MB."""
     bufs = getattr(_SCRATCH, "bufs", None)
     if bufs is None or bufs[0].shape != (h, w):
         bufs = _SCRATCH.bufs = [np.empty((h, w), np.float32) for _ in range(6)]
