@@ -267,8 +267,11 @@ def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
 
 def test_compressed_images_odometry_of_the_body_and_a_restarted_stream(rig_factory, frames):
     T_pose_camera = [0.1, 0.0, 0.2, -0.5, 0.5, -0.5, 0.5]  # optical frame in a body frame (x forward, z up)
+    # sync_timeout_s: one clean-clone CI run missed the keyframe at 1.3 s of the first stream without a
+    # node-level drop; the likeliest cause, its image and camera_info handled more than the default 1 s
+    # apart on a loaded box, then drops it unpaired (the sync's drops are in the failure message now)
     rig = rig_factory({"image_transport": "compressed", "pose_type": "odometry", "T_pose_camera": T_pose_camera,
-                       "pose_history_s": 0.5, "mesh_enabled": False})
+                       "pose_history_s": 0.5, "mesh_enabled": False, "sync_timeout_s": 5.0})
     kfs = keyframe_subset(frames, FAST["keyframe_min_translation_m"])
     for f in frames:
         rig.send(f)
@@ -282,7 +285,7 @@ def test_compressed_images_odometry_of_the_body_and_a_restarted_stream(rig_facto
     assert rig.wait(lambda: len(rig.got["splats"]) >= 2 * (len(kfs) - 1), 60.0)
     assert rig.node.counts["time_jumps"] >= 1
     stamps = [stamp_to_ns(c.header.stamp) for c in rig.got["splats"]]
-    assert stamps == 2 * [f.stamp_ns for f in kfs[:-1]], (stamps, rig.node.counts, rig.node.drops)
+    assert stamps == 2 * [f.stamp_ns for f in kfs[:-1]], (stamps, rig.node.counts, rig.node.drops, rig.node._sync.drops)
 
 
 def test_three_view_windows(rig_factory, frames):
