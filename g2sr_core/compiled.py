@@ -7,23 +7,40 @@ PyTorch streams hundreds of batch-sized temporaries through memory. Each functio
 per process (torch caches the result on disk); with ``dynamic=True`` a new batch size does not
 recompile. If compiling fails (no C++ compiler, an unsupported backend), everything runs eagerly
 from then on, after one warning. ``G2SR_COMPILE_KERNELS=0`` in the environment turns compiling off
-(debugging; the test suite sets it, see tests/conftest.py).
+(debugging; the test suite sets it, see tests/conftest.py). Inside ``eager_kernels()`` the calling
+thread runs the same functions eagerly while other threads compile them (the node maps while its
+kernels compile in the background).
 """
 from __future__ import annotations
 
 import os
 import threading
 import warnings
-from typing import Callable
+from contextlib import contextmanager
+from typing import Callable, Iterator
 
 import torch
 
 COMPILE_ENV = "G2SR_COMPILE_KERNELS"
+_THREAD = threading.local()  # .eager: this thread runs the kernels uncompiled (eager_kernels)
 
 
 def will_compile(enabled: bool) -> bool:
     """Whether kernels configured with ``enabled`` get compiled in this process."""
     return enabled and os.environ.get(COMPILE_ENV, "1") != "0" and Kernels._failed is None
+
+
+@contextmanager
+def eager_kernels() -> Iterator[None]:
+    """Within this block the calling thread runs every kernel eagerly and compiles none; other
+    threads are unaffected (one can compile them meanwhile: dynamo's state is per thread, and the
+    eager and compiled programs compute the same maths)."""
+    previous = getattr(_THREAD, "eager", False)
+    _THREAD.eager = True
+    try:
+        yield
+    finally:
+        _THREAD.eager = previous
 
 
 class Kernels:
@@ -39,7 +56,7 @@ class Kernels:
     def run(self, fn: Callable, n: int, *args):
         """fn(*args), compiled when enabled; n is the size of the batch dimension (dynamic)."""
         cls = Kernels
-        if not will_compile(self.enabled) or n < 2:  # sizes 0/1 would specialise the graph
+        if not will_compile(self.enabled) or n < 2 or getattr(_THREAD, "eager", False):  # sizes 0/1 would specialise the graph
             return fn(*args)
         name = f"{fn.__module__}.{fn.__qualname__}"
         try:

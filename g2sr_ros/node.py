@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
+from contextlib import nullcontext
 from dataclasses import dataclass, fields
 from datetime import datetime
 from pathlib import Path
@@ -32,6 +33,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
+from g2sr_core.compiled import eager_kernels
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.map_store import MapStore
@@ -158,7 +160,10 @@ class G2srNode(Node):
         self._last_warn_s = self._last_diag_s = self._start_s
         self._rate_snapshot = (self._start_s, 0, 0)
         self._stop = False
-        self._warming_up = True  # until the worker has compiled the detector and triangulation kernels (diagnostics say so)
+        # kernel compilation (see _warm_up_if_needed): the reconstructor whose kernels are compiled (or need
+        # none), and the background thread compiling the current one's
+        self._warm_for: ReconstructorLike | None = None
+        self._compile_thread: threading.Thread | None = None
         self._worker = threading.Thread(target=self._worker_loop, name="g2sr-worker", daemon=True)
         try:
             self._worker.start()
@@ -330,23 +335,45 @@ class G2srNode(Node):
             self._cond.notify()
 
     # ------------------------------------------------------------------ worker
-    def _warm_up(self) -> None:
-        """Compile the detector and triangulation kernels before the first window needs them (the
-        callbacks keep queueing, and dropping when the queue is full, meanwhile)."""
-        warm_up = getattr(self._reconstructor, "warm_up", None)
+    def _warm_up_if_needed(self) -> None:
+        """Compile the current reconstructor's detector and triangulation kernels before windows need
+        them (at start and after a parameter change rebuilds it). With ``map_while_compiling`` a
+        background thread compiles and the worker reconstructs meanwhile with the same kernels
+        uncompiled (eager_kernels; ~0.7x the speed, from the first keyframes on); without it the worker
+        compiles first and the callbacks keep queueing, and dropping when the queue is full."""
+        reconstructor = self._reconstructor
+        if reconstructor is self._warm_for or (self._compile_thread is not None and self._compile_thread.is_alive()):
+            return  # done, or a compile is running (one at a time: the compiled programs are shared)
+        if not getattr(reconstructor, "compiles_kernels", False):
+            self._warm_for = reconstructor
+        elif self.config.map_while_compiling:
+            self._compile_thread = threading.Thread(target=self._warm_up, args=(reconstructor,), name="g2sr-compile", daemon=True)
+            self._compile_thread.start()
+        else:
+            self._warm_up(reconstructor)
+
+    def _warm_up(self, reconstructor: ReconstructorLike) -> None:
+        t0 = time.monotonic()
         try:
-            seconds = warm_up(self.config.window_size) if warm_up is not None else 0.0
-        except Exception as err:  # noqa: BLE001 - the first real window compiles instead
-            self.get_logger().warning(f"warm-up failed ({type(err).__name__}: {err}); the first window will compile the kernels")
+            reconstructor.warm_up(self.config.window_size)  # type: ignore[attr-defined]
+            error = None
+        except Exception as err:  # noqa: BLE001 - windows compile the kernels as they run instead
+            error = err
+        self._warm_for = reconstructor
+        if self._stop:
             return
-        finally:
-            self._warming_up = False
-        if seconds > 0:
-            self.get_logger().info(f"detector and triangulation kernels compiled in {seconds:.1f} s")
+        if error is not None:
+            self.get_logger().warning(f"compiling the kernels failed ({type(error).__name__}: {error}); windows compile them as they run")
+        else:
+            self.get_logger().info(f"detector and triangulation kernels compiled in {time.monotonic() - t0:.1f} s")
+
+    @property
+    def _compiling(self) -> bool:
+        return self._reconstructor is not self._warm_for
 
     def _worker_loop(self) -> None:
-        self._warm_up()
         while True:
+            self._warm_up_if_needed()
             with self._cond:
                 self._cond.wait_for(lambda: self._stop or bool(self._queue), timeout=HOUSEKEEPING_PERIOD_S)
                 if self._stop:
@@ -355,7 +382,9 @@ class G2srNode(Node):
                 self._busy = job is not None
             try:
                 if job is not None:
-                    self._run_window(job)
+                    reconstructor = self._reconstructor  # one for the whole window (parameters may rebuild it)
+                    with eager_kernels() if reconstructor is not self._warm_for else nullcontext():
+                        self._run_window(job, reconstructor)
                 self._publish_maps_if_due()
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bad window
                 self.drops["reconstruction_error"] += 1
@@ -363,7 +392,7 @@ class G2srNode(Node):
             finally:
                 self._busy = False
 
-    def _run_window(self, job: _Job) -> None:
+    def _run_window(self, job: _Job, reconstructor: ReconstructorLike) -> None:
         from g2sr_core.render import render_surfels
 
         t0 = time.monotonic()
@@ -372,7 +401,7 @@ class G2srNode(Node):
         try:
             # keyframe identity: 3-view pairs windows share a view pair with the previous window
             keys = [(k.stamp_ns, k.frame_id, k.T_world_cam.tobytes()) for k in window]
-            recon = self._reconstructor.reconstruct([k.rgb for k in window], cams, keys)
+            recon = reconstructor.reconstruct([k.rgb for k in window], cams, keys)
         except ValueError as err:
             self.drops["reconstruction_error"] += 1
             self.get_logger().warning(f"window dropped: {err}", throttle_duration_sec=5.0)
@@ -508,13 +537,15 @@ class G2srNode(Node):
                 "latency_ms_last": f"{lat[-1]:.1f}", "latency_ms_p50": f"{np.percentile(lat, 50):.1f}",
                 "latency_ms_p95": f"{np.percentile(lat, 95):.1f}", "processing_ms_last": f"{self._last_processing_ms:.1f}",
                 "window_splats": self._last_window_splats, "map_splats": len(self._map),
-                "map_splats_dropped": self._map.dropped_total, "paused": self._paused, "warming_up": self._warming_up,
+                "map_splats_dropped": self._map.dropped_total, "paused": self._paused, "warming_up": self._compiling,
                 "drops_total": sum(drops.values()),
                 **{f"drop_{reason}": n for reason, n in sorted(drops.items())},
             }
         level = DiagnosticStatus.WARN if stalled else DiagnosticStatus.OK
         message = "no synchronized frames" if stalled else (
-            "paused" if values["paused"] else "warming up (compiling kernels)" if values["warming_up"] else "mapping")
+            "paused" if values["paused"] else "mapping" if not values["warming_up"]
+            else "mapping; kernels compiling (windows run uncompiled meanwhile)" if self.config.map_while_compiling
+            else "warming up (compiling kernels)")
         status = DiagnosticStatus(level=level, name="g2sr: mapping", message=message, hardware_id=self.get_name(),
                                   values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
         msg = DiagnosticArray(status=[status])

@@ -47,6 +47,7 @@ class NodeConfig:
     keyframe_min_rotation_deg: float = 5.0
     window_size: int = 2
     queue_size: int = 2
+    map_while_compiling: bool = True  # windows run uncompiled while the kernels compile (node._warm_up_if_needed)
     # reconstruction (g2sr_core.pipeline.ReconstructorConfig)
     detector: str = "learned"
     weights_path: str = ""  # "": the weights shipped with the package

@@ -466,3 +466,95 @@ def test_flood_faster_than_the_worker_is_bounded_and_counted(rig_factory, frames
                     and not rig.node._queue, 20.0), (c, d)
     assert rig.node.drops["queue_overflow"] > 0 and rig.node.counts["windows"] >= 1
     assert rig.node._worker.is_alive()
+
+
+@pytest.fixture
+def recording_compile(monkeypatch):
+    """Kernels "compile" (torch.compile replaced by a wrapper) and record the threads that run them."""
+    import g2sr_core.compiled as CK
+
+    monkeypatch.setenv(CK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
+    monkeypatch.setattr(CK.Kernels, "_compiled", {})
+    monkeypatch.setattr(CK.Kernels, "_failed", None)
+    threads: list[str] = []
+
+    def fake_compile(fn, **kwargs):
+        def run(*args):
+            threads.append(threading.current_thread().name)
+            return fn(*args)
+        return run
+
+    monkeypatch.setattr(CK.torch, "compile", fake_compile)
+    return threads
+
+
+class HeldWarmUp:
+    """The real (grid-detector) reconstructor whose kernel warm-up waits until the test releases it."""
+
+    release = threading.Event()
+    warm_ups: list[str] = []
+
+    def __init__(self, config):
+        self.inner = build_reconstructor(config)
+        self.compiles_kernels = self.inner.compiles_kernels
+
+    def warm_up(self, views):
+        assert HeldWarmUp.release.wait(60.0)
+        HeldWarmUp.warm_ups.append(threading.current_thread().name)
+        return self.inner.warm_up(views)
+
+    def reconstruct(self, images, cameras, keys=None):
+        return self.inner.reconstruct(images, cameras, keys)
+
+    def clear_cache(self):
+        self.inner.clear_cache()
+
+
+def test_windows_run_uncompiled_while_the_kernels_compile_in_the_background(rig_factory, frames, recording_compile):
+    HeldWarmUp.release.clear()
+    HeldWarmUp.warm_ups.clear()
+    rig = rig_factory({"mesh_enabled": False}, factory=HeldWarmUp)
+    kfs = keyframe_subset(frames, FAST["keyframe_min_translation_m"])
+    for f in frames[:5]:
+        rig.send(f)
+        time.sleep(0.02)
+    # the compile is held, yet windows are reconstructed (uncompiled: no kernel ran through torch.compile)
+    assert rig.wait(lambda: len(rig.got["splats"]) >= 1, 60.0)
+    assert_on_surface(pointcloud2_to_array(rig.got["splats"][0]), kfs[0])
+    assert recording_compile == [] and HeldWarmUp.warm_ups == []
+    d = rig.diag(lambda d: d["warming_up"] == "True" and d["windows_reconstructed"] != "0")
+    assert "kernels compiling" in rig.got["diag"][-1].status[0].message and d["drops_total"] == "0"
+    HeldWarmUp.release.set()
+    assert rig.wait(lambda: not rig.node._compiling, 60.0)
+    assert HeldWarmUp.warm_ups == ["g2sr-compile"] and set(recording_compile) == {"g2sr-compile"}
+    n_before = len(rig.got["splats"])
+    for f in frames[5:]:
+        rig.send(f)
+        time.sleep(0.02)
+    # later windows run the compiled kernels in the worker; every keyframe's window arrived, in order
+    assert rig.wait(lambda: len(rig.got["splats"]) >= len(kfs) - 1, 60.0)
+    assert len(rig.got["splats"]) > n_before and "g2sr-worker" in recording_compile
+    assert [stamp_to_ns(c.header.stamp) for c in rig.got["splats"]] == [f.stamp_ns for f in kfs[:-1]]
+    assert rig.diag(lambda d: d["warming_up"] == "False")["drops_total"] == "0"
+    # a parameter that rebuilds the reconstructor compiles its kernels again, in the background
+    result = rig.node.set_parameters([Parameter("fb_threshold_px", value=2.5)])[0]
+    assert result.successful, result.reason
+    assert rig.wait(lambda: HeldWarmUp.warm_ups == ["g2sr-compile"] * 2 and not rig.node._compiling, 60.0), HeldWarmUp.warm_ups
+
+
+def test_without_map_while_compiling_windows_wait_for_the_compile(rig_factory, frames, recording_compile):
+    HeldWarmUp.release.clear()
+    HeldWarmUp.warm_ups.clear()
+    rig = rig_factory({"mesh_enabled": False, "map_while_compiling": False}, factory=HeldWarmUp)
+    kfs = keyframe_subset(frames, FAST["keyframe_min_translation_m"])
+    for f in frames:
+        rig.send(f)
+        time.sleep(0.02)
+    assert rig.wait(lambda: rig.node.counts["keyframes"] == len(kfs), 20.0)
+    time.sleep(1.0)
+    assert rig.got["splats"] == [] and rig.node.counts["windows"] == 0
+    assert rig.diag(lambda d: d["warming_up"] == "True")
+    assert rig.got["diag"][-1].status[0].message == "warming up (compiling kernels)"
+    HeldWarmUp.release.set()
+    assert rig.wait(lambda: len(rig.got["splats"]) >= len(kfs) - 1, 60.0)
+    assert HeldWarmUp.warm_ups == ["g2sr-worker"] and "g2sr-worker" in recording_compile
