@@ -22,7 +22,28 @@ from typing import Callable, Iterator
 import torch
 
 COMPILE_ENV = "G2SR_COMPILE_KERNELS"
+CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"
 _THREAD = threading.local()  # .eager: this thread runs the kernels uncompiled (eager_kernels)
+
+
+def use_persistent_compile_cache() -> str | None:
+    """Point torch's compile cache (``TORCHINDUCTOR_CACHE_DIR``) at ``$XDG_CACHE_HOME/g2sr/torchinductor``
+    (default ``~/.cache/g2sr/torchinductor``) unless the user has set it. torch's default lies in /tmp,
+    which most systems empty at boot, and an empty cache costs a 2-core CPU minutes of compiling at the
+    next start instead of seconds (README, Performance). The entry points call this before anything
+    compiles. -> the directory in use, or None where no writable one could be made (torch's default then)."""
+    if os.environ.get(CACHE_ENV):
+        return os.environ[CACHE_ENV]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(base, "g2sr", "torchinductor")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None
+    if not os.access(path, os.W_OK | os.X_OK):
+        return None
+    os.environ[CACHE_ENV] = path
+    return path
 
 
 def will_compile(enabled: bool) -> bool:

@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
 from g2sr_core.detect import default_weights_path
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
@@ -150,6 +151,7 @@ def print_report(r: dict, out=None) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    use_persistent_compile_cache()
     p = argparse.ArgumentParser(prog="g2sr-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bag", type=Path, default=None, help=f"bag to read (default: the demo bag, generated at {DEMO_BAG})")
     p.add_argument("--views", type=int, choices=(2, 3), default=2)

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_ros.replay import ReplayOptions, print_table, run_replay
 from g2sr_ros.demo_bag import write_demo_bag
 
@@ -22,6 +23,7 @@ def ensure_demo_bag(path: Path = DEMO_BAG) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    use_persistent_compile_cache()
     bag = ensure_demo_bag()
     opts = ReplayOptions(bag=bag, out=DEMO_OUT, views=2, context_gap=DEMO_GAP)
     summary = run_replay(opts)

@@ -1,11 +1,13 @@
 """End-to-end check across processes: g2sr-node in one, g2sr-play of a bag in another, this one receives.
 
-    python -m g2sr_ros.e2e [--bag BAG] [--rate R] [-p key:=value ...]
+    python -m g2sr_ros.e2e [--bag BAG] [--rate R] [--at-start] [-p key:=value ...]
 
 Counts ~/splats and ~/depth messages against the windows the node reports on /diagnostics, and
 prints per-window latency (the node's, from the window's last keyframe entering the queue to its
 outputs being published) and the input rate the node sustained (images received per second of
-stream, and whether any window was dropped for overload).
+stream, and whether any window was dropped for overload). The bag plays once the node has compiled
+its kernels; with ``--at-start`` as soon as the node is up (a robot's first seconds), and the report
+adds when the first ~/splats arrived and the kernels were compiled, counted from the node's launch.
 """
 from __future__ import annotations
 
@@ -35,6 +37,9 @@ class E2EResult:
     depth_stamps: list[int] = field(default_factory=list)
     receive_gaps_s: list[float] = field(default_factory=list)
     diagnostics: dict[str, str] = field(default_factory=dict)
+    first_splats_s: float | None = None  # after the node process was launched
+    compiled_s: float | None = None  # same clock: diagnostics first said warming_up False
+    splats_while_compiling: int = 0
     node_returncode: int | None = None
     play_returncode: int | None = None
     play_output: str = ""
@@ -49,8 +54,9 @@ class E2EResult:
 
 
 def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id: int | None = None,
-            settle_s: float = 60.0, startup_timeout_s: float = 300.0) -> E2EResult:
-    """Start the node and the player as subprocesses on one ROS domain and receive here."""
+            settle_s: float = 60.0, startup_timeout_s: float = 300.0, at_start: bool = False) -> E2EResult:
+    """Start the node and the player as subprocesses on one ROS domain and receive here (at_start: play
+    as soon as the node publishes diagnostics, not once it has compiled its kernels)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
@@ -70,6 +76,7 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
     ctx = Context()
     rclpy.init(args=[], context=ctx)  # not sys.argv: '-p key:=value' there would read as a remap rule
     node_cmd = [sys.executable, "-m", "g2sr_ros.node", "--ros-args", *NODE_TOPIC_REMAPS, *sum((["-p", p] for p in params), [])]
+    launched = time.monotonic()
     node_proc = subprocess.Popen(node_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     play_proc = None
     try:
@@ -84,6 +91,8 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
             if last_rx[0] is not None:
                 result.receive_gaps_s.append(now - last_rx[0])
             last_rx[0] = now
+            if result.first_splats_s is None:
+                result.first_splats_s = now - launched
             result.splats_msgs += 1
             result.splats_stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
 
@@ -95,19 +104,23 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
             for st in msg.status:
                 if st.name.startswith("g2sr"):
                     result.diagnostics = {kv.key: kv.value for kv in st.values}
+                    if result.compiled_s is None and result.diagnostics.get("warming_up") == "False":
+                        result.compiled_s = time.monotonic() - launched
+                        result.splats_while_compiling = result.splats_msgs
 
         peer.create_subscription(PointCloud2, "/g2sr/splats", on_splats, reliable)
         peer.create_subscription(Image, "/g2sr/depth", on_depth, reliable)
         peer.create_subscription(DiagnosticArray, "/diagnostics", on_diag, reliable)
         deadline = time.monotonic() + startup_timeout_s
-        # node up, publishing diagnostics and done warming up (compiling its kernels)
-        while result.diagnostics.get("warming_up", "True") != "False" and time.monotonic() < deadline:
+        # node up, publishing diagnostics and (unless at_start) done warming up (compiling its kernels)
+        ready = (lambda: bool(result.diagnostics)) if at_start else (lambda: result.diagnostics.get("warming_up") == "False")
+        while not ready() and time.monotonic() < deadline:
             if node_proc.poll() is not None:
                 raise RuntimeError(f"g2sr-node exited with {node_proc.returncode}:\n{node_proc.stdout.read()}")
             ex.spin_once(timeout_sec=0.1)
         if not result.diagnostics:
             raise RuntimeError("g2sr-node published no diagnostics within the start-up timeout")
-        if result.diagnostics.get("warming_up") != "False":
+        if not ready():
             raise RuntimeError("g2sr-node was still warming up at the end of the start-up timeout")
         play_cmd = [sys.executable, "-m", "g2sr_ros.play", str(bag), "--rate", str(rate), "--start-delay", "3.0"]
         play_proc = subprocess.Popen(play_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -122,7 +135,8 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
             d = result.diagnostics
             idle = (d.get("queue_depth") == "0" and d.get("worker_busy") == "False"
                     and d.get("images_received") == str(expected_images))
-            if idle and result.windows and result.splats_msgs >= result.windows and result.depth_msgs >= result.windows:
+            compiled = result.compiled_s is not None
+            if idle and compiled and result.windows and result.splats_msgs >= result.windows and result.depth_msgs >= result.windows:
                 break
         peer.destroy_node()
     finally:
@@ -151,6 +165,11 @@ def print_result(r: E2EResult, out=sys.stdout) -> None:
         ("windows dropped for overload", str(r.overload_drops)),
         ("drops (all reasons)", d.get("drops_total", "?")),
     ]
+    if r.first_splats_s is not None or r.compiled_s is not None:
+        at = lambda s: "-" if s is None else f"{s:.1f}"  # noqa: E731
+        rows += [("first ~/splats after the node's launch [s]", at(r.first_splats_s)),
+                 ("kernels compiled after the node's launch [s]", at(r.compiled_s)),
+                 ("~/splats received before that", str(r.splats_while_compiling))]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}", file=out)
@@ -162,6 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rate", type=float, nargs="+", default=[1.0], help="playback rates to try, one run each")
     p.add_argument("-p", dest="params", action="append", default=[], help="node parameter key:=value")
     p.add_argument("--domain-id", type=int, default=None)
+    p.add_argument("--at-start", action="store_true", help="play as soon as the node is up, while it compiles its kernels")
     a = p.parse_args(argv)
     if a.bag is None:
         from g2sr_ros.demo import ensure_demo_bag
@@ -172,7 +192,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a.params = ["input_qos:=reliable", *a.params]
     ok = True
     for rate in a.rate:
-        r = run_e2e(a.bag, rate, a.params, a.domain_id)
+        r = run_e2e(a.bag, rate, a.params, a.domain_id, at_start=a.at_start)
         print_result(r)
         print()
         ok &= r.windows > 0 and r.splats_msgs >= r.windows and r.depth_msgs >= r.windows

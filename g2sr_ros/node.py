@@ -33,7 +33,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
-from g2sr_core.compiled import eager_kernels
+from g2sr_core.compiled import eager_kernels, use_persistent_compile_cache
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.map_store import MapStore
@@ -569,6 +569,7 @@ class G2srNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """``g2sr-node`` / ``python -m g2sr_ros.node``: 0 on a clean stop (SIGINT), 2 on a bad configuration."""
+    use_persistent_compile_cache()
     rclpy.init(args=args)
     node: G2srNode | None = None
     executor = MultiThreadedExecutor(num_threads=2)  # services answer while the subscriptions are busy

@@ -24,6 +24,7 @@ import open3d as o3d
 import torch
 from tqdm import tqdm
 
+from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
 from g2sr_core.image import resize_and_crop
 from g2sr_core.metrics import DepthMetrics, depth_metrics, mean_metrics
@@ -396,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    use_persistent_compile_cache()
     a = build_parser().parse_args(argv)
     if (a.width is None) != (a.height is None):
         print("g2sr-replay: --width and --height go together", file=sys.stderr)

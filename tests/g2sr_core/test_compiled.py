@@ -55,3 +55,18 @@ def test_small_batches_and_disabled_kernels_are_not_compiled(recording_compile):
     CK.Kernels(True).run(double, 1, x)  # a batch of 1 would specialise the compiled graph
     CK.Kernels(False).run(double, 8, x)
     assert recording_compile == [] and CK.Kernels._compiled == {}
+
+
+def test_compile_cache_moves_out_of_tmp_unless_the_user_chose_one(monkeypatch, tmp_path):
+    monkeypatch.delenv(CK.CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    path = CK.use_persistent_compile_cache()
+    assert path == str(tmp_path / "xdg" / "g2sr" / "torchinductor") == CK.os.environ[CK.CACHE_ENV]
+    assert (tmp_path / "xdg" / "g2sr" / "torchinductor").is_dir()
+    monkeypatch.setenv(CK.CACHE_ENV, str(tmp_path / "mine"))  # the user's choice stands
+    assert CK.use_persistent_compile_cache() == str(tmp_path / "mine")
+    monkeypatch.delenv(CK.CACHE_ENV)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))  # cannot hold a directory: torch's default stays
+    assert CK.use_persistent_compile_cache() is None and CK.CACHE_ENV not in CK.os.environ

@@ -16,7 +16,7 @@ def small_bag(tmp_path_factory):
 
 
 def test_node_and_player_in_other_processes_deliver_every_window(small_bag):
-    r = run_e2e(small_bag, rate=1.0, domain_id=140 + os.getpid() % 90,
+    r = run_e2e(small_bag, rate=1.0, domain_id=140 + os.getpid() % 90, at_start=True,
                 params=["image_transport:=compressed", "input_qos:=reliable", "detector:=grid", "keyframe_min_translation_m:=0.08",
                         "mesh_period_s:=0.5", "diagnostics_period_s:=0.5"])
     assert r.play_returncode == 0, r.play_output
@@ -26,3 +26,6 @@ def test_node_and_player_in_other_processes_deliver_every_window(small_bag):
     assert sorted(set(r.splats_stamps)) == sorted(set(r.depth_stamps))  # one depth per window, same stamp
     assert float(r.diagnostics["latency_ms_p95"]) > 0
     assert r.node_returncode == 0
+    # timed from the node's launch (here nothing compiles: tests/conftest.py)
+    assert r.compiled_s is not None and 0 < r.compiled_s and r.splats_while_compiling == 0
+    assert r.first_splats_s is not None and r.first_splats_s > r.compiled_s
