@@ -7,6 +7,7 @@ modules next to this one (sync, pose_buffer, keyframes, map_store, node_config).
 """
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -559,6 +560,10 @@ class G2srNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=30.0)
 
+    def compiling_in_background(self) -> bool:
+        """A kernel compile is still running (it cannot be interrupted; see main)."""
+        return any(t is not None and t.is_alive() for t in (self._compile_thread, self._worker))
+
     def destroy_node(self) -> None:
         self._stop_worker()
         with self._map_lock:
@@ -594,6 +599,12 @@ def main(args: list[str] | None = None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    if node is not None and node.compiling_in_background():
+        # stopped while compiling (SIGINT in the first seconds): the interpreter's exit under a running
+        # compile aborts (SIGABRT); ROS is shut down and nothing unsaved remains, so leave at once
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

@@ -558,3 +558,24 @@ def test_without_map_while_compiling_windows_wait_for_the_compile(rig_factory, f
     HeldWarmUp.release.set()
     assert rig.wait(lambda: len(rig.got["splats"]) >= len(kfs) - 1, 60.0)
     assert HeldWarmUp.warm_ups == ["g2sr-worker"] and "g2sr-worker" in recording_compile
+
+
+def test_sigint_while_the_kernels_compile_stops_cleanly(tmp_path):
+    """The compile cannot be interrupted and the interpreter's exit under it aborts (SIGABRT): the
+    node shuts ROS down and leaves with status 0, promptly."""
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = {**os.environ, "G2SR_COMPILE_KERNELS": "1", "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}  # empty: minutes
+    proc = subprocess.Popen([sys.executable, "-m", "g2sr_ros.node", "--ros-args", "-p", "detector:=grid"], cwd=repo, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if "g2sr ready" in line:
+            break
+    time.sleep(3.0)  # the compile thread is tracing the triangulation kernels by now
+    proc.send_signal(signal.SIGINT)
+    t0 = time.monotonic()
+    out, _ = proc.communicate(timeout=60)
+    text = "".join(lines) + out
+    assert proc.returncode == 0, text
+    assert "kernels compiled" not in text and time.monotonic() - t0 < 30.0
