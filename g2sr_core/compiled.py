@@ -23,6 +23,12 @@ import torch
 
 COMPILE_ENV = "G2SR_COMPILE_KERNELS"
 CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"
+# Inductor's CPU code decides per loop whether to run it on the OpenMP threads from the batch size of the
+# call that compiled it (a loop under min_chunk_size work per thread stays serial). The warm-up's small
+# synthetic window left most LM loops serial for the ~10k-splat windows that follow (triangulation
+# 31-33 vs 22-28 ms per 2-view window, README Performance); dynamic_threads gives every loop nest a
+# parallel scope whatever the first size was.
+INDUCTOR_OPTIONS = {"cpp.dynamic_threads": True}
 _THREAD = threading.local()  # .eager: this thread runs the kernels uncompiled (eager_kernels)
 
 
@@ -84,7 +90,7 @@ class Kernels:
             with cls._lock:
                 compiled = cls._compiled.get(name)
                 if compiled is None:
-                    compiled = cls._compiled[name] = torch.compile(fn, dynamic=True, fullgraph=True)
+                    compiled = cls._compiled[name] = torch.compile(fn, dynamic=True, fullgraph=True, options=INDUCTOR_OPTIONS)
             return compiled(*args)
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, once, loudly
             cls._failed = f"{type(exc).__name__}: {exc}"[:300]

@@ -22,7 +22,7 @@ def recording_compile(monkeypatch):
     calls: list[str] = []
 
     def fake_compile(fn, **kwargs):
-        assert kwargs == {"dynamic": True, "fullgraph": True}
+        assert kwargs == {"dynamic": True, "fullgraph": True, "options": {"cpp.dynamic_threads": True}}
 
         def run(*args):
             calls.append(threading.current_thread().name)
@@ -70,3 +70,22 @@ def test_compile_cache_moves_out_of_tmp_unless_the_user_chose_one(monkeypatch, t
     blocker.write_text("")
     monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))  # cannot hold a directory: torch's default stays
     assert CK.use_persistent_compile_cache() is None and CK.CACHE_ENV not in CK.os.environ
+
+
+def weighted_rows(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return (x * w).sum(-1) + torch.exp(x[:, 0])
+
+
+def test_compiled_loops_use_the_threads_whatever_the_first_batch_size(monkeypatch):
+    """Inductor's CPU loops are parallel or serial by the size of the call that compiled them; the
+    kernels are compiled by a small warm-up window, then run on windows 10-100x larger."""
+    from torch._inductor.utils import run_and_get_code
+
+    monkeypatch.setenv(CK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
+    monkeypatch.setattr(CK.Kernels, "_compiled", {})
+    monkeypatch.setattr(CK.Kernels, "_failed", None)
+    x, w = torch.randn(64, 3), torch.randn(64, 3)
+    out, code = run_and_get_code(CK.Kernels(True).run, weighted_rows, 64, x, w)
+    assert CK.Kernels._failed is None, CK.Kernels._failed
+    torch.testing.assert_close(out, weighted_rows(x, w))
+    assert "#pragma omp parallel" in "\n".join(code)  # 64 rows: serial without cpp.dynamic_threads
