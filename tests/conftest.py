@@ -1,5 +1,8 @@
-"""Suite-wide settings."""
+"""Suite-wide settings and shared fixtures."""
 import os
+import threading
+
+import pytest
 
 # torch.compile of the triangulation kernels (g2sr_core.lm_kernels) costs 20-60 s per variant on a
 # 2-core box. The suite runs the kernels eagerly (the same code) and compiles them in one test,
@@ -12,3 +15,24 @@ os.environ.setdefault("G2SR_COMPILE_KERNELS", "0")
 from g2sr_core.compiled import use_persistent_compile_cache  # noqa: E402
 
 use_persistent_compile_cache()
+
+
+@pytest.fixture
+def recording_compile(monkeypatch):
+    """Kernels "compile" (torch.compile replaced by a pass-through wrapper) and record the names of the
+    threads that run the compiled programs."""
+    import g2sr_core.compiled as CK
+
+    monkeypatch.setenv(CK.COMPILE_ENV, "1")
+    monkeypatch.setattr(CK.Kernels, "_compiled", {})
+    monkeypatch.setattr(CK.Kernels, "_failed", None)
+    threads: list[str] = []
+
+    def fake_compile(fn, **kwargs):
+        def run(*args):
+            threads.append(threading.current_thread().name)
+            return fn(*args)
+        return run
+
+    monkeypatch.setattr(CK.torch, "compile", fake_compile)
+    return threads

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import threading
 
-import pytest
 import torch
 
 import g2sr_core.compiled as CK
@@ -11,26 +10,6 @@ import g2sr_core.compiled as CK
 
 def double(x: torch.Tensor) -> torch.Tensor:
     return 2 * x
-
-
-@pytest.fixture
-def recording_compile(monkeypatch):
-    """torch.compile replaced by a wrapper that records the threads running the "compiled" program."""
-    monkeypatch.setenv(CK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
-    monkeypatch.setattr(CK.Kernels, "_compiled", {})
-    monkeypatch.setattr(CK.Kernels, "_failed", None)
-    calls: list[str] = []
-
-    def fake_compile(fn, **kwargs):
-        assert kwargs == {"dynamic": True, "fullgraph": True, "options": {"cpp.dynamic_threads": True}}
-
-        def run(*args):
-            calls.append(threading.current_thread().name)
-            return fn(*args)
-        return run
-
-    monkeypatch.setattr(CK.torch, "compile", fake_compile)
-    return calls
 
 
 def test_eager_kernels_runs_this_thread_uncompiled_while_another_compiles(recording_compile):

@@ -468,26 +468,6 @@ def test_flood_faster_than_the_worker_is_bounded_and_counted(rig_factory, frames
     assert rig.node._worker.is_alive()
 
 
-@pytest.fixture
-def recording_compile(monkeypatch):
-    """Kernels "compile" (torch.compile replaced by a wrapper) and record the threads that run them."""
-    import g2sr_core.compiled as CK
-
-    monkeypatch.setenv(CK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
-    monkeypatch.setattr(CK.Kernels, "_compiled", {})
-    monkeypatch.setattr(CK.Kernels, "_failed", None)
-    threads: list[str] = []
-
-    def fake_compile(fn, **kwargs):
-        def run(*args):
-            threads.append(threading.current_thread().name)
-            return fn(*args)
-        return run
-
-    monkeypatch.setattr(CK.torch, "compile", fake_compile)
-    return threads
-
-
 class HeldWarmUp:
     """The real (grid-detector) reconstructor whose kernel warm-up waits until the test releases it."""
 
