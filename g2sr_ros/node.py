@@ -1,7 +1,8 @@
 """The ``g2sr`` mapping node: posed camera stream in, splats / depth / mesh out.
 
 Thin ROS layer (nvblox_ros style): subscription callbacks only pair, look up poses, decide keyframes,
-decode keyframes and enqueue windows; one worker thread reconstructs, renders, fuses and publishes.
+decode keyframes and enqueue windows; one worker thread reconstructs, renders, fuses and publishes
+(another compiles the kernels at start-up).
 The maths lives in ``g2sr_core``; message conversion in ``msg_adapters``; the logic in the small
 modules next to this one (sync, pose_buffer, keyframes, map_store, node_config).
 """
@@ -340,8 +341,9 @@ class G2srNode(Node):
         """Compile the current reconstructor's detector and triangulation kernels before windows need
         them (at start and after a parameter change rebuilds it). With ``map_while_compiling`` a
         background thread compiles and the worker reconstructs meanwhile with the same kernels
-        uncompiled (eager_kernels; ~0.7x the speed, from the first keyframes on); without it the worker
-        compiles first and the callbacks keep queueing, and dropping when the queue is full."""
+        uncompiled (eager_kernels: maps from the first keyframes, though slowly, as the compiler holds
+        the interpreter lock most of the time); without it the worker compiles first and the callbacks
+        keep queueing, and dropping when the queue is full."""
         reconstructor = self._reconstructor
         if reconstructor is self._warm_for or (self._compile_thread is not None and self._compile_thread.is_alive()):
             return  # done, or a compile is running (one at a time: the compiled programs are shared)
