@@ -175,7 +175,8 @@ class Reconstructor:
     def warm_up(self, views: int = 2) -> float:
         """Compile the detector's and the triangulation's kernels now rather than in the first real
         window: reconstructs one small synthetic window of ``views`` views. -> seconds taken (0 when
-        nothing compiles)."""
+        nothing compiles). May run in one thread while another reconstructs (the node does): it passes
+        no keys, so the reuse cache is untouched, and the detector and flow only read shared state."""
         from g2sr_core.synthetic import make_sequence
 
         if not self.compiles_kernels:
