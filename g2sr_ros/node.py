@@ -562,8 +562,9 @@ class G2srNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=30.0)
 
-    def compiling_in_background(self) -> bool:
-        """A kernel compile is still running (it cannot be interrupted; see main)."""
+    def threads_still_running(self) -> bool:
+        """The compile thread, or a worker that outlived its join (compiling, or in a window slowed by a
+        compile), still runs after destroy_node: a compile cannot be interrupted (see main)."""
         return any(t is not None and t.is_alive() for t in (self._compile_thread, self._worker))
 
     def destroy_node(self) -> None:
@@ -601,7 +602,7 @@ def main(args: list[str] | None = None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    if node is not None and node.compiling_in_background():
+    if node is not None and node.threads_still_running():
         # stopped while compiling (SIGINT in the first seconds): the interpreter's exit under a running
         # compile aborts (SIGABRT); ROS is shut down and nothing unsaved remains, so leave at once
         sys.stdout.flush()
