@@ -114,7 +114,8 @@ def normal_equations(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Te
     g = torch.stack([_sum_terms([row[i] * rr for row, rr in zip(rows, r) if row[i] is not None]).sum(0) for i in range(8)], -1)
     cost = _sum_terms([rr * rr for rr in r]).sum(0)
     S_hat = torch.stack([_dot3(M0, M0).T, _dot3(M1, M1).T, _dot3(M0, M1).T], -1)
-    return H, g, cost, z.T, torch.stack([u_hat.T, v_hat.T], -1), S_hat
+    # z contiguous like lm_iteration's own z: a transposed view would compile lm_iteration twice (strides are guarded)
+    return H, g, cost, z.T.contiguous(), torch.stack([u_hat.T, v_hat.T], -1), S_hat
 
 
 def damped_solve(H: Tensor, g: Tensor, lam: Tensor) -> tuple[Tensor, Tensor]:

@@ -413,6 +413,9 @@ def test_compiled_kernels_match_eager_and_fall_back_when_compiling_fails(monkeyp
     monkeypatch.setenv(LK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
     monkeypatch.setattr(LK.Kernels, "_compiled", {})
     monkeypatch.setattr(LK.Kernels, "_failed", None)
+    # each kernel compiles once: a recompile (e.g. a guard on a state tensor's strides) raises, and
+    # Kernels records it as a failure
+    monkeypatch.setattr(torch._dynamo.config, "error_on_recompile", True)
     sc = make_scene(3000, 3, seed=21)
     g = torch.Generator().manual_seed(3)
     noisy = sc["means2d"] + 0.3 * torch.randn(sc["means2d"].shape, generator=g, dtype=F64)
