@@ -31,9 +31,9 @@ g2sr:
     keyframe_min_rotation_deg: 5.0    # ... or turned at least this much since the last keyframe (0 disables one test)
     window_size: 2                # keyframes per reconstruction: 2 or 3 (the oldest is the reference view)
     queue_size: 2                 # [restart] windows waiting for the worker; beyond it the oldest is dropped, counted
-    map_while_compiling: true     # compile the kernels in a background thread (at start and after a rebuild; 20-40 s
-                                  # on a 2-core CPU, minutes with an empty cache) and reconstruct uncompiled meanwhile,
-                                  # slower; false: windows wait (queue, then drop) until the compile is done
+    map_while_compiling: true     # compile the kernels in a background thread (at start and after a rebuild; ~4 s
+                                  # loading them from the kernel store, minutes the first time on a 2-core CPU) and
+                                  # reconstruct uncompiled meanwhile, slower; false: windows wait (queue, then drop)
 
     # ---------------------------------------------------------------- reconstruction (g2sr_core.pipeline)
     detector: learned             # learned (shipped weights) | grid (no weights, classical baseline)

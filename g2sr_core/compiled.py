@@ -3,9 +3,10 @@
 The triangulation's per-splat kernels (``g2sr_core.lm_kernels``, ``g2sr_core.triangulate``) and the
 detector's decoder are straight-line programs over a large batch dimension (splats, blocks). Inductor
 fuses them into a few loops over that dimension (a C++ compiler on CPU, triton on CUDA), where eager
-PyTorch streams hundreds of batch-sized temporaries through memory. Each function is compiled once
-per process (torch caches the result on disk); with ``dynamic=True`` a new batch size does not
-recompile. If compiling fails (no C++ compiler, an unsupported backend), everything runs eagerly
+PyTorch streams hundreds of batch-sized temporaries through memory. With ``dynamic=True`` a new
+batch size does not recompile. Each function is compiled ahead of time once per family of inputs
+and kept in a kernel store on disk (``PrecompiledKernel``, ``kernel_store_dir``): later processes
+load the program instead of tracing it again. If compiling fails (no C++ compiler, an unsupported backend), everything runs eagerly
 from then on, after one warning. ``G2SR_COMPILE_KERNELS=0`` in the environment turns compiling off
 (debugging; the test suite sets it, see tests/conftest.py). Inside ``eager_kernels()`` the calling
 thread runs the same functions eagerly while other threads compile them (the node maps while its
@@ -13,10 +14,17 @@ kernels compile in the background).
 """
 from __future__ import annotations
 
+import functools
+import hashlib
+import logging
 import os
+import platform
+import sys
 import threading
+import uuid
 import warnings
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Callable, Iterator
 
 import torch
@@ -29,6 +37,12 @@ CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"
 # 31-33 vs 22-28 ms per 2-view window, README Performance); dynamic_threads gives every loop nest a
 # parallel scope whatever the first size was.
 INDUCTOR_OPTIONS = {"cpp.dynamic_threads": True}
+STORE_ENV = "G2SR_KERNEL_STORE"
+# Ahead-of-time programs take float arguments and globals as constants (guarded by value): a float
+# traced as a tensor input carries a guard that fails in every new process (torch 2.13).
+_PRECOMPILE_CONFIG = {"specialize_float": True}
+MAX_PROGRAMS_PER_KERNEL = 4  # e.g. float32 / float64 on CPU / CUDA; past that, unmatched calls compile just in time
+log = logging.getLogger(__name__)
 _THREAD = threading.local()  # .eager: this thread runs the kernels uncompiled (eager_kernels)
 
 
@@ -90,10 +104,120 @@ class Kernels:
             with cls._lock:
                 compiled = cls._compiled.get(name)
                 if compiled is None:
-                    compiled = cls._compiled[name] = torch.compile(fn, dynamic=True, fullgraph=True, options=INDUCTOR_OPTIONS)
+                    compiled = cls._compiled[name] = compile_kernel(fn, name)
             return compiled(*args)
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, once, loudly
             cls._failed = f"{type(exc).__name__}: {exc}"[:300]
             warnings.warn(f"torch.compile of {name} failed, running the kernels eagerly ({cls._failed})",
                           RuntimeWarning, stacklevel=3)
             return fn(*args)
+
+
+def compile_kernel(fn: Callable, name: str) -> Callable:
+    """The compiled form of ``fn``: programs from the kernel store, else compiled on first call and
+    stored (``PrecompiledKernel``); without a store, ``torch.compile``'s just-in-time program."""
+    store, source = kernel_store_dir(), _source_hash(fn)
+    if store is None or source is None:
+        return _jit(fn)
+    return PrecompiledKernel(fn, store / f"{name}.{source}")
+
+
+def _source_hash(fn: Callable) -> str | None:
+    """Hash of the file defining fn, None if it has none (this package's files are in the store's
+    fingerprint already; this covers kernels defined elsewhere)."""
+    try:
+        return hashlib.sha256(Path(fn.__code__.co_filename).read_bytes()).hexdigest()[:12]
+    except (OSError, AttributeError):
+        return None
+
+
+def _jit(fn: Callable) -> Callable:
+    return torch.compile(fn, dynamic=True, fullgraph=True, options=INDUCTOR_OPTIONS)
+
+
+def kernel_store_dir() -> Path | None:
+    """Where precompiled kernels are kept: ``$G2SR_KERNEL_STORE`` ("off": none), else
+    ``g2sr_kernels/<fingerprint>`` in torch's compile cache (``TORCHINDUCTOR_CACHE_DIR``): the stored
+    programs hold the generated C++ / triton source, and the cache beside them its built libraries.
+    The fingerprint covers what a stored program depends on: torch, Python, the CPU's vector ISA,
+    the inductor options and this package's source (a changed kernel never loads an old program)."""
+    chosen = os.environ.get(STORE_ENV)
+    if chosen == "off":
+        return None
+    if chosen:
+        return Path(chosen) / _fingerprint()
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    return Path(cache_dir()) / "g2sr_kernels" / _fingerprint()
+
+
+@functools.lru_cache(maxsize=1)
+def _fingerprint() -> str:
+    h = hashlib.sha256()
+    for part in (torch.__version__, sys.version, platform.machine(), torch.backends.cpu.get_cpu_capability(),
+                 repr(sorted(INDUCTOR_OPTIONS.items())), repr(sorted(_PRECOMPILE_CONFIG.items()))):
+        h.update(part.encode() + b"\0")
+    for source in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(source.name.encode() + b"\0" + source.read_bytes())
+    return h.hexdigest()[:16]
+
+
+class PrecompiledKernel:
+    """One kernel's programs, each compiled ahead of time for one family of inputs and kept on disk.
+
+    A call runs the first program whose guards (dtypes, devices, dynamic-shape constraints, grad and
+    autocast state, constant arguments) accept its arguments; when none does, the arguments compile a
+    new program (``torch.compile(...).aot_compile``), which is saved to the store so that the next
+    process loads it instead of tracing (15-20 s of Python per start for the kernels of a window,
+    README Performance). A kernel the ahead-of-time path cannot capture falls back to the
+    just-in-time ``torch.compile``; a program that cannot be saved still serves this process."""
+
+    def __init__(self, fn: Callable, directory: Path):
+        self.fn, self.directory = fn, directory
+        self._lock = threading.Lock()  # one compile of a new program at a time
+        self._jit: Callable | None = None
+        self.programs: tuple = tuple(p for p in map(self._load, sorted(directory.glob("*.bin"))) if p is not None)
+        self.loaded = len(self.programs)
+
+    def __call__(self, *args):
+        program = self._match(args)
+        if program is None:
+            with self._lock:
+                program = self._match(args)  # another thread may have compiled it meanwhile
+                if program is None and self._jit is None and len(self.programs) < MAX_PROGRAMS_PER_KERNEL:
+                    self._add_program(args)
+                    program = self._match(args)
+                if program is None and self._jit is None:
+                    self._jit = _jit(self.fn)
+        # .fn: the program without its own second guard check (~60 us a call; lm_iteration runs ~15 times a window)
+        return program.fn(*args) if program is not None else self._jit(*args)
+
+    def _match(self, args: tuple):
+        return next((p for p in self.programs if p.guard_check(*args)), None)
+
+    def _add_program(self, args: tuple) -> None:
+        try:
+            with torch._dynamo.config.patch(**_PRECOMPILE_CONFIG):
+                program = _jit(self.fn).aot_compile((args, {}))
+        except Exception as exc:  # noqa: BLE001 - dynamo's ahead-of-time capture is narrower than its JIT
+            log.info("%s: no ahead-of-time program (%s: %s); compiling it at each start",
+                     self.directory.name, type(exc).__name__, str(exc)[:200])
+            self._jit = _jit(self.fn)
+            return
+        self.programs = self.programs + (program,)
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            program.save_compiled_function(str(self.directory / f"{uuid.uuid4().hex}.bin"))  # written atomically
+        except Exception as exc:  # noqa: BLE001 - an unwritable store costs the next start its compile, nothing else
+            log.warning("%s: could not store its compiled program in %s (%s: %s)", self.directory.name,
+                        self.directory, type(exc).__name__, exc)
+
+    def _load(self, path: Path):
+        try:
+            with open(path, "rb") as fh:
+                return torch.compiler.load_compiled_function(fh, f_globals=self.fn.__globals__)
+        except Exception as exc:  # noqa: BLE001 - a damaged or foreign file: compile anew, drop the file
+            log.warning("%s: ignoring unreadable stored program %s (%s: %s)", self.directory.name, path,
+                        type(exc).__name__, str(exc)[:200])
+            path.unlink(missing_ok=True)
+            return None

@@ -35,7 +35,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
-from g2sr_core.compiled import eager_kernels, use_persistent_compile_cache
+from g2sr_core.compiled import eager_kernels, kernel_store_dir, use_persistent_compile_cache
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.map_store import MapStore
@@ -368,7 +368,9 @@ class G2srNode(Node):
         if error is not None:
             self.get_logger().warning(f"compiling the kernels failed ({type(error).__name__}: {error}); windows compile them as they run")
         else:
-            self.get_logger().info(f"detector and triangulation kernels compiled in {time.monotonic() - t0:.1f} s")
+            store = kernel_store_dir()
+            self.get_logger().info(f"detector and triangulation kernels compiled in {time.monotonic() - t0:.1f} s "
+                                   f"({'kernel store ' + str(store) if store else 'no kernel store'})")
 
     @property
     def _compiling(self) -> bool:

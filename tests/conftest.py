@@ -19,8 +19,8 @@ use_persistent_compile_cache()
 
 @pytest.fixture
 def recording_compile(monkeypatch):
-    """Kernels "compile" (torch.compile replaced by a pass-through wrapper) and record the names of the
-    threads that run the compiled programs."""
+    """Kernels "compile" (g2sr_core.compiled.compile_kernel replaced by a pass-through wrapper) and
+    record the names of the threads that run the compiled programs."""
     import g2sr_core.compiled as CK
 
     monkeypatch.setenv(CK.COMPILE_ENV, "1")
@@ -28,11 +28,23 @@ def recording_compile(monkeypatch):
     monkeypatch.setattr(CK.Kernels, "_failed", None)
     threads: list[str] = []
 
-    def fake_compile(fn, **kwargs):
+    def fake_compile(fn, name):
         def run(*args):
             threads.append(threading.current_thread().name)
             return fn(*args)
         return run
 
-    monkeypatch.setattr(CK.torch, "compile", fake_compile)
+    monkeypatch.setattr(CK, "compile_kernel", fake_compile)
     return threads
+
+
+@pytest.fixture
+def kernel_store(monkeypatch, tmp_path):
+    """Kernels compile for real, into an empty kernel store of their own -> its directory."""
+    import g2sr_core.compiled as CK
+
+    monkeypatch.setenv(CK.COMPILE_ENV, "1")
+    monkeypatch.setenv(CK.STORE_ENV, str(tmp_path / "kernels"))
+    monkeypatch.setattr(CK.Kernels, "_compiled", {})
+    monkeypatch.setattr(CK.Kernels, "_failed", None)
+    return tmp_path / "kernels"

@@ -1,6 +1,10 @@
 """g2sr_core.compiled: compile-once dispatch and the per-thread eager override."""
 from __future__ import annotations
 
+import logging
+import subprocess
+import sys
+import textwrap
 import threading
 
 import torch
@@ -55,16 +59,102 @@ def weighted_rows(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return (x * w).sum(-1) + torch.exp(x[:, 0])
 
 
-def test_compiled_loops_use_the_threads_whatever_the_first_batch_size(monkeypatch):
+def test_compiled_loops_use_the_threads_whatever_the_first_batch_size(kernel_store):
     """Inductor's CPU loops are parallel or serial by the size of the call that compiled them; the
     kernels are compiled by a small warm-up window, then run on windows 10-100x larger."""
     from torch._inductor.utils import run_and_get_code
 
-    monkeypatch.setenv(CK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
-    monkeypatch.setattr(CK.Kernels, "_compiled", {})
-    monkeypatch.setattr(CK.Kernels, "_failed", None)
     x, w = torch.randn(64, 3), torch.randn(64, 3)
     out, code = run_and_get_code(CK.Kernels(True).run, weighted_rows, 64, x, w)
     assert CK.Kernels._failed is None, CK.Kernels._failed
     torch.testing.assert_close(out, weighted_rows(x, w))
     assert "#pragma omp parallel" in "\n".join(code)  # 64 rows: serial without cpp.dynamic_threads
+
+
+_TWO_RUNS = textwrap.dedent("""
+    import sys, torch
+    sys.path.insert(0, {dir!r})
+    import g2sr_core.compiled as CK
+    from kernel_module import weighted_rows
+    from torch._dynamo.utils import counters
+    x, w = torch.randn(300, 3), torch.randn(300, 3)
+    out = CK.Kernels(True).run(weighted_rows, 300, x, w)
+    torch.testing.assert_close(out, weighted_rows(x, w))
+    small = CK.Kernels(True).run(weighted_rows, 7, x[:7], w[:7])  # another batch size: the same program
+    torch.testing.assert_close(small, weighted_rows(x[:7], w[:7]))
+    kernel = CK.Kernels._compiled["kernel_module.weighted_rows"]
+    print(kernel.loaded, len(kernel.programs), counters["stats"]["unique_graphs"])
+""")
+
+
+def _run_in_new_process(tmp_path, store) -> list[int]:
+    (tmp_path / "kernel_module.py").write_text(textwrap.dedent('''
+        import torch
+
+        def weighted_rows(x, w):
+            return (x * w).sum(-1) + torch.exp(x[:, 0])
+    '''))
+    env = {**CK.os.environ, CK.COMPILE_ENV: "1", CK.STORE_ENV: str(store)}
+    done = subprocess.run([sys.executable, "-c", _TWO_RUNS.format(dir=str(tmp_path))], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return [int(v) for v in done.stdout.split()]
+
+
+def test_a_kernel_compiled_in_one_process_is_loaded_not_traced_in_the_next(tmp_path):
+    store = tmp_path / "kernels"
+    assert _run_in_new_process(tmp_path, store) == [0, 1, 1]  # compiled here: one program, one graph traced
+    assert len(list(store.rglob("*.bin"))) == 1
+    assert _run_in_new_process(tmp_path, store) == [1, 1, 0]  # loaded: nothing traced
+
+
+def test_a_changed_kernel_source_does_not_load_the_old_program(tmp_path):
+    store = tmp_path / "kernels"
+    _run_in_new_process(tmp_path, store)
+    (tmp_path / "kernel_module.py").write_text((tmp_path / "kernel_module.py").read_text().replace("torch.exp", "torch.sin"))
+    env = {**CK.os.environ, CK.COMPILE_ENV: "1", CK.STORE_ENV: str(store)}
+    script = _TWO_RUNS.format(dir=str(tmp_path)).replace("torch.exp", "torch.sin")
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert [int(v) for v in done.stdout.split()] == [0, 1, 1]
+    assert len(list(store.rglob("*.bin"))) == 2
+
+
+def test_inputs_no_stored_program_accepts_get_a_program_of_their_own(kernel_store, monkeypatch):
+    x, w = torch.randn(50, 3), torch.randn(50, 3)
+    CK.Kernels(True).run(weighted_rows, 50, x, w)
+    out64 = CK.Kernels(True).run(weighted_rows, 50, x.double(), w.double())  # dtypes are guarded
+    torch.testing.assert_close(out64, weighted_rows(x.double(), w.double()))
+    assert len(CK.Kernels._compiled[f"{__name__}.weighted_rows"].programs) == 2
+
+    def no_compiler(*args, **kwargs):
+        raise AssertionError("compiled although a stored program fits")
+
+    monkeypatch.setattr(CK.Kernels, "_compiled", {})  # a new process: both programs load, nothing compiles
+    monkeypatch.setattr(CK.torch, "compile", no_compiler)
+    for dtype in (torch.float32, torch.float64):
+        got = CK.Kernels(True).run(weighted_rows, 50, x.to(dtype), w.to(dtype))
+        torch.testing.assert_close(got, weighted_rows(x.to(dtype), w.to(dtype)))
+    assert CK.Kernels._failed is None, CK.Kernels._failed
+    assert CK.Kernels._compiled[f"{__name__}.weighted_rows"].loaded == 2
+
+
+def test_a_damaged_stored_program_is_dropped_and_compiled_again(kernel_store, caplog):
+    x, w = torch.randn(50, 3), torch.randn(50, 3)
+    CK.Kernels(True).run(weighted_rows, 50, x, w)
+    (stored,) = kernel_store.rglob("*.bin")
+    stored.write_bytes(stored.read_bytes()[:100])  # e.g. a disk that filled up
+    CK.Kernels._compiled.clear()
+    with caplog.at_level(logging.WARNING, logger=CK.__name__):
+        torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
+    assert "unreadable stored program" in caplog.text and not stored.exists()
+    assert CK.Kernels._failed is None and len(list(kernel_store.rglob("*.bin"))) == 1
+
+
+def test_an_unwritable_store_still_compiles(kernel_store, caplog):
+    kernel_store.parent.mkdir(parents=True, exist_ok=True)
+    kernel_store.write_text("")  # a file where the store's directory should be
+    x, w = torch.randn(50, 3), torch.randn(50, 3)
+    with caplog.at_level(logging.WARNING, logger=CK.__name__):
+        torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
+    assert "could not store" in caplog.text and CK.Kernels._failed is None

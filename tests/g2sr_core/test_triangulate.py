@@ -439,7 +439,7 @@ def test_compiled_kernels_match_eager_and_fall_back_when_compiling_fails(monkeyp
     def broken_compile(*args, **kwargs):
         raise RuntimeError("no C++ compiler")
 
-    monkeypatch.setattr(LK.torch, "compile", broken_compile)
+    monkeypatch.setattr(LK, "compile_kernel", broken_compile)
     monkeypatch.setattr(LK.Kernels, "_compiled", {})
     monkeypatch.setattr(LK.Kernels, "_failed", None)
     with pytest.warns(RuntimeWarning, match="running the kernels eagerly"):
