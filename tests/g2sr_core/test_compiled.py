@@ -158,3 +158,20 @@ def test_an_unwritable_store_still_compiles(kernel_store, caplog):
     with caplog.at_level(logging.WARNING, logger=CK.__name__):
         torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
     assert "could not store" in caplog.text and CK.Kernels._failed is None
+
+
+def project(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return x @ w
+
+
+def test_a_program_compiled_under_autocast_serves_only_autocast_calls(kernel_store):
+    """The detector runs under bf16 autocast on some CPUs and in float32 elsewhere (and in tests)."""
+    x, w = torch.randn(64, 16), torch.randn(16, 8)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert CK.Kernels(True).run(project, 64, x, w).dtype == torch.bfloat16
+    CK.Kernels._compiled.clear()  # a new process: the bf16 program loads
+    out = CK.Kernels(True).run(project, 64, x, w)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, x @ w)  # float32 accuracy: bf16 rounding would miss it by ~1e-2
+    assert CK.Kernels._compiled[f"{__name__}.project"].loaded == 1
+    assert len(CK.Kernels._compiled[f"{__name__}.project"].programs) == 2
