@@ -29,6 +29,8 @@ setup(
         "mcap>=1.1,<2",
         "mcap-ros2-support>=0.5,<1",
         "tqdm>=4.60,<5",
+        "filelock>=3.12,<5",  # the kernel store's lock across processes (g2sr_core.compiled)
+        "PyYAML>=6,<7",  # g2sr-compile-kernels reads the node's parameters file
     ],
     extras_require={
         # rclpy and messages from pip; a full ROS install provides them instead.
@@ -44,6 +46,7 @@ setup(
             "g2sr-make-bag = g2sr_ros.make_bag:main",
             "g2sr-play = g2sr_ros.play:main",
             "g2sr-bench = g2sr_ros.bench:main",
+            "g2sr-compile-kernels = g2sr_ros.compile_kernels:main",
             "g2sr-check-poses = g2sr_ros.check_poses:main",
             "g2sr-refine-poses = g2sr_ros.refine_poses:main",
             "g2sr-train-detector = g2sr_core.train_detector:main",

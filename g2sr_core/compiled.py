@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import torch
+from filelock import FileLock
 
 COMPILE_ENV = "G2SR_COMPILE_KERNELS"
 CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"
@@ -142,7 +143,7 @@ def kernel_store_dir() -> Path | None:
     The fingerprint covers what a stored program depends on: torch, Python, the CPU's vector ISA,
     the inductor options and this package's source (a changed kernel never loads an old program)."""
     chosen = os.environ.get(STORE_ENV)
-    if chosen == "off":
+    if chosen == "off" or not hasattr(torch.compiler, "load_compiled_function"):  # an older torch: no ahead-of-time API
         return None
     if chosen:
         return Path(chosen) / _fingerprint()
@@ -176,8 +177,10 @@ class PrecompiledKernel:
         self.fn, self.directory = fn, directory
         self._lock = threading.Lock()  # one compile of a new program at a time
         self._jit: Callable | None = None
-        self.programs: tuple = tuple(p for p in map(self._load, sorted(directory.glob("*.bin"))) if p is not None)
-        self.loaded = len(self.programs)
+        self._seen: set[Path] = set()
+        self.programs: tuple = ()
+        self.loaded = 0
+        self._load_new()
 
     def __call__(self, *args):
         program = self._match(args)
@@ -185,8 +188,12 @@ class PrecompiledKernel:
             with self._lock:
                 program = self._match(args)  # another thread may have compiled it meanwhile
                 if program is None and self._jit is None and len(self.programs) < MAX_PROGRAMS_PER_KERNEL:
-                    self._add_program(args)
-                    program = self._match(args)
+                    with self._store_lock():
+                        self._load_new()  # another process may have stored one since
+                        program = self._match(args)
+                        if program is None:
+                            self._add_program(args)
+                            program = self._match(args)
                 if program is None and self._jit is None:
                     self._jit = _jit(self.fn)
         # .fn: the program without its own second guard check (~60 us a call; lm_iteration runs ~15 times a window)
@@ -207,10 +214,38 @@ class PrecompiledKernel:
         self.programs = self.programs + (program,)
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            program.save_compiled_function(str(self.directory / f"{uuid.uuid4().hex}.bin"))  # written atomically
+            path = self.directory / f"{uuid.uuid4().hex}.bin"
+            program.save_compiled_function(str(path))  # written atomically
+            self._seen.add(path)
         except Exception as exc:  # noqa: BLE001 - an unwritable store costs the next start its compile, nothing else
             log.warning("%s: could not store its compiled program in %s (%s: %s)", self.directory.name,
                         self.directory, type(exc).__name__, exc)
+
+    @contextmanager
+    def _store_lock(self) -> Iterator[None]:
+        """Across processes (a node and a replay starting together): one compiles, the other then
+        loads its program. A store that cannot hold the lock file gets no lock."""
+        lock: FileLock | None = FileLock(str(self.directory.parent / f"{self.directory.name}.lock"))
+        try:
+            self.directory.parent.mkdir(parents=True, exist_ok=True)
+            lock.acquire()
+        except OSError:
+            lock = None
+        try:
+            yield
+        finally:
+            if lock is not None:
+                lock.release()
+
+    def _load_new(self) -> None:
+        """Loads the stored programs not loaded yet."""
+        for path in sorted(self.directory.glob("*.bin")):
+            if path in self._seen:
+                continue
+            self._seen.add(path)
+            program = self._load(path)
+            if program is not None:
+                self.programs, self.loaded = self.programs + (program,), self.loaded + 1
 
     def _load(self, path: Path):
         try:

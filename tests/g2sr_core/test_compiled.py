@@ -87,7 +87,7 @@ _TWO_RUNS = textwrap.dedent("""
 """)
 
 
-def _run_in_new_process(tmp_path, store) -> list[int]:
+def _start_new_process(tmp_path, store) -> subprocess.Popen:
     (tmp_path / "kernel_module.py").write_text(textwrap.dedent('''
         import torch
 
@@ -95,10 +95,18 @@ def _run_in_new_process(tmp_path, store) -> list[int]:
             return (x * w).sum(-1) + torch.exp(x[:, 0])
     '''))
     env = {**CK.os.environ, CK.COMPILE_ENV: "1", CK.STORE_ENV: str(store)}
-    done = subprocess.run([sys.executable, "-c", _TWO_RUNS.format(dir=str(tmp_path))], env=env,
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return [int(v) for v in done.stdout.split()]
+    return subprocess.Popen([sys.executable, "-c", _TWO_RUNS.format(dir=str(tmp_path))], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _result(proc: subprocess.Popen) -> list[int]:
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    return [int(v) for v in out.split()]
+
+
+def _run_in_new_process(tmp_path, store) -> list[int]:
+    return _result(_start_new_process(tmp_path, store))
 
 
 def test_a_kernel_compiled_in_one_process_is_loaded_not_traced_in_the_next(tmp_path):
@@ -106,6 +114,14 @@ def test_a_kernel_compiled_in_one_process_is_loaded_not_traced_in_the_next(tmp_p
     assert _run_in_new_process(tmp_path, store) == [0, 1, 1]  # compiled here: one program, one graph traced
     assert len(list(store.rglob("*.bin"))) == 1
     assert _run_in_new_process(tmp_path, store) == [1, 1, 0]  # loaded: nothing traced
+
+
+def test_processes_starting_together_compile_a_kernel_once(tmp_path):
+    store = tmp_path / "kernels"
+    procs = [_start_new_process(tmp_path, store) for _ in range(2)]
+    # one compiles and stores, the other waits for the store's lock and loads its program
+    assert sorted(_result(p) for p in procs) == [[0, 1, 1], [1, 1, 0]]
+    assert len(list(store.rglob("*.bin"))) == 1
 
 
 def test_a_changed_kernel_source_does_not_load_the_old_program(tmp_path):
@@ -175,3 +191,17 @@ def test_a_program_compiled_under_autocast_serves_only_autocast_calls(kernel_sto
     torch.testing.assert_close(out, x @ w)  # float32 accuracy: bf16 rounding would miss it by ~1e-2
     assert CK.Kernels._compiled[f"{__name__}.project"].loaded == 1
     assert len(CK.Kernels._compiled[f"{__name__}.project"].programs) == 2
+
+
+def test_a_program_another_process_stored_meanwhile_is_loaded_not_compiled_again(kernel_store, monkeypatch):
+    name = f"{__name__}.weighted_rows"
+    first, second = CK.compile_kernel(weighted_rows, name), CK.compile_kernel(weighted_rows, name)  # both find no program
+    x, w = torch.randn(50, 3), torch.randn(50, 3)
+    second(x, w)  # compiles and stores
+
+    def no_compiler(*args, **kwargs):
+        raise AssertionError("compiled although the store holds a program for these inputs")
+
+    monkeypatch.setattr(CK.torch, "compile", no_compiler)
+    torch.testing.assert_close(first(x, w), weighted_rows(x, w))
+    assert first.loaded == 1 and len(list(kernel_store.rglob("*.bin"))) == 1

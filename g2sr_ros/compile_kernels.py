@@ -1,0 +1,74 @@
+"""g2sr-compile-kernels: fill the kernel store before a robot's first start (README Set-up).
+
+Builds the reconstructor that ``g2sr-node`` builds from the same parameters file and runs its warm-up
+for each window size, so that the node then loads its kernels in seconds instead of compiling them for
+minutes at its first start (e.g. run it once when the robot's software image is built, on the same
+kind of CPU / GPU: the store is keyed by torch, Python, the CPU's vector ISA and this package's code).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+
+from g2sr_core.compiled import Kernels, kernel_store_dir, use_persistent_compile_cache, will_compile
+from g2sr_ros.node_config import NodeConfig
+
+
+def load_node_parameters(path: Path, node_name: str = "g2sr") -> dict[str, Any]:
+    """The ``ros__parameters`` of ``node_name`` (or of the ``/**`` wildcard) in a ROS 2 parameters file."""
+    data = yaml.safe_load(path.read_text())
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: not a ROS 2 parameters file (a mapping of node names)")
+    for key in (node_name, f"/{node_name}", "/**"):
+        section = data.get(key)
+        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
+            return section["ros__parameters"]
+    raise ValueError(f"{path}: no '{node_name}: ros__parameters:' section (found {sorted(map(str, data))})")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="g2sr-compile-kernels", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--params-file", type=Path, help="the node's parameters file (default: the node's defaults)")
+    ap.add_argument("--node-name", default="g2sr", help="the node's section in the file (default: g2sr)")
+    ap.add_argument("--views", type=int, nargs="+", choices=(2, 3),
+                    help="window sizes to compile for (default: the file's window_size)")
+    args = ap.parse_args(argv)
+    use_persistent_compile_cache()
+    try:
+        params = load_node_parameters(args.params_file, args.node_name) if args.params_file else {}
+        config = NodeConfig.from_mapping(params)
+    except (OSError, ValueError, yaml.YAMLError) as err:
+        print(f"g2sr-compile-kernels: {err}", file=sys.stderr)
+        return 2
+    if config.errors():
+        print("g2sr-compile-kernels: " + "; ".join(config.errors()), file=sys.stderr)
+        return 2
+    if not will_compile(True):
+        print("g2sr-compile-kernels: kernels are not compiled in this environment (G2SR_COMPILE_KERNELS=0 or an earlier failure)")
+        return 0
+    from g2sr_core.pipeline import Reconstructor  # heavy: after the arguments are known to be good
+
+    try:
+        reconstructor = Reconstructor(config.reconstructor_config())
+    except (ValueError, RuntimeError, OSError) as err:  # e.g. device cuda without a GPU, unreadable weights
+        print(f"g2sr-compile-kernels: {err}", file=sys.stderr)
+        return 2
+    for views in args.views or [config.window_size]:
+        seconds = reconstructor.warm_up(views)
+        print(f"{views}-view windows: kernels ready in {seconds:.1f} s")
+    if Kernels._failed is not None:
+        print(f"g2sr-compile-kernels: compiling failed ({Kernels._failed}); the node will run the kernels uncompiled",
+              file=sys.stderr)
+        return 1
+    store = kernel_store_dir()
+    print(f"kernel store: {store}" if store else
+          "no kernel store (G2SR_KERNEL_STORE=off, or this torch has no ahead-of-time compile): each start compiles")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

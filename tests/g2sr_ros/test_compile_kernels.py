@@ -1,0 +1,56 @@
+"""g2sr-compile-kernels: the node's kernels compiled from its parameters file."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+import g2sr_core.compiled as CK
+from g2sr_ros.compile_kernels import load_node_parameters, main
+
+REPO = Path(__file__).resolve().parents[2]
+KERNELS = {
+    "g2sr_core.detect._encode_images", "g2sr_core.detect._decode_tokens", "g2sr_core.detect.decode_splats",
+    "g2sr_core.triangulate.setup_problem", "g2sr_core.lm_kernels.normal_equations",
+    "g2sr_core.lm_kernels.lm_iteration", "g2sr_core.triangulate.finish_problem",
+}
+
+
+def test_compiles_every_kernel_of_the_nodes_reconstructor(recording_compile, capsys):
+    assert main(["--params-file", str(REPO / "config" / "g2sr.yaml"), "--views", "2", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "2-view windows: kernels ready" in out and "3-view windows: kernels ready" in out
+    assert set(CK.Kernels._compiled) == KERNELS and recording_compile
+    assert "kernel store: " in out
+
+
+def test_reads_the_nodes_section_or_the_wildcard(tmp_path):
+    f = tmp_path / "p.yaml"
+    f.write_text("/**:\n  ros__parameters:\n    window_size: 3\n")
+    assert load_node_parameters(f) == {"window_size": 3}
+    f.write_text("other:\n  ros__parameters: {}\n")
+    with pytest.raises(ValueError, match="no 'g2sr: ros__parameters:' section"):
+        load_node_parameters(f)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("g2sr:\n  ros__parameters:\n    window_sise: 3\n", "unknown parameter 'window_sise'"),
+    ("g2sr:\n  ros__parameters:\n    window_size: 4\n", "window_size"),
+    pytest.param("g2sr:\n  ros__parameters:\n    device: cuda\n", "CUDA",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")),
+    ("g2sr: [unclosed\n", "p.yaml|expected"),
+])
+def test_bad_parameters_exit_2_naming_the_problem(recording_compile, tmp_path, capsys, text, message):
+    f = tmp_path / "p.yaml"
+    f.write_text(text)
+    assert main(["--params-file", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err), err
+    assert CK.Kernels._compiled == {}
+
+
+def test_a_missing_file_exits_2(tmp_path, capsys):
+    assert main(["--params-file", str(tmp_path / "none.yaml")]) == 2
+    assert "none.yaml" in capsys.readouterr().err
