@@ -42,7 +42,7 @@ STORE_ENV = "G2SR_KERNEL_STORE"
 # Ahead-of-time programs take float arguments and globals as constants (guarded by value): a float
 # traced as a tensor input carries a guard that fails in every new process (torch 2.13).
 _PRECOMPILE_CONFIG = {"specialize_float": True}
-MAX_PROGRAMS_PER_KERNEL = 4  # e.g. float32 / float64 on CPU / CUDA; past that, unmatched calls compile just in time
+MAX_PROGRAMS_PER_KERNEL = 8  # e.g. float32 / float64 / bf16 autocast on CPU / CUDA; past that, unmatched calls compile just in time
 log = logging.getLogger(__name__)
 _THREAD = threading.local()  # .eager: this thread runs the kernels uncompiled (eager_kernels)
 
@@ -200,7 +200,12 @@ class PrecompiledKernel:
         return program.fn(*args) if program is not None else self._jit(*args)
 
     def _match(self, args: tuple):
-        return next((p for p in self.programs if p.guard_check(*args)), None)
+        for i, program in enumerate(self.programs):
+            if program.guard_check(*args):
+                if i:  # to the front: a process's calls mostly come in one family, checked first from now on
+                    self.programs = (program,) + self.programs[:i] + self.programs[i + 1:]
+                return program
+        return None
 
     def _add_program(self, args: tuple) -> None:
         try:

@@ -14,6 +14,7 @@ from torch import Tensor
 from g2sr_core.detect import DetectorConfig, build_detector
 from g2sr_core.flow import FlowConfig, build_flow, flows_forward_backward
 from g2sr_core.image import fit_to_multiple, to_rgb_float
+from g2sr_core.render import render_surfels
 from g2sr_core.track import BORDER_MARGIN_PX, track_splats
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
 from g2sr_core.types import Camera, Splats2D, Surfels, as_index
@@ -173,8 +174,9 @@ class Reconstructor:
         return detector_compiles or will_compile(self.config.triangulation.compile_kernels)
 
     def warm_up(self, views: int = 2) -> float:
-        """Compile the detector's and the triangulation's kernels now rather than in the first real
-        window: reconstructs one small synthetic window of ``views`` views. -> seconds taken (0 when
+        """Compile the detector's, the triangulation's and the renderer's kernels now rather than in the
+        first real window: reconstructs one small synthetic window of ``views`` views and renders it (the
+        node, replay and bench render every window). -> seconds taken (0 when
         nothing compiles). May run in one thread while another reconstructs (the node does): it passes
         no keys, so the reuse cache is untouched, and the detector and flow only read shared state."""
         from g2sr_core.synthetic import make_sequence
@@ -184,7 +186,8 @@ class Reconstructor:
         t0 = time.perf_counter()
         frames = make_sequence(2 * views - 1, width=16 * self.config.block_size, height=12 * self.config.block_size)[::2]
         cams = [Camera.from_arrays(f.K, f.T_world_cam, f.rgb.shape[1], f.rgb.shape[0]) for f in frames]
-        self.reconstruct([f.rgb for f in frames], cams)
+        out = self.reconstruct([f.rgb for f in frames], cams)
+        render_surfels(cams[0].to(self.device), out.surfels.only_valid())
         return time.perf_counter() - t0
 
     def clear_cache(self) -> None:

@@ -8,7 +8,8 @@ disc can span, so near-grazing planes cannot shoot to infinity.
 Compositing is front-to-back and tile-based: surfels are sorted once by centre depth, each tile gets
 the depth-ordered list of surfels whose pixel box touches it, and tiles with similar list lengths are
 blended together as dense [tiles, slots, tile pixels] tensors (cumulative product of 1 - α over the
-slots), in chunks of bounded size. Transmittance carries across slot chunks, so the result is exact.
+slots), in chunks of bounded size, by one compiled kernel per chunk (``_blend``, g2sr_core.compiled).
+Transmittance carries across slot chunks, so the result is exact.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from g2sr_core.compiled import Kernels
 from g2sr_core.geometry import project_surfels, quat_to_rotmat
 from g2sr_core.types import Camera, Surfels
 
@@ -31,9 +33,12 @@ class RenderConfig:
     max_alpha: float = 0.99  # alpha = min(opacity, max_alpha) exp(-q/2): one surfel never hides all behind it
     min_alpha: float = 1.0 / 255.0  # (surfel, pixel) pairs fainter than this are skipped
     tile: int = 8  # tile side in pixels: smaller tiles waste less on surfel boxes, larger ones batch better
-    chunk_pairs: int = 65_536  # (surfel slot, pixel) elements per dense batch on CPU: cache-sized temporaries
+    # (surfel slot, pixel) elements per dense batch on CPU: the compiled blend keeps no batch-sized
+    # temporaries, so fewer, larger calls win (README Performance, session 10); ~12 MB transient eagerly
+    chunk_pairs: int = 524_288
     chunk_pairs_cuda: int = 4_194_304  # the same on CUDA, where fewer, larger kernels win
     group_pairs: int = 2_000_000  # (surfel, tile) pairs per depth-ordered surfel group: bounds memory
+    compile_kernels: bool = True  # the per-batch blend through torch.compile (g2sr_core.compiled)
 
 
 @dataclass
@@ -199,10 +204,10 @@ def _composite_group(
     slot = torch.arange(n_pairs, device=device) - starts[pair_rank]  # [Q] position in its tile's list
     lengths, starts = lengths.tolist(), starts.tolist()  # host copies: the loop below walks batches of tiles
 
+    kernels = Kernels(config.compile_kernels)
     off = torch.arange(ts, device=device, dtype=dtype)
     chunk = config.chunk_pairs_cuda if device.type == "cuda" else config.chunk_pairs
     k_step = max(1, chunk // n_px)
-    log_max_alpha = math.log(config.max_alpha)
     r0 = 0
     while r0 < len(lengths):
         k = lengths[r0]
@@ -217,19 +222,21 @@ def _composite_group(
         for k0 in range(0, k, k_step):
             ids = table[:, k0 : k0 + k_step]
             prm = proj.params.index_select(1, ids.reshape(-1)).view(-1, *ids.shape)  # [16, n, K]
-            d, c, t_out = _blend(prm, xs, ys, t_in, log_max_alpha)
+            # batch size min(tiles, slots): a batch of one tile or one slot runs eagerly (a size of 1
+            # would specialise the compiled program)
+            d, c, t_out = kernels.run(_blend, min(ids.shape), prm, xs, ys, t_in)
             d_sum, c_sum, t_in = d_sum + d, c_sum + c, t_out
         trans[tid], acc_depth[tid], acc_color[tid] = t_in, d_sum, c_sum
         r0 = r1
 
 
-def _blend(prm: Tensor, xs: Tensor, ys: Tensor, t_in: Tensor, log_max_alpha: float) -> tuple[Tensor, Tensor, Tensor]:
+def _blend(prm: Tensor, xs: Tensor, ys: Tensor, t_in: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Front-to-back blend of K depth-ordered surfels over n tiles.
 
     prm [16, n, K] packed surfels, xs [n, 1, 1, ts] and ys [n, 1, ts, 1] pixel coordinates, t_in [n, P]
     incoming transmittance (P = ts²) -> depth sum [n, P], colour sum [n, P, 3], outgoing transmittance [n, P].
     Terms that depend on one pixel axis only are formed on [n, K, 1, ts] / [n, K, ts, 1] and broadcast
-    once, which keeps the full-size work to about ten passes.
+    once; compiled, the rest fuses into a few loops (no in-place or out= ops, which dynamo cannot capture).
     """
     n, K = prm.shape[1:]
     f = prm[..., None, None]  # [16, n, K, 1, 1]
@@ -237,12 +244,10 @@ def _blend(prm: Tensor, xs: Tensor, ys: Tensor, t_in: Tensor, log_max_alpha: flo
     Q = torch.addcmul((f[5] + f[2] * du * du) + f[4] * dv * dv, f[3] * dv, du)  # [n, K, ts, ts] log alpha
     # Culled pairs get exp(-80) ~ 1e-35, which leaves 1 - alpha == 1 exactly; exp of -inf or of values
     # that underflow to denormals runs two orders of magnitude slower on CPU.
-    alpha = Q.masked_fill_(Q < f[6], -80.0).exp_().reshape(n, K, -1)  # [n, K, P]
-    C = torch.cumprod(torch.rsub(alpha, 1.0), dim=1)  # [n, K, P] transmittance after each slot
-    w = torch.empty_like(C)  # blending weight = transmittance before - after
-    w[:, 0] = 1.0 - C[:, 0]
-    torch.sub(C[:, :-1], C[:, 1:], out=w[:, 1:])
-    den = ((f[7] * xs + f[9]) + f[8] * ys).clamp_(f[11], f[12]).reshape(n, K, -1)
+    alpha = Q.masked_fill(Q < f[6], -80.0).exp().reshape(n, K, -1)  # [n, K, P]
+    C = torch.cumprod(1.0 - alpha, dim=1)  # [n, K, P] transmittance after each slot
+    w = torch.cat([1.0 - C[:, :1], C[:, :-1] - C[:, 1:]], 1)  # blending weight = transmittance before - after
+    den = ((f[7] * xs + f[9]) + f[8] * ys).clamp(f[11], f[12]).reshape(n, K, -1)
     depth = torch.bmm((w / den).transpose(1, 2), prm[10, :, :, None])[..., 0]  # [n, P]: sum_k w p3 / den
     color = torch.bmm(w.transpose(1, 2), prm[13:16].permute(1, 2, 0))  # [n, P, 3]
     return t_in * depth, t_in[..., None] * color, t_in * C[:, -1]

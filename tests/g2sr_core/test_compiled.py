@@ -152,7 +152,11 @@ def test_inputs_no_stored_program_accepts_get_a_program_of_their_own(kernel_stor
         got = CK.Kernels(True).run(weighted_rows, 50, x.to(dtype), w.to(dtype))
         torch.testing.assert_close(got, weighted_rows(x.to(dtype), w.to(dtype)))
     assert CK.Kernels._failed is None, CK.Kernels._failed
-    assert CK.Kernels._compiled[f"{__name__}.weighted_rows"].loaded == 2
+    kernel = CK.Kernels._compiled[f"{__name__}.weighted_rows"]
+    assert kernel.loaded == 2
+    for dtype in (torch.float32, torch.float64):  # the family called last is checked first from then on
+        CK.Kernels(True).run(weighted_rows, 50, x.to(dtype), w.to(dtype))
+        assert kernel.programs[0].guard_check(x.to(dtype), w.to(dtype))
 
 
 def test_a_damaged_stored_program_is_dropped_and_compiled_again(kernel_store, caplog):

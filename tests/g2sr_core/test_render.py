@@ -170,6 +170,25 @@ def test_chunking_does_not_change_the_result():
     assert torch.allclose(other_tile.opacity, ref.opacity, atol=1e-5)
 
 
+def test_compiled_blend_matches_eager(kernel_store):
+    """The renderer's blend runs compiled in the product (the suite runs it eagerly elsewhere)."""
+    import g2sr_core.compiled as CK
+
+    cam = _camera()
+    surfels, *_ = _plane_grid("cpu")
+    eager = render_surfels(cam, surfels, RenderConfig(compile_kernels=False))
+    # small chunks: many batches of different tile and slot counts through one compiled program
+    for cfg in (RenderConfig(), RenderConfig(chunk_pairs=64 * 40, group_pairs=500)):
+        compiled = render_surfels(cam, surfels, cfg)
+        assert CK.Kernels._failed is None, CK.Kernels._failed
+        assert "g2sr_core.render._blend" in CK.Kernels._compiled
+        torch.testing.assert_close(compiled.opacity, eager.opacity, atol=1e-5, rtol=0)
+        torch.testing.assert_close(compiled.color, eager.color, atol=1e-5, rtol=0)
+        assert torch.equal(torch.isfinite(compiled.depth), torch.isfinite(eager.depth))
+        both = torch.isfinite(eager.depth)
+        torch.testing.assert_close(compiled.depth[both], eager.depth[both], rtol=1e-5, atol=0)
+
+
 def test_float64_input_keeps_dtype():
     s = _disc([0.0, 0.0, 2.0], torch.eye(3), 0.2, [0.3, 0.3, 0.3], 0.9).to(dtype=torch.float64)
     out = render_surfels(_camera(), s)
