@@ -369,7 +369,7 @@ class G2srNode(Node):
             self.get_logger().warning(f"compiling the kernels failed ({type(error).__name__}: {error}); windows compile them as they run")
         else:
             store = kernel_store_dir()
-            self.get_logger().info(f"detector and triangulation kernels compiled in {time.monotonic() - t0:.1f} s "
+            self.get_logger().info(f"detector, triangulation and renderer kernels compiled in {time.monotonic() - t0:.1f} s "
                                    f"({'kernel store ' + str(store) if store else 'no kernel store'})")
 
     @property
