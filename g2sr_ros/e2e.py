@@ -122,7 +122,7 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
             raise RuntimeError("g2sr-node published no diagnostics within the start-up timeout")
         if not ready():
             raise RuntimeError("g2sr-node was still warming up at the end of the start-up timeout")
-        play_cmd = [sys.executable, "-m", "g2sr_ros.play", str(bag), "--rate", str(rate), "--start-delay", "3.0"]
+        play_cmd = [sys.executable, "-m", "g2sr_ros.play", str(bag), "--rate", str(rate), "--start-delay", "1.0", "--wait-for-subscribers", "30"]
         play_proc = subprocess.Popen(play_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         while play_proc.poll() is None:
             ex.spin_once(timeout_sec=0.05)

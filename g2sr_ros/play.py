@@ -66,9 +66,13 @@ def play_bag(
     qos: str = "reliable",
     should_stop: Callable[[], bool] = lambda: False,
     published: Optional[Counter] = None,
+    wait_for_subscribers_s: float = 0.0,
 ) -> Counter:
     """Publish ``bag`` on ``node``; counts messages per output topic into ``published`` (returned; it
-    stays valid when Ctrl-C interrupts). Stops early when ``should_stop()`` is true."""
+    stays valid when Ctrl-C interrupts). Stops early when ``should_stop()`` is true.
+    wait_for_subscribers_s: wait up to that long, before the start delay, until every topic has a
+    subscriber (discovery across processes takes a moment; a reliable subscriber that has not matched
+    yet misses the first messages)."""
     from rclpy.serialization import deserialize_message
 
     if not rate > 0:
@@ -92,6 +96,15 @@ def play_bag(
                 continue
             publishers[topic] = (node.create_publisher(cls, remap.get(topic, topic), profile), cls)
         wanted = [t for t, p in publishers.items() if p is not None]
+        deadline = time.monotonic() + wait_for_subscribers_s
+        while wait_for_subscribers_s > 0 and not should_stop():
+            unmatched = [t for t in wanted if publishers[t][0].get_subscription_count() == 0]
+            if not unmatched:
+                break
+            if time.monotonic() > deadline:
+                log.warning("no subscriber after %.1f s on %s; playing anyway", wait_for_subscribers_s, ", ".join(unmatched))
+                break
+            time.sleep(0.05)
         if start_delay > 0:
             time.sleep(start_delay)  # lets subscribers discover the new publishers
         while wanted:
@@ -121,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
     p.add_argument("--start-delay", type=float, default=0.5, help="seconds to wait before the first message")
     p.add_argument("--qos", choices=("reliable", "sensor"), default="reliable")
+    p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
+                   help="first wait up to SECONDS until every topic has a subscriber")
     return p
 
 
@@ -142,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     interrupted = False
     try:
         play_bag(node, a.bag, a.rate, a.loop, a.topics, remap, a.start_delay, a.qos,
-                 should_stop=lambda: not context.ok(), published=published)
+                 should_stop=lambda: not context.ok(), published=published, wait_for_subscribers_s=a.wait_for_subscribers)
     except KeyboardInterrupt:
         interrupted = True
     except (FileNotFoundError, ValueError) as err:

@@ -226,6 +226,50 @@ def test_play_publishes_to_a_subscriber(tmp_path, monkeypatch, capsys):
     assert "/remapped/image: 4" in out and "/camera/pose: 4" in out and "camera_info" not in out
 
 
+def test_play_waits_for_a_subscriber_before_the_first_message(tmp_path, caplog):
+    import logging
+
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    from g2sr_ros.play import play_bag
+
+    write_mcap_dir(tmp_path / "bag", sample_messages(3))
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=170 + os.getpid() % 30)
+    player, listener = rclpy.create_node("play_wait_test", context=ctx), rclpy.create_node("play_wait_sub", context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(listener)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    got = []
+
+    def subscribe_late():
+        time.sleep(0.5)  # the player is up first, as when the node is still starting
+        listener.create_subscription(PoseStamped, "/camera/pose", got.append, 10)
+
+    late = threading.Thread(target=subscribe_late)
+    late.start()
+    try:
+        play_bag(player, tmp_path / "bag", rate=50.0, topics=["/camera/pose"], wait_for_subscribers_s=10.0)
+        late.join()
+        for _ in range(100):
+            if len(got) == 3:
+                break
+            time.sleep(0.05)
+        assert len(got) == 3  # reliable, and matched before the first message
+        with caplog.at_level(logging.WARNING, logger="g2sr-play"):
+            play_bag(player, tmp_path / "bag", rate=50.0, topics=["/camera/color/camera_info"], wait_for_subscribers_s=0.3)
+        assert "no subscriber after 0.3 s on /camera/color/camera_info" in caplog.text
+    finally:
+        executor.shutdown()
+        player.destroy_node()
+        listener.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
 def test_play_loops_until_stopped(tmp_path):
     import rclpy
     from rclpy.context import Context
