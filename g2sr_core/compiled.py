@@ -6,11 +6,11 @@ fuses them into a few loops over that dimension (a C++ compiler on CPU, triton o
 PyTorch streams hundreds of batch-sized temporaries through memory. With ``dynamic=True`` a new
 batch size does not recompile. Each function is compiled ahead of time once per family of inputs
 and kept in a kernel store on disk (``PrecompiledKernel``, ``kernel_store_dir``): later processes
-load the program instead of tracing it again. If compiling fails (no C++ compiler, an unsupported backend), everything runs eagerly
-from then on, after one warning. ``G2SR_COMPILE_KERNELS=0`` in the environment turns compiling off
-(debugging; the test suite sets it, see tests/conftest.py). Inside ``eager_kernels()`` the calling
-thread runs the same functions eagerly while other threads compile them (the node maps while its
-kernels compile in the background).
+load the program instead of tracing it again. If compiling fails (no C++ compiler, an unsupported
+backend), everything runs eagerly from then on, after one warning. ``G2SR_COMPILE_KERNELS=0`` in the
+environment turns compiling off (debugging; the test suite sets it, see tests/conftest.py). Inside
+``eager_kernels()`` the calling thread runs the same functions eagerly while other threads compile
+them (the node maps while its kernels compile in the background).
 """
 from __future__ import annotations
 
@@ -175,7 +175,7 @@ class PrecompiledKernel:
 
     def __init__(self, fn: Callable, directory: Path):
         self.fn, self.directory = fn, directory
-        self._lock = threading.Lock()  # one compile of a new program at a time
+        self._lock = threading.RLock()  # one compile of a new program at a time; guards the order of programs
         self._jit: Callable | None = None
         self._seen: set[Path] = set()
         self.programs: tuple = ()
@@ -203,7 +203,8 @@ class PrecompiledKernel:
         for i, program in enumerate(self.programs):
             if program.guard_check(*args):
                 if i:  # to the front: a process's calls mostly come in one family, checked first from now on
-                    self.programs = (program,) + self.programs[:i] + self.programs[i + 1:]
+                    with self._lock:  # not to lose a program another thread adds meanwhile
+                        self.programs = (program,) + tuple(p for p in self.programs if p is not program)
                 return program
         return None
 
