@@ -176,8 +176,7 @@ class Reconstructor:
     def warm_up(self, views: int = 2) -> float:
         """Compile the detector's, the triangulation's and the renderer's kernels now rather than in the
         first real window: reconstructs one small synthetic window of ``views`` views and renders it (the
-        node, replay and bench render every window). -> seconds taken (0 when
-        nothing compiles). May run in one thread while another reconstructs (the node does): it passes
+        node, replay and bench render every window). -> seconds taken (0 when nothing compiles). May run in one thread while another reconstructs (the node does): it passes
         no keys, so the reuse cache is untouched, and the detector and flow only read shared state."""
         from g2sr_core.synthetic import make_sequence
 
@@ -187,7 +186,7 @@ class Reconstructor:
         frames = make_sequence(2 * views - 1, width=16 * self.config.block_size, height=12 * self.config.block_size)[::2]
         cams = [Camera.from_arrays(f.K, f.T_world_cam, f.rgb.shape[1], f.rgb.shape[0]) for f in frames]
         out = self.reconstruct([f.rgb for f in frames], cams)
-        render_surfels(cams[0].to(self.device), out.surfels.only_valid())
+        render_surfels(cams[0], out.surfels)  # the renderer moves the camera and keeps only valid surfels itself
         return time.perf_counter() - t0
 
     def clear_cache(self) -> None:

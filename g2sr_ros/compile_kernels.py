@@ -41,11 +41,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         params = load_node_parameters(args.params_file, args.node_name) if args.params_file else {}
         config = NodeConfig.from_mapping(params)
-    except (OSError, ValueError, yaml.YAMLError) as err:
+    except (OSError, ValueError, yaml.YAMLError) as err:  # NodeConfig refuses bad values with a ValueError
         print(f"g2sr-compile-kernels: {err}", file=sys.stderr)
-        return 2
-    if config.errors():
-        print("g2sr-compile-kernels: " + "; ".join(config.errors()), file=sys.stderr)
         return 2
     if not will_compile(True):
         print("g2sr-compile-kernels: kernels are not compiled in this environment (G2SR_COMPILE_KERNELS=0 or an earlier failure)")

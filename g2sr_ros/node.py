@@ -338,8 +338,8 @@ class G2srNode(Node):
 
     # ------------------------------------------------------------------ worker
     def _warm_up_if_needed(self) -> None:
-        """Compile the current reconstructor's detector and triangulation kernels before windows need
-        them (at start and after a parameter change rebuilds it). With ``map_while_compiling`` a
+        """Compile the current reconstructor's detector, triangulation and renderer kernels before
+        windows need them (at start and after a parameter change rebuilds it). With ``map_while_compiling`` a
         background thread compiles and the worker reconstructs meanwhile with the same kernels
         uncompiled (eager_kernels: maps from the first keyframes, though slowly, as the compiler holds
         the interpreter lock most of the time); without it the worker compiles first and the callbacks
