@@ -18,14 +18,21 @@ use_persistent_compile_cache()
 
 
 @pytest.fixture
-def recording_compile(monkeypatch):
-    """Kernels "compile" (g2sr_core.compiled.compile_kernel replaced by a pass-through wrapper) and
-    record the names of the threads that run the compiled programs."""
+def compiling(monkeypatch):
+    """Kernels compile in this test (tests/conftest.py turns compiling off elsewhere), from a fresh
+    state: nothing compiled yet, no earlier failure -> g2sr_core.compiled."""
     import g2sr_core.compiled as CK
 
     monkeypatch.setenv(CK.COMPILE_ENV, "1")
     monkeypatch.setattr(CK.Kernels, "_compiled", {})
     monkeypatch.setattr(CK.Kernels, "_failed", None)
+    return CK
+
+
+@pytest.fixture
+def recording_compile(compiling, monkeypatch):
+    """Kernels "compile" (g2sr_core.compiled.compile_kernel replaced by a pass-through wrapper) and
+    record the names of the threads that run the compiled programs."""
     threads: list[str] = []
 
     def fake_compile(fn, name):
@@ -34,17 +41,12 @@ def recording_compile(monkeypatch):
             return fn(*args)
         return run
 
-    monkeypatch.setattr(CK, "compile_kernel", fake_compile)
+    monkeypatch.setattr(compiling, "compile_kernel", fake_compile)
     return threads
 
 
 @pytest.fixture
-def kernel_store(monkeypatch, tmp_path):
+def kernel_store(compiling, monkeypatch, tmp_path):
     """Kernels compile for real, into an empty kernel store of their own -> its directory."""
-    import g2sr_core.compiled as CK
-
-    monkeypatch.setenv(CK.COMPILE_ENV, "1")
-    monkeypatch.setenv(CK.STORE_ENV, str(tmp_path / "kernels"))
-    monkeypatch.setattr(CK.Kernels, "_compiled", {})
-    monkeypatch.setattr(CK.Kernels, "_failed", None)
+    monkeypatch.setenv(compiling.STORE_ENV, str(tmp_path / "kernels"))
     return tmp_path / "kernels"

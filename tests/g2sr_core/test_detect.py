@@ -205,12 +205,8 @@ def test_fast_inference_path_equals_module_path(s, T, shipped):
     det.means.add_(0.0)
 
 
-def test_compiled_encoder_and_decoder_match_eager(monkeypatch):
-    import g2sr_core.compiled as CK
-
-    monkeypatch.setenv(CK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
-    monkeypatch.setattr(CK.Kernels, "_compiled", {})
-    monkeypatch.setattr(CK.Kernels, "_failed", None)
+def test_compiled_encoder_and_decoder_match_eager(compiling):
+    CK = compiling
     net = load_detector_net(default_weights_path(8, 4))
     imgs = torch.rand(2, 3, 96, 128, generator=torch.Generator().manual_seed(4))
     eager = LearnedDetector(net, compile_decoder=False, bf16_on_cpu=False).detect(imgs)

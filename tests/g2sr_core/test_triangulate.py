@@ -407,12 +407,8 @@ def test_damped_solve_matches_a_dense_solver():
     assert not ok[7] and ok[:7].all() and (x[7] == 0).all()
 
 
-def test_compiled_kernels_match_eager_and_fall_back_when_compiling_fails(monkeypatch):
-    import g2sr_core.compiled as LK
-
-    monkeypatch.setenv(LK.COMPILE_ENV, "1")  # tests/conftest.py turns compiling off elsewhere
-    monkeypatch.setattr(LK.Kernels, "_compiled", {})
-    monkeypatch.setattr(LK.Kernels, "_failed", None)
+def test_compiled_kernels_match_eager_and_fall_back_when_compiling_fails(compiling, monkeypatch):
+    LK = compiling
     # each kernel compiles once: a recompile (e.g. a guard on a state tensor's strides) raises, and
     # Kernels records it as a failure
     monkeypatch.setattr(torch._dynamo.config, "error_on_recompile", True)
