@@ -187,7 +187,9 @@ def assert_on_surface(pts: np.ndarray, ref: Frame) -> None:
 
 
 def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
-    rig = rig_factory({"output_dir": str(tmp_path)})
+    # the checks below run on after the stream ends: no "no synchronized frames" warning meanwhile (its
+    # default 5 s elapsed there on a slow run; test_stalled_sync_warns_naming_topics_and_counts tests it)
+    rig = rig_factory({"output_dir": str(tmp_path), "sync_warn_after_s": 120.0})
     for f in frames:
         rig.send(f)
         time.sleep(0.02)
