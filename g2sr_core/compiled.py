@@ -6,8 +6,9 @@ fuses them into a few loops over that dimension (a C++ compiler on CPU, triton o
 PyTorch streams hundreds of batch-sized temporaries through memory. With ``dynamic=True`` a new
 batch size does not recompile. Each function is compiled ahead of time once per family of inputs
 and kept in a kernel store on disk (``PrecompiledKernel``, ``kernel_store_dir``): later processes
-load the program instead of tracing it again. If compiling fails (no C++ compiler, an unsupported
-backend), everything runs eagerly from then on, after one warning. ``G2SR_COMPILE_KERNELS=0`` in the
+load the program instead of tracing it again. If compiling a kernel fails (no C++ compiler, an
+unsupported backend or operator), that kernel runs eagerly from then on, after one warning; the
+others still compile (a compiler bug in one kernel costs only that kernel's speed). ``G2SR_COMPILE_KERNELS=0`` in the
 environment turns compiling off (debugging; the test suite sets it, see tests/conftest.py). Inside
 ``eager_kernels()`` the calling thread runs the same functions eagerly while other threads compile
 them (the node maps while its kernels compile in the background).
@@ -68,8 +69,9 @@ def use_persistent_compile_cache() -> str | None:
 
 
 def will_compile(enabled: bool) -> bool:
-    """Whether kernels configured with ``enabled`` get compiled in this process."""
-    return enabled and os.environ.get(COMPILE_ENV, "1") != "0" and Kernels._failed is None
+    """Whether kernels configured with ``enabled`` get compiled in this process (each one unless
+    compiling it failed, ``Kernels.failed``)."""
+    return enabled and os.environ.get(COMPILE_ENV, "1") != "0"
 
 
 @contextmanager
@@ -90,7 +92,7 @@ class Kernels:
 
     _lock = threading.Lock()
     _compiled: dict[str, Callable] = {}  # "module.qualname" -> compiled function
-    _failed: str | None = None
+    _failed: dict[str, str] = {}  # "module.qualname" -> why compiling it failed (it runs eagerly)
 
     def __init__(self, enabled: bool):
         self.enabled = enabled
@@ -101,17 +103,26 @@ class Kernels:
         if not will_compile(self.enabled) or n < 2 or getattr(_THREAD, "eager", False):  # sizes 0/1 would specialise the graph
             return fn(*args)
         name = f"{fn.__module__}.{fn.__qualname__}"
+        if name in cls._failed:
+            return fn(*args)
         try:
             with cls._lock:
                 compiled = cls._compiled.get(name)
                 if compiled is None:
                     compiled = cls._compiled[name] = compile_kernel(fn, name)
             return compiled(*args)
-        except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, once, loudly
-            cls._failed = f"{type(exc).__name__}: {exc}"[:300]
-            warnings.warn(f"torch.compile of {name} failed, running the kernels eagerly ({cls._failed})",
-                          RuntimeWarning, stacklevel=3)
+        except Exception as exc:  # noqa: BLE001 - any compiler failure: this kernel falls back, once, loudly
+            with cls._lock:
+                cls._failed[name] = reason = f"{type(exc).__name__}: {exc}"[:300]
+                cls._compiled.pop(name, None)
+            warnings.warn(f"torch.compile of {name} failed, running it eagerly ({reason})", RuntimeWarning, stacklevel=3)
             return fn(*args)
+
+    @staticmethod
+    def failed() -> dict[str, str]:
+        """The kernels whose compile failed in this process -> why (each runs eagerly)."""
+        with Kernels._lock:
+            return dict(Kernels._failed)
 
 
 def compile_kernel(fn: Callable, name: str) -> Callable:

@@ -45,7 +45,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"g2sr-compile-kernels: {err}", file=sys.stderr)
         return 2
     if not will_compile(True):
-        print("g2sr-compile-kernels: kernels are not compiled in this environment (G2SR_COMPILE_KERNELS=0 or an earlier failure)")
+        print("g2sr-compile-kernels: kernels are not compiled in this environment (G2SR_COMPILE_KERNELS=0)")
         return 0
     from g2sr_core.pipeline import Reconstructor  # heavy: after the arguments are known to be good
 
@@ -57,9 +57,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for views in args.views or [config.window_size]:
         seconds = reconstructor.warm_up(views)
         print(f"{views}-view windows: kernels ready in {seconds:.1f} s")
-    if Kernels._failed is not None:
-        print(f"g2sr-compile-kernels: compiling failed ({Kernels._failed}); the node will run the kernels uncompiled",
-              file=sys.stderr)
+    failed = Kernels.failed()
+    for name, reason in failed.items():
+        print(f"g2sr-compile-kernels: compiling {name} failed ({reason}); the node will run it uncompiled", file=sys.stderr)
+    if failed:
         return 1
     store = kernel_store_dir()
     print(f"kernel store: {store}" if store else

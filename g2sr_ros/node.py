@@ -35,7 +35,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
-from g2sr_core.compiled import eager_kernels, kernel_store_dir, use_persistent_compile_cache
+from g2sr_core.compiled import Kernels, eager_kernels, kernel_store_dir, use_persistent_compile_cache
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.map_store import MapStore
@@ -371,6 +371,8 @@ class G2srNode(Node):
             store = kernel_store_dir()
             self.get_logger().info(f"detector, triangulation and renderer kernels compiled in {time.monotonic() - t0:.1f} s "
                                    f"({'kernel store ' + str(store) if store else 'no kernel store'})")
+        for name, reason in Kernels.failed().items():
+            self.get_logger().warning(f"compiling kernel {name} failed ({reason}); it runs uncompiled")
 
     @property
     def _compiling(self) -> bool:

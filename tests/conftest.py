@@ -25,7 +25,7 @@ def compiling(monkeypatch):
 
     monkeypatch.setenv(CK.COMPILE_ENV, "1")
     monkeypatch.setattr(CK.Kernels, "_compiled", {})
-    monkeypatch.setattr(CK.Kernels, "_failed", None)
+    monkeypatch.setattr(CK.Kernels, "_failed", {})
     return CK
 
 

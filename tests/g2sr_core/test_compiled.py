@@ -6,7 +6,9 @@ import subprocess
 import sys
 import textwrap
 import threading
+import warnings
 
+import pytest
 import torch
 
 import g2sr_core.compiled as CK
@@ -40,6 +42,36 @@ def test_small_batches_and_disabled_kernels_are_not_compiled(recording_compile):
     assert recording_compile == [] and CK.Kernels._compiled == {}
 
 
+def triple(x: torch.Tensor) -> torch.Tensor:
+    return 3 * x
+
+
+def test_a_kernel_that_fails_to_compile_runs_eagerly_and_the_others_still_compile(compiling, monkeypatch):
+    compiled: list[str] = []
+
+    def compile_all_but_double(fn, name):
+        if fn is double:
+            raise RuntimeError("unsupported operator")
+
+        def run(*args):
+            compiled.append(name)
+            return fn(*args)
+        return run
+
+    monkeypatch.setattr(compiling, "compile_kernel", compile_all_but_double)
+    kernels, x = CK.Kernels(True), torch.arange(4.0)
+    with pytest.warns(RuntimeWarning, match="test_compiled.double failed, running it eagerly"):
+        assert torch.equal(kernels.run(double, 4, x), 2 * x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no second attempt, no second warning
+        assert torch.equal(kernels.run(double, 4, x), 2 * x)
+    assert torch.equal(kernels.run(triple, 4, x), 3 * x)
+    assert compiled == [f"{triple.__module__}.triple"]
+    assert list(CK.Kernels.failed()) == [f"{double.__module__}.double"]
+    assert "unsupported operator" in CK.Kernels.failed()[f"{double.__module__}.double"]
+    assert CK.will_compile(True)
+
+
 def test_compile_cache_moves_out_of_tmp_unless_the_user_chose_one(monkeypatch, tmp_path):
     monkeypatch.delenv(CK.CACHE_ENV, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
@@ -66,7 +98,7 @@ def test_compiled_loops_use_the_threads_whatever_the_first_batch_size(kernel_sto
 
     x, w = torch.randn(64, 3), torch.randn(64, 3)
     out, code = run_and_get_code(CK.Kernels(True).run, weighted_rows, 64, x, w)
-    assert CK.Kernels._failed is None, CK.Kernels._failed
+    assert CK.Kernels._failed == {}, CK.Kernels._failed
     torch.testing.assert_close(out, weighted_rows(x, w))
     assert "#pragma omp parallel" in "\n".join(code)  # 64 rows: serial without cpp.dynamic_threads
 
@@ -151,7 +183,7 @@ def test_inputs_no_stored_program_accepts_get_a_program_of_their_own(kernel_stor
     for dtype in (torch.float32, torch.float64):
         got = CK.Kernels(True).run(weighted_rows, 50, x.to(dtype), w.to(dtype))
         torch.testing.assert_close(got, weighted_rows(x.to(dtype), w.to(dtype)))
-    assert CK.Kernels._failed is None, CK.Kernels._failed
+    assert CK.Kernels._failed == {}, CK.Kernels._failed
     kernel = CK.Kernels._compiled[f"{__name__}.weighted_rows"]
     assert kernel.loaded == 2
     for dtype in (torch.float32, torch.float64):  # the family called last is checked first from then on
@@ -168,7 +200,7 @@ def test_a_damaged_stored_program_is_dropped_and_compiled_again(kernel_store, ca
     with caplog.at_level(logging.WARNING, logger=CK.__name__):
         torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
     assert "unreadable stored program" in caplog.text and not stored.exists()
-    assert CK.Kernels._failed is None and len(list(kernel_store.rglob("*.bin"))) == 1
+    assert CK.Kernels._failed == {} and len(list(kernel_store.rglob("*.bin"))) == 1
 
 
 def test_an_unwritable_store_still_compiles(kernel_store, caplog):
@@ -177,7 +209,7 @@ def test_an_unwritable_store_still_compiles(kernel_store, caplog):
     x, w = torch.randn(50, 3), torch.randn(50, 3)
     with caplog.at_level(logging.WARNING, logger=CK.__name__):
         torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
-    assert "could not store" in caplog.text and CK.Kernels._failed is None
+    assert "could not store" in caplog.text and CK.Kernels._failed == {}
 
 
 def project(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

@@ -233,7 +233,7 @@ def test_warm_up_runs_every_kernel_and_is_skipped_when_nothing_compiles(reconstr
     assert reconstructor.warm_up() == 0.0  # tests/conftest.py turns compiling off
     monkeypatch.setenv(LK.COMPILE_ENV, "1")
     monkeypatch.setattr(LK.Kernels, "_compiled", {})
-    monkeypatch.setattr(LK.Kernels, "_failed", None)
+    monkeypatch.setattr(LK.Kernels, "_failed", {})
     monkeypatch.setattr(LK, "compile_kernel", lambda fn, name: fn)  # stands in for the (slow) real compiler
     assert reconstructor.warm_up(3) > 0.0
     assert set(LK.Kernels._compiled) == {

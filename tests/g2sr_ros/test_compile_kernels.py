@@ -54,3 +54,19 @@ def test_bad_parameters_exit_2_naming_the_problem(recording_compile, tmp_path, c
 def test_a_missing_file_exits_2(tmp_path, capsys):
     assert main(["--params-file", str(tmp_path / "none.yaml")]) == 2
     assert "none.yaml" in capsys.readouterr().err
+
+
+def test_a_kernel_that_fails_to_compile_exits_1_naming_it(recording_compile, monkeypatch, capsys):
+    compile_for_test = CK.compile_kernel
+
+    def blend_fails(fn, name):
+        if name == "g2sr_core.render._blend":
+            raise RuntimeError("no triton for this operator")
+        return compile_for_test(fn, name)
+
+    monkeypatch.setattr(CK, "compile_kernel", blend_fails)
+    with pytest.warns(RuntimeWarning, match="_blend failed"):
+        assert main(["--views", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "compiling g2sr_core.render._blend failed (RuntimeError: no triton for this operator)" in err
+    assert set(CK.Kernels._compiled) == KERNELS - {"g2sr_core.render._blend"}  # the others still compiled
