@@ -12,6 +12,7 @@ check (``PhotometricCheck``) marks pixels whose warped neighbourhood does not ma
 """
 from __future__ import annotations
 
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -290,7 +291,8 @@ def _pool() -> ThreadPoolExecutor:
     global _POOL
     with _POOL_LOCK:
         if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="g2sr-flow")
+            # every direction of a 3-view pairs window at once where the cores exist (2 on this 2-core box)
+            _POOL = ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 1)), thread_name_prefix="g2sr-flow")
         return _POOL
 
 
@@ -315,21 +317,22 @@ def flow_forward_backward(estimator: FlowEstimator, image0: Tensor, image1: Tens
 def flows_forward_backward(estimator: FlowEstimator, pairs: Sequence[tuple[Tensor, Tensor]]) -> list[tuple[Tensor, Tensor]]:
     """flow_forward_backward of each (image0, image1) pair -> [(fwd, bwd), ...] in the pairs' order.
 
-    For DIS (bare or photometrically checked) on CPU tensors each image's grey version is made once
-    (an image shared by two pairs, e.g. the middle view of 3-view pairs, too) and all directions of all
-    pairs queue on a small thread pool, so no core idles while the last direction of a pair finishes;
-    other estimators are called twice per pair.
+    For DIS (bare or photometrically checked) each image's grey version is made once on the CPU,
+    where DIS runs whatever the images' device (an image shared by two pairs, e.g. the middle view of
+    3-view pairs, too), and all directions of all pairs queue on a small thread pool, so no core idles
+    while the last direction of a pair finishes; the flows return to the images' device. Other
+    estimators are called twice per pair.
     """
     for image0, image1 in pairs:
         check_pair(image0, image1, "flow_forward_backward")
     parts = _fast_parts(estimator)
-    if parts is None or any(im.device.type != "cpu" for pair in pairs for im in pair):
+    if parts is None:
         return [(estimator(a, b), estimator(b, a)) for a, b in pairs]
     dis, check = parts
     greys: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id(image) -> (float grey, uint8 grey)
     for im in (im for pair in pairs for im in pair):
         if id(im) not in greys:
-            g = _grey_np(im)
+            g = _grey_np(im.detach().cpu())
             greys[id(im)] = (g, _grey_u8_np(g))
 
     def one(a: Tensor, b: Tensor) -> Tensor:
@@ -337,7 +340,7 @@ def flows_forward_backward(estimator: FlowEstimator, pairs: Sequence[tuple[Tenso
         flow = dis.calc_grey(ua, ub)
         if check is not None:
             flow = check.check_np(ga, gb, flow)
-        return torch.from_numpy(flow)
+        return torch.from_numpy(flow).to(a.device)
 
     directions = [d for a, b in pairs for d in ((a, b), (b, a))]
     if PARALLEL_FORWARD_BACKWARD:

@@ -209,6 +209,20 @@ def test_fast_forward_backward_matches_two_estimator_calls(monkeypatch):
             assert torch.isnan(fwd).any()
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_images_get_the_cpu_flows_on_their_device():
+    """DIS runs on the CPU either way: CUDA images take the same pooled path, the flows come back to CUDA."""
+    from g2sr_core.flow import flows_forward_backward
+
+    a, b = _shifted_pair(3.0, -2.0, seed=8)
+    est = build_flow(FlowConfig())
+    cpu = flows_forward_backward(est, [(a, b)])[0]
+    gpu = flows_forward_backward(est, [(a.cuda(), b.cuda())])[0]
+    for c, g in zip(cpu, gpu):
+        assert g.device.type == "cuda"
+        torch.testing.assert_close(g.cpu(), c, equal_nan=True, rtol=0, atol=0)
+
+
 def test_photometric_residual_cpu_path_matches_torch_maths():
     """The OpenCV path equals the torch formulation (warp_backward + Gaussian blur) up to remap's 1/32 px grid."""
     from g2sr_core.flow import _PHOTOMETRIC_VAR_FLOOR, _gaussian_blur_torch, _grey
