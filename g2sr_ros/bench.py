@@ -1,9 +1,11 @@
 """g2sr-bench: throughput and memory of detect–track–triangulate on real frames, per stage.
 
-    g2sr-bench [--bag BAG] --views 2|3 --width 512 --height 384 --device cpu|cuda [--json OUT]
+    g2sr-bench [--bag BAG | --synthetic] --views 2|3 --width 512 --height 384 --device cpu|cuda [--json OUT]
 
 Compiles the kernels first (``Reconstructor.warm_up``, as the node does; its time and peak memory
-are reported apart), then runs windows of a bag (the generated demo bag by default) after a
+are reported apart), then runs windows of a bag (the generated demo bag by default; ``--synthetic``:
+the demo bag's frames rendered in memory, without the JPEG round trip, so no bag reader, ROS
+message package or Open3D is needed, e.g. on a GPU machine with only torch and OpenCV) after a
 warm-up and prints medians:
 RPS of the whole step, per-stage ms (detector, flow fwd+bwd, tracking, triangulation, rendering,
 TSDF), peak memory (CUDA: peak allocated; CPU: peak resident growth, from the kernel's high-water
@@ -17,6 +19,7 @@ import json
 import platform
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -29,9 +32,45 @@ from g2sr_core.detect import default_weights_path
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.profiling import PeakMemory
 from g2sr_core.render import render_surfels
-from g2sr_core.tsdf import TsdfConfig, TsdfMap
+from g2sr_core.types import Camera
 from g2sr_ros.demo import DEMO_BAG, ensure_demo_bag
-from g2sr_ros.replay import FrameLoader, ReplayOptions, _median, plan_windows
+from g2sr_ros.window_plan import plan_windows
+
+SYNTHETIC_FRAMES = 40  # the demo bag's sequence (g2sr_ros.demo_bag.write_demo_bag: 40 frames, seed 0)
+
+
+def _median(xs: list[float]) -> float:
+    return float(np.median(xs)) if xs else float("nan")
+
+
+@dataclass
+class BenchFrame:
+    rgb: np.ndarray  # [H, W, 3] uint8
+    camera: Camera
+
+
+def synthetic_frames(width: int, height: int) -> list[BenchFrame]:
+    """The demo bag's frames rendered at width x height (g2sr_core.synthetic), without the JPEG round trip."""
+    from g2sr_core.synthetic import make_sequence
+
+    return [BenchFrame(f.rgb, Camera(torch.from_numpy(f.K), torch.from_numpy(f.T_world_cam), width, height))
+            for f in make_sequence(SYNTHETIC_FRAMES, width, height, seed=0)]
+
+
+def bag_frames(bag: Path, views: int, width: int, height: int, device: str) -> list:
+    from g2sr_ros.replay import FrameLoader, ReplayOptions  # the bag reader and message decoders
+
+    opts = ReplayOptions(bag=bag, out=Path("."), views=views, width=width, height=height, device=device, progress=False)
+    return FrameLoader(opts).load()
+
+
+def _tsdf_map():
+    """A TSDF map for the TSDF stage, None where Open3D is not installed (the stage is then not timed)."""
+    try:
+        from g2sr_core.tsdf import TsdfConfig, TsdfMap
+    except ImportError:
+        return None
+    return TsdfMap(TsdfConfig())
 
 
 def machine_description(device: str) -> str:
@@ -40,20 +79,19 @@ def machine_description(device: str) -> str:
     return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
 
 
-def run_bench(bag: Path, views: int, width: int, height: int, device: str, windows: int, warmup: int, gap: int,
+def run_bench(bag: Path | None, views: int, width: int, height: int, device: str, windows: int, warmup: int, gap: int,
               detector: str = "learned", three_view_mode: str = ReconstructorConfig.three_view_mode,
               flow_finest_scale: int | None = None, settings: Sequence[str] = (), sliding: bool = False) -> dict:
     """sliding: windows of consecutive keyframes (i, i+gap, i+2gap for i = 0, gap, 2gap, ...) with their
     frame indices as keys, as the node runs them: a view pair the previous window solved is reused (3-view
-    pairs mode), so each window pays for what its new keyframe adds."""
+    pairs mode), so each window pays for what its new keyframe adds. bag None: ``synthetic_frames``."""
     cfg = override_config(ReconstructorConfig(detector=detector, device=device, three_view_mode=three_view_mode,
                                               flow_finest_scale=flow_finest_scale), settings)
     device = cfg.device  # after --set
-    opts = ReplayOptions(bag=bag, out=Path("."), views=views, width=width, height=height, device=device, progress=False)
-    frames = FrameLoader(opts).load()
+    frames = synthetic_frames(width, height) if bag is None else bag_frames(bag, views, width, height, device)
     plan = plan_windows(len(frames), views, gap, stride=gap if sliding else 1)
     if not plan:
-        raise ValueError(f"{bag} has {len(frames)} usable frames: too few for {views} views at gap {gap}")
+        raise ValueError(f"{bag or 'the synthetic sequence'} has {len(frames)} usable frames: too few for {views} views at gap {gap}")
     plan = [plan[i % len(plan)] for i in range(warmup + windows)]
     rec = Reconstructor(cfg)
     # as the node does at start-up: compile the kernels first, so that the first window's peak is a
@@ -61,7 +99,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
     with PeakMemory(device) as pm_compile:
         compile_s = rec.warm_up(views)
     dense = DenseFlowTriangulator(cfg.flow_config(), device=device)  # the same flow
-    tsdf = TsdfMap(TsdfConfig())
+    tsdf = _tsdf_map()
     stages: dict[str, list[float]] = {}
     peaks, counts, new_counts, dense_ms, dense_render_ms = [], [], [], [], []
 
@@ -78,8 +116,9 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         r = render_surfels(tgt, out.surfels)
         depth = r.depth.cpu().numpy()
         t1 = time.perf_counter()
-        tsdf.integrate(depth, frames[win.targets[0]].rgb, tgt.K.cpu().numpy().astype(np.float64),
-                       tgt.T_world_cam.cpu().numpy().astype(np.float64))
+        if tsdf is not None:
+            tsdf.integrate(depth, frames[win.targets[0]].rgb, tgt.K.cpu().numpy().astype(np.float64),
+                           tgt.T_world_cam.cpu().numpy().astype(np.float64))
         t2 = time.perf_counter()
         d0 = time.perf_counter()
         dp = dense.triangulate(imgs[0], imgs[1], cams[0].to(device), cams[1].to(device))
@@ -93,7 +132,8 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
         for k, v in out.timings_ms.items():
             add(k, v)
         add("render", 1e3 * (t1 - t0))
-        add("tsdf", 1e3 * (t2 - t1))
+        if tsdf is not None:
+            add("tsdf", 1e3 * (t2 - t1))
         counts.append(len(out.surfels))
         new_counts.append(len(out.new_surfels))
         dense_ms.append(1e3 * (d1 - d0))
@@ -104,6 +144,7 @@ def run_bench(bag: Path, views: int, width: int, height: int, device: str, windo
     return {
         "machine": machine_description(device),
         "device": device,
+        "frames": "synthetic" if bag is None else str(bag),
         "views": views,
         "three_view_mode": cfg.three_view_mode if views == 3 else None,
         "sliding": sliding,
@@ -153,7 +194,10 @@ def print_report(r: dict, out=None) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     use_persistent_compile_cache()
     p = argparse.ArgumentParser(prog="g2sr-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bag", type=Path, default=None, help=f"bag to read (default: the demo bag, generated at {DEMO_BAG})")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--bag", type=Path, default=None, help=f"bag to read (default: the demo bag, generated at {DEMO_BAG})")
+    source.add_argument("--synthetic", action="store_true",
+                        help="the demo bag's frames rendered in memory (no bag reader, ROS messages or Open3D needed)")
     p.add_argument("--views", type=int, choices=(2, 3), default=2)
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--height", type=int, default=384)
@@ -172,7 +216,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.device.startswith("cuda") and not torch.cuda.is_available():
         print("g2sr-bench: CUDA requested but not available", file=sys.stderr)
         return 1
-    bag = a.bag or ensure_demo_bag()
+    if a.synthetic:
+        bag = None
+    elif a.bag is not None:
+        bag = a.bag
+    else:
+        bag = ensure_demo_bag()
     try:
         r = run_bench(bag, a.views, a.width, a.height, a.device, a.windows, a.warmup, a.context_gap, a.detector,
                       a.three_view_mode, a.flow_finest_scale, a.set, a.sliding)

@@ -38,6 +38,7 @@ from g2sr_ros.bagio import BagReader, BagWriter
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.node_config import NodeConfig
 from g2sr_ros.pose_buffer import PoseBuffer
+from g2sr_ros.window_plan import Window, plan_windows
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import color_to_image_msg, decode_color, decode_depth, depth_to_image_msg
@@ -81,23 +82,6 @@ class Frame:
     rgb: np.ndarray  # [H, W, 3] uint8
     camera: Camera
     gt_depth: np.ndarray | None  # [H, W] float32 metres, NaN invalid
-
-
-@dataclass
-class Window:
-    context: list[int]  # frame indices, reference first
-    targets: list[int]  # frames midway between consecutive context frames
-
-
-def plan_windows(num_frames: int, views: int, gap: int, stride: int = 1) -> list[Window]:
-    """Context frames i, i+gap (, i+2gap) for i = 0, stride, ...; targets midway between them."""
-    if gap < 2:
-        raise ValueError(f"context gap must be >= 2 so a target frame lies between context frames, got {gap}")
-    span = (views - 1) * gap
-    return [
-        Window([i + j * gap for j in range(views)], [i + j * gap + gap // 2 for j in range(views - 1)])
-        for i in range(0, num_frames - span, stride)
-    ]
 
 
 def keyframe_windows(frames: Sequence[Frame], views: int, min_translation_m: float, min_rotation_deg: float) -> list[Window]:

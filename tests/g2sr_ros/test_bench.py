@@ -35,3 +35,28 @@ def test_bench_sliding_windows_reuse_the_shared_pair(tmp_path, capsys):
     assert sliding["new_splats_per_window"] < 0.75 * sliding["splats_per_window"]
     assert independent["new_splats_per_window"] == independent["splats_per_window"]
     assert "sliding keyframe windows" in capsys.readouterr().out
+
+
+_WITHOUT_BAG_TOOLS = """
+import json, sys
+for name in ("open3d", "rosbags", "mcap", "rclpy", "msg_adapters", "sensor_msgs", "geometry_msgs"):
+    sys.modules[name] = None  # as on a GPU machine with only torch and OpenCV: importing them fails
+from g2sr_ros.bench import main
+assert main(["--synthetic", "--views", "3", "--width", "128", "--height", "96", "--windows", "2", "--warmup", "1",
+             "--json", sys.argv[1]]) == 0
+"""
+
+
+def test_bench_on_synthetic_frames_needs_no_bag_tools_ros_messages_or_open3d(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "synthetic.json"
+    run = subprocess.run([sys.executable, "-c", _WITHOUT_BAG_TOOLS, str(out)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    r = json.loads(out.read_text())
+    assert r["frames"] == "synthetic" and r["views"] == 3 and r["windows"] == 2
+    assert set(r["per_stage_ms"]) >= {"detect", "flow", "track", "triangulate", "total", "render"}
+    assert "tsdf" not in r["per_stage_ms"]  # no Open3D: the stage is not timed rather than faked
+    assert r["splats_per_window"] > 100 and r["dense_baseline"]["rps"] > 0
+    assert "RPS (detect-track-triangulate)" in run.stdout

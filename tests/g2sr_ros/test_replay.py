@@ -8,7 +8,7 @@ from g2sr_core.ply import read_splat_ply
 from g2sr_core.synthetic import make_sequence
 from g2sr_ros.bagio import BagReader, BagWriter
 from g2sr_ros.demo_bag import BagFrame, write_frames_to_bag
-from g2sr_ros.replay import ReplayOptions, main, plan_windows, run_replay
+from g2sr_ros.replay import ReplayOptions, main, run_replay
 from g2sr_core.pipeline import ReconstructorConfig
 from msg_adapters.camera_info import camera_info_msg
 from msg_adapters.image import color_to_image_msg
@@ -31,18 +31,6 @@ def bag(tmp_path_factory, sequence):
 def grid_opts(bag, out, **kw) -> ReplayOptions:
     return ReplayOptions(bag=bag, out=out, context_gap=4, progress=False,
                          reconstructor=ReconstructorConfig(detector="grid"), **kw)
-
-
-def test_plan_windows_targets_are_never_context_frames():
-    wins = plan_windows(20, views=3, gap=4)
-    assert len(wins) == 12  # i + 8 < 20
-    for w in wins:
-        assert w.context == [w.context[0], w.context[0] + 4, w.context[0] + 8]
-        assert w.targets == [w.context[0] + 2, w.context[0] + 6]
-        assert not set(w.targets) & set(w.context)
-    assert plan_windows(5, views=2, gap=4, stride=1)[-1].context == [0, 4]
-    with pytest.raises(ValueError, match="gap"):
-        plan_windows(10, views=2, gap=1)
 
 
 def test_replay_scores_the_synthetic_bag_and_writes_every_output(bag, sequence, tmp_path):
