@@ -20,8 +20,10 @@ import hashlib
 import logging
 import os
 import platform
+import shutil
 import sys
 import threading
+import time
 import uuid
 import warnings
 from contextlib import contextmanager
@@ -43,6 +45,9 @@ STORE_ENV = "G2SR_KERNEL_STORE"
 # Ahead-of-time programs take float arguments and globals as constants (guarded by value): a float
 # traced as a tensor input carries a guard that fails in every new process (torch 2.13).
 _PRECOMPILE_CONFIG = {"specialize_float": True}
+# The stores of other code versions (other fingerprints) not used for this long are deleted when a
+# process opens its own store: each update of the package or torch leaves 4-9 MB behind otherwise.
+STALE_STORE_DAYS = 30
 MAX_PROGRAMS_PER_KERNEL = 8  # e.g. float32 / float64 / bf16 autocast on CPU / CUDA; past that, unmatched calls compile just in time
 log = logging.getLogger(__name__)
 _THREAD = threading.local()  # .eager: this thread runs the kernels uncompiled (eager_kernels)
@@ -131,7 +136,49 @@ def compile_kernel(fn: Callable, name: str) -> Callable:
     store, source = kernel_store_dir(), _source_hash(fn)
     if store is None or source is None:
         return _jit(fn)
+    _open_store(store)
     return PrecompiledKernel(fn, store / f"{name}.{source}")
+
+
+_STAMP = "last_used"
+
+
+@functools.lru_cache(maxsize=None)
+def _open_store(store: Path) -> None:
+    """Once per process and store: stamps ``store`` as used now and deletes the stores beside it
+    (other fingerprints) whose stamp is older than STALE_STORE_DAYS. Only directories that hold
+    nothing but kernel stores (``*.bin`` files in subdirectories, lock files, the stamp) are deleted:
+    ``G2SR_KERNEL_STORE`` may point anywhere."""
+    try:
+        store.mkdir(parents=True, exist_ok=True)
+        (store / _STAMP).touch()
+        siblings = list(store.parent.iterdir())
+    except OSError:
+        return  # an unwritable store: PrecompiledKernel says so when it first stores a program
+    cutoff = time.time() - STALE_STORE_DAYS * 86400
+    for other in siblings:
+        if other == store or not _is_kernel_store(other):
+            continue
+        stamp = other / _STAMP
+        try:
+            last_used = (stamp if stamp.exists() else other).stat().st_mtime
+            if last_used < cutoff:
+                shutil.rmtree(other)
+                log.info("deleted the kernel store %s (not used for %d days)", other, STALE_STORE_DAYS)
+        except OSError as exc:
+            log.warning("could not delete the stale kernel store %s (%s)", other, exc)
+
+
+def _is_kernel_store(path: Path) -> bool:
+    if not (path.is_dir() and len(path.name) == 16 and all(c in "0123456789abcdef" for c in path.name)):
+        return False
+    for entry in path.iterdir():
+        if entry.is_dir():
+            if not all(f.is_file() and f.suffix == ".bin" for f in entry.iterdir()):
+                return False
+        elif not (entry.name == _STAMP or entry.suffix == ".lock"):
+            return False
+    return True
 
 
 def _source_hash(fn: Callable) -> str | None:
@@ -152,7 +199,8 @@ def kernel_store_dir() -> Path | None:
     ``g2sr_kernels/<fingerprint>`` in torch's compile cache (``TORCHINDUCTOR_CACHE_DIR``): the stored
     programs hold the generated C++ / triton source, and the cache beside them its built libraries.
     The fingerprint covers what a stored program depends on: torch, Python, the CPU's vector ISA,
-    the inductor options and this package's source (a changed kernel never loads an old program)."""
+    the inductor options and this package's source (a changed kernel never loads an old program).
+    Other fingerprints' stores unused for STALE_STORE_DAYS are deleted (``_open_store``)."""
     chosen = os.environ.get(STORE_ENV)
     if chosen == "off" or not hasattr(torch.compiler, "load_compiled_function"):  # an older torch: no ahead-of-time API
         return None

@@ -241,3 +241,33 @@ def test_a_program_another_process_stored_meanwhile_is_loaded_not_compiled_again
     monkeypatch.setattr(CK.torch, "compile", no_compiler)
     torch.testing.assert_close(first(x, w), weighted_rows(x, w))
     assert first.loaded == 1 and len(list(kernel_store.rglob("*.bin"))) == 1
+
+
+def test_opening_a_store_deletes_only_other_versions_stores_unused_for_a_month(tmp_path, monkeypatch):
+    root = tmp_path / "stores"
+    monkeypatch.setenv(CK.STORE_ENV, str(root))
+    monkeypatch.setattr(CK, "_fingerprint", lambda: "a" * 16)
+    CK._open_store.cache_clear()
+
+    def old_store(name: str, days: float, extra: str | None = None):
+        kernel = root / name / "g2sr_core.x.f.0123456789ab"
+        kernel.mkdir(parents=True)
+        (kernel / "p.bin").write_bytes(b"")
+        (root / name / "g2sr_core.x.f.0123456789ab.lock").write_text("")
+        if extra:
+            (root / name / extra).write_text("mine")
+        stamp = root / name / "last_used"
+        stamp.touch()
+        then = CK.time.time() - days * 86400
+        CK.os.utime(stamp, (then, then))
+        return root / name
+
+    stale = old_store("b" * 16, days=31)
+    recent = old_store("c" * 16, days=3)
+    foreign = old_store("d" * 16, days=90, extra="notes.txt")  # not only kernel stores: never deleted
+    unrelated = root / "holiday-photos"
+    unrelated.mkdir()
+    CK.compile_kernel(double, f"{__name__}.double")
+    assert not stale.exists() and recent.exists() and foreign.exists() and unrelated.exists()
+    assert (root / ("a" * 16) / "last_used").exists()  # this version's store: stamped as used now
+    CK._open_store.cache_clear()
