@@ -53,7 +53,7 @@ def synthetic_frames(width: int, height: int) -> list[BenchFrame]:
     """The demo bag's frames rendered at width x height (g2sr_core.synthetic), without the JPEG round trip."""
     from g2sr_core.synthetic import make_sequence
 
-    return [BenchFrame(f.rgb, Camera(torch.from_numpy(f.K), torch.from_numpy(f.T_world_cam), width, height))
+    return [BenchFrame(f.rgb, Camera.from_arrays(f.K, f.T_world_cam, width, height))
             for f in make_sequence(SYNTHETIC_FRAMES, width, height, seed=0)]
 
 
