@@ -545,6 +545,7 @@ class G2srNode(Node):
                 "latency_ms_p95": f"{np.percentile(lat, 95):.1f}", "processing_ms_last": f"{self._last_processing_ms:.1f}",
                 "window_splats": self._last_window_splats, "map_splats": len(self._map),
                 "map_splats_dropped": self._map.dropped_total, "paused": self._paused, "warming_up": self._compiling,
+                "uncompiled_kernels": ",".join(sorted(Kernels.failed())),  # their compile failed: they run eagerly
                 "drops_total": sum(drops.values()),
                 **{f"drop_{reason}": n for reason, n in sorted(drops.items())},
             }
