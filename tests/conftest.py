@@ -50,3 +50,22 @@ def kernel_store(compiling, monkeypatch, tmp_path):
     """Kernels compile for real, into an empty kernel store of their own -> its directory."""
     monkeypatch.setenv(compiling.STORE_ENV, str(tmp_path / "kernels"))
     return tmp_path / "kernels"
+
+
+@pytest.fixture
+def failing_compile(recording_compile, monkeypatch):
+    """As recording_compile, and ``failing_compile(name, reason)`` makes compiling that kernel raise
+    RuntimeError(reason) (an operator or backend one kernel trips over)."""
+    import g2sr_core.compiled as CK
+
+    compile_others = CK.compile_kernel
+
+    def fail(name: str, reason: str) -> None:
+        def compile_kernel(fn, kernel_name):
+            if kernel_name == name:
+                raise RuntimeError(reason)
+            return compile_others(fn, kernel_name)
+
+        monkeypatch.setattr(CK, "compile_kernel", compile_kernel)
+
+    return fail

@@ -56,15 +56,8 @@ def test_a_missing_file_exits_2(tmp_path, capsys):
     assert "none.yaml" in capsys.readouterr().err
 
 
-def test_a_kernel_that_fails_to_compile_exits_1_naming_it(recording_compile, monkeypatch, capsys):
-    compile_for_test = CK.compile_kernel
-
-    def blend_fails(fn, name):
-        if name == "g2sr_core.render._blend":
-            raise RuntimeError("no triton for this operator")
-        return compile_for_test(fn, name)
-
-    monkeypatch.setattr(CK, "compile_kernel", blend_fails)
+def test_a_kernel_that_fails_to_compile_exits_1_naming_it(failing_compile, capsys):
+    failing_compile("g2sr_core.render._blend", "no triton for this operator")
     with pytest.warns(RuntimeWarning, match="_blend failed"):
         assert main(["--views", "2"]) == 1
     err = capsys.readouterr().err

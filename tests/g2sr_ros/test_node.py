@@ -524,17 +524,8 @@ def test_windows_run_uncompiled_while_the_kernels_compile_in_the_background(rig_
     assert rig.wait(lambda: HeldWarmUp.warm_ups == ["g2sr-compile"] * 2 and not rig.node._compiling, 60.0), HeldWarmUp.warm_ups
 
 
-def test_a_kernel_that_fails_to_compile_is_named_in_the_diagnostics(rig_factory, frames, recording_compile, monkeypatch):
-    import g2sr_core.compiled as CK
-
-    passthrough = CK.compile_kernel
-
-    def blend_fails(fn, name):
-        if name == "g2sr_core.render._blend":
-            raise RuntimeError("no kernel for this operator")
-        return passthrough(fn, name)
-
-    monkeypatch.setattr(CK, "compile_kernel", blend_fails)
+def test_a_kernel_that_fails_to_compile_is_named_in_the_diagnostics(rig_factory, frames, failing_compile):
+    failing_compile("g2sr_core.render._blend", "no kernel for this operator")
     rig = rig_factory({"mesh_enabled": False})
     d = rig.diag(lambda d: d["warming_up"] == "False" and d["uncompiled_kernels"] != "")
     assert d["uncompiled_kernels"] == "g2sr_core.render._blend"
