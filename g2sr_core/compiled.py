@@ -116,12 +116,13 @@ class Kernels:
                 if compiled is None:
                     compiled = cls._compiled[name] = compile_kernel(fn, name)
             return compiled(*args)
-        except Exception as exc:  # noqa: BLE001 - any compiler failure: this kernel falls back, once, loudly
+        except Exception as exc:  # noqa: BLE001 - a compiler failure: this kernel falls back, once, loudly
+            result = fn(*args)  # raises where the inputs are at fault: the kernel then stays compiled
             with cls._lock:
                 cls._failed[name] = reason = f"{type(exc).__name__}: {exc}"[:300]
                 cls._compiled.pop(name, None)
             warnings.warn(f"torch.compile of {name} failed, running it eagerly ({reason})", RuntimeWarning, stacklevel=3)
-            return fn(*args)
+            return result
 
     @staticmethod
     def failed() -> dict[str, str]:

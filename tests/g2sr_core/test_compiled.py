@@ -72,6 +72,23 @@ def test_a_kernel_that_fails_to_compile_runs_eagerly_and_the_others_still_compil
     assert CK.will_compile(True)
 
 
+def rows_of_three(x: torch.Tensor) -> torch.Tensor:
+    if x.shape[-1] != 3:
+        raise ValueError(f"need rows of 3, got {x.shape[-1]}")
+    return x.sum(-1)
+
+
+def test_an_input_the_kernel_refuses_raises_and_leaves_it_compiled(recording_compile):
+    kernels = CK.Kernels(True)
+    with pytest.raises(ValueError, match="rows of 3"):  # the same error as uncompiled, no fallback warning
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            kernels.run(rows_of_three, 4, torch.ones(4, 2))
+    assert CK.Kernels.failed() == {}
+    assert torch.equal(kernels.run(rows_of_three, 4, torch.ones(4, 3)), torch.full((4,), 3.0))
+    assert recording_compile == ["MainThread", "MainThread"]  # both calls went through the compiled kernel
+
+
 def test_compile_cache_moves_out_of_tmp_unless_the_user_chose_one(monkeypatch, tmp_path):
     monkeypatch.delenv(CK.CACHE_ENV, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
