@@ -1,15 +1,23 @@
-"""Peak-memory measurement of one step: CUDA peak allocated, or CPU peak resident growth."""
+"""Peak-memory measurement of one step (CUDA peak allocated, or CPU peak resident growth), and the
+median the replay and benchmark reports quote."""
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
 
+import numpy as np
 import torch
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 _CLEAR_REFS = "/proc/self/clear_refs"
 _STATUS = "/proc/self/status"
+
+
+def median(xs: list[float]) -> float:
+    """Median of xs, NaN when there are none."""
+    return float(np.median(xs)) if xs else math.nan
 
 
 def resident_bytes() -> int:

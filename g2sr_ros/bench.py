@@ -19,7 +19,6 @@ import json
 import platform
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -30,34 +29,24 @@ from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
 from g2sr_core.detect import default_weights_path
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
-from g2sr_core.profiling import PeakMemory
+from g2sr_core.profiling import PeakMemory, median
 from g2sr_core.render import render_surfels
 from g2sr_core.types import Camera
 from g2sr_ros.demo import DEMO_BAG, ensure_demo_bag
-from g2sr_ros.window_plan import plan_windows
+from g2sr_ros.window_plan import Frame, plan_windows
 
 SYNTHETIC_FRAMES = 40  # the demo bag's sequence (g2sr_ros.demo_bag.write_demo_bag: 40 frames, seed 0)
 
 
-def _median(xs: list[float]) -> float:
-    return float(np.median(xs)) if xs else float("nan")
-
-
-@dataclass
-class BenchFrame:
-    rgb: np.ndarray  # [H, W, 3] uint8
-    camera: Camera
-
-
-def synthetic_frames(width: int, height: int) -> list[BenchFrame]:
+def synthetic_frames(width: int, height: int) -> list[Frame]:
     """The demo bag's frames rendered at width x height (g2sr_core.synthetic), without the JPEG round trip."""
     from g2sr_core.synthetic import make_sequence
 
-    return [BenchFrame(f.rgb, Camera.from_arrays(f.K, f.T_world_cam, width, height))
+    return [Frame(f.stamp_ns, f.rgb, Camera.from_arrays(f.K, f.T_world_cam, width, height), f.depth)
             for f in make_sequence(SYNTHETIC_FRAMES, width, height, seed=0)]
 
 
-def bag_frames(bag: Path, views: int, width: int, height: int, device: str) -> list:
+def bag_frames(bag: Path, views: int, width: int, height: int, device: str) -> list[Frame]:
     from g2sr_ros.replay import FrameLoader, ReplayOptions  # the bag reader and message decoders
 
     opts = ReplayOptions(bag=bag, out=Path("."), views=views, width=width, height=height, device=device, progress=False)
@@ -138,8 +127,8 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         new_counts.append(len(out.new_surfels))
         dense_ms.append(1e3 * (d1 - d0))
         dense_render_ms.append(1e3 * (d2 - d1))
-    total = _median(stages["total"])
-    n_tri = _median([float(c) for c in counts])
+    total = median(stages["total"])
+    n_tri = median([float(c) for c in counts])
     wpath = default_weights_path(cfg.block_size, cfg.splats_per_block)
     return {
         "machine": machine_description(device),
@@ -152,18 +141,18 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         "detector": cfg.detector,
         "windows": windows,
         "rps": 1e3 / total,
-        "per_stage_ms": {k: _median(v) for k, v in stages.items()},
+        "per_stage_ms": {k: median(v) for k, v in stages.items()},
         "peak_mem_mb": max(peaks),
         "peak_mem_method": pm.method,  # "cuda", "high-water mark" (exact) or "sampled" (1 ms thread: misses short peaks)
-        "peak_mem_mb_warm_median": _median(peaks[warmup:]),
+        "peak_mem_mb_warm_median": median(peaks[warmup:]),
         "compile_s": compile_s,
         "compile_peak_mem_mb": pm_compile.peak_mb,
         "weights_mb": wpath.stat().st_size / 2**20 if cfg.detector == "learned" and wpath.exists() else 0.0,
         "splats_per_window": n_tri,
-        "new_splats_per_window": _median([float(c) for c in new_counts]),  # solved in this window (sliding: < all)
-        "triangulated_surfels_per_s": n_tri / (_median(stages["triangulate"]) / 1e3),
-        "dense_baseline": {"rps": 1e3 / _median(dense_ms), "total_ms": _median(dense_ms), "render_ms": _median(dense_render_ms)},
-        "g2sr_over_dense_rps": _median(dense_ms) / total,
+        "new_splats_per_window": median([float(c) for c in new_counts]),  # solved in this window (sliding: < all)
+        "triangulated_surfels_per_s": n_tri / (median(stages["triangulate"]) / 1e3),
+        "dense_baseline": {"rps": 1e3 / median(dense_ms), "total_ms": median(dense_ms), "render_ms": median(dense_render_ms)},
+        "g2sr_over_dense_rps": median(dense_ms) / total,
     }
 
 

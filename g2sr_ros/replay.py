@@ -14,7 +14,7 @@ import math
 import sys
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -30,7 +30,7 @@ from g2sr_core.image import resize_and_crop
 from g2sr_core.metrics import DepthMetrics, depth_metrics, mean_metrics
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.ply import write_splat_ply
-from g2sr_core.profiling import PeakMemory
+from g2sr_core.profiling import PeakMemory, median
 from g2sr_core.render import RenderConfig, render_surfels
 from g2sr_core.tsdf import TsdfConfig, TsdfMap
 from g2sr_core.types import Camera, Surfels
@@ -38,7 +38,7 @@ from g2sr_ros.bagio import BagReader, BagWriter
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.node_config import NodeConfig
 from g2sr_ros.pose_buffer import PoseBuffer
-from g2sr_ros.window_plan import Window, plan_windows
+from g2sr_ros.window_plan import Frame, Window, plan_windows
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import color_to_image_msg, decode_color, decode_depth, depth_to_image_msg
@@ -74,14 +74,6 @@ class ReplayOptions:
     progress: bool = True
     reconstructor: ReconstructorConfig = field(default_factory=ReconstructorConfig)
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
-
-
-@dataclass
-class Frame:
-    stamp_ns: int
-    rgb: np.ndarray  # [H, W, 3] uint8
-    camera: Camera
-    gt_depth: np.ndarray | None  # [H, W] float32 metres, NaN invalid
 
 
 def keyframe_windows(frames: Sequence[Frame], views: int, min_translation_m: float, min_rotation_deg: float) -> list[Window]:
@@ -179,10 +171,6 @@ class FrameLoader:
         return frames
 
 
-def _median(xs: list[float]) -> float:
-    return float(np.median(xs)) if xs else math.nan
-
-
 class Replay:
     def __init__(self, opts: ReplayOptions):
         if opts.views not in (2, 3):
@@ -256,10 +244,10 @@ class Replay:
             "windows_planned": windows_planned,
             "windows_scored": len(self.metrics),
             **m,
-            "rps": 1e3 / _median(total) if total else math.nan,
+            "rps": 1e3 / median(total) if total else math.nan,
             "peak_mem_mb": max(self.peak_mb) if self.peak_mb else math.nan,
-            "per_stage_ms": {k: _median(v) for k, v in self.stage_ms.items()},
-            "splats_per_window": _median([float(c) for c in self.splat_counts]),
+            "per_stage_ms": {k: median(v) for k, v in self.stage_ms.items()},
+            "splats_per_window": median([float(c) for c in self.splat_counts]),
             "dropped": {**drops, **{f"window_{k}": v for k, v in self.failures.items()}},
         }
 

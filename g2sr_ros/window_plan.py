@@ -1,7 +1,20 @@
-"""Which frames of a recorded sequence form each reconstruction window (replay, bench). No ROS, no Open3D."""
+"""The posed frames of a recorded sequence and the reconstruction windows they form (replay, bench).
+No ROS, no Open3D."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import numpy as np
+
+from g2sr_core.types import Camera
+
+
+@dataclass
+class Frame:
+    stamp_ns: int
+    rgb: np.ndarray  # [H, W, 3] uint8
+    camera: Camera
+    gt_depth: np.ndarray | None  # [H, W] float32 metres, NaN invalid
 
 
 @dataclass
