@@ -176,8 +176,9 @@ class Reconstructor:
     def warm_up(self, views: int = 2) -> float:
         """Compile the detector's, the triangulation's and the renderer's kernels now rather than in the
         first real window: reconstructs one small synthetic window of ``views`` views and renders it (the
-        node, replay and bench render every window). -> seconds taken (0 when nothing compiles). May run in one thread while another reconstructs (the node does): it passes
-        no keys, so the reuse cache is untouched, and the detector and flow only read shared state."""
+        node, replay and bench render every window). -> seconds taken (0 when nothing compiles).
+        May run in one thread while another reconstructs (the node does): it passes no keys, so the
+        reuse cache is untouched, and the detector and flow only read shared state."""
         from g2sr_core.synthetic import make_sequence
 
         if not self.compiles_kernels:

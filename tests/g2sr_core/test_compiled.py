@@ -46,19 +46,8 @@ def triple(x: torch.Tensor) -> torch.Tensor:
     return 3 * x
 
 
-def test_a_kernel_that_fails_to_compile_runs_eagerly_and_the_others_still_compile(compiling, monkeypatch):
-    compiled: list[str] = []
-
-    def compile_all_but_double(fn, name):
-        if fn is double:
-            raise RuntimeError("unsupported operator")
-
-        def run(*args):
-            compiled.append(name)
-            return fn(*args)
-        return run
-
-    monkeypatch.setattr(compiling, "compile_kernel", compile_all_but_double)
+def test_a_kernel_that_fails_to_compile_runs_eagerly_and_the_others_still_compile(failing_compile, recording_compile):
+    failing_compile(f"{double.__module__}.double", "unsupported operator")
     kernels, x = CK.Kernels(True), torch.arange(4.0)
     with pytest.warns(RuntimeWarning, match="test_compiled.double failed, running it eagerly"):
         assert torch.equal(kernels.run(double, 4, x), 2 * x)
@@ -66,7 +55,7 @@ def test_a_kernel_that_fails_to_compile_runs_eagerly_and_the_others_still_compil
         warnings.simplefilter("error")  # no second attempt, no second warning
         assert torch.equal(kernels.run(double, 4, x), 2 * x)
     assert torch.equal(kernels.run(triple, 4, x), 3 * x)
-    assert compiled == [f"{triple.__module__}.triple"]
+    assert recording_compile == ["MainThread"]  # triple's call, compiled; double's both ran eagerly
     assert list(CK.Kernels.failed()) == [f"{double.__module__}.double"]
     assert "unsupported operator" in CK.Kernels.failed()[f"{double.__module__}.double"]
     assert CK.will_compile(True)
