@@ -46,6 +46,7 @@ setup(
             "g2sr-make-bag = g2sr_ros.make_bag:main",
             "g2sr-play = g2sr_ros.play:main",
             "g2sr-bench = g2sr_ros.bench:main",
+            "g2sr-bench-rounds = g2sr_ros.bench_rounds:main",
             "g2sr-compile-kernels = g2sr_ros.compile_kernels:main",
             "g2sr-check-poses = g2sr_ros.check_poses:main",
             "g2sr-refine-poses = g2sr_ros.refine_poses:main",

@@ -104,7 +104,7 @@ def test_compiled_loops_use_the_threads_whatever_the_first_batch_size(kernel_sto
 
     x, w = torch.randn(64, 3), torch.randn(64, 3)
     out, code = run_and_get_code(CK.Kernels(True).run, weighted_rows, 64, x, w)
-    assert CK.Kernels._failed == {}, CK.Kernels._failed
+    assert CK.Kernels.failed() == {}, CK.Kernels.failed()
     torch.testing.assert_close(out, weighted_rows(x, w))
     assert "#pragma omp parallel" in "\n".join(code)  # 64 rows: serial without cpp.dynamic_threads
 
@@ -189,7 +189,7 @@ def test_inputs_no_stored_program_accepts_get_a_program_of_their_own(kernel_stor
     for dtype in (torch.float32, torch.float64):
         got = CK.Kernels(True).run(weighted_rows, 50, x.to(dtype), w.to(dtype))
         torch.testing.assert_close(got, weighted_rows(x.to(dtype), w.to(dtype)))
-    assert CK.Kernels._failed == {}, CK.Kernels._failed
+    assert CK.Kernels.failed() == {}, CK.Kernels.failed()
     kernel = CK.Kernels._compiled[f"{__name__}.weighted_rows"]
     assert kernel.loaded == 2
     for dtype in (torch.float32, torch.float64):  # the family called last is checked first from then on
@@ -206,7 +206,7 @@ def test_a_damaged_stored_program_is_dropped_and_compiled_again(kernel_store, ca
     with caplog.at_level(logging.WARNING, logger=CK.__name__):
         torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
     assert "unreadable stored program" in caplog.text and not stored.exists()
-    assert CK.Kernels._failed == {} and len(list(kernel_store.rglob("*.bin"))) == 1
+    assert CK.Kernels.failed() == {} and len(list(kernel_store.rglob("*.bin"))) == 1
 
 
 def test_an_unwritable_store_still_compiles(kernel_store, caplog):
@@ -215,7 +215,7 @@ def test_an_unwritable_store_still_compiles(kernel_store, caplog):
     x, w = torch.randn(50, 3), torch.randn(50, 3)
     with caplog.at_level(logging.WARNING, logger=CK.__name__):
         torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
-    assert "could not store" in caplog.text and CK.Kernels._failed == {}
+    assert "could not store" in caplog.text and CK.Kernels.failed() == {}
 
 
 def project(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

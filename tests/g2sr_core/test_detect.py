@@ -212,7 +212,7 @@ def test_compiled_encoder_and_decoder_match_eager(compiling):
     eager = LearnedDetector(net, compile_decoder=False, bf16_on_cpu=False).detect(imgs)
     det = LearnedDetector(net, compile_decoder=True, bf16_on_cpu=False)
     compiled = det.detect(imgs)  # the encoder runs image by image: a batch of 2 is the batch of each alone
-    assert CK.Kernels._failed == {}, CK.Kernels._failed
+    assert CK.Kernels.failed() == {}, CK.Kernels.failed()
     assert {"g2sr_core.detect._encode_images", "g2sr_core.detect._decode_tokens"} <= set(CK.Kernels._compiled)
     for b in range(2):
         alone = det.detect(imgs[b:b + 1])[0]

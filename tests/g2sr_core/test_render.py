@@ -180,7 +180,7 @@ def test_compiled_blend_matches_eager(kernel_store):
     # small chunks: many batches of different tile and slot counts through one compiled program
     for cfg in (RenderConfig(), RenderConfig(chunk_pairs=64 * 40, group_pairs=500)):
         compiled = render_surfels(cam, surfels, cfg)
-        assert CK.Kernels._failed == {}, CK.Kernels._failed
+        assert CK.Kernels.failed() == {}, CK.Kernels.failed()
         assert "g2sr_core.render._blend" in CK.Kernels._compiled
         torch.testing.assert_close(compiled.opacity, eager.opacity, atol=1e-5, rtol=0)
         torch.testing.assert_close(compiled.color, eager.color, atol=1e-5, rtol=0)

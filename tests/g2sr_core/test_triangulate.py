@@ -417,7 +417,7 @@ def test_compiled_kernels_match_eager_and_fall_back_when_compiling_fails(compili
     noisy = sc["means2d"] + 0.3 * torch.randn(sc["means2d"].shape, generator=g, dtype=F64)
     eager = _run(sc, config=TriangulationConfig(compile_kernels=False), means2d=noisy.float())
     compiled = _run(sc, config=TriangulationConfig(compile_kernels=True), means2d=noisy.float())
-    assert LK.Kernels._failed == {}, LK.Kernels._failed
+    assert LK.Kernels.failed() == {}, LK.Kernels.failed()
     assert (eager.valid == compiled.valid).double().mean() > 0.995
     both = eager.valid & compiled.valid
     assert both.sum() > 2500
