@@ -244,7 +244,9 @@ class G2srNode(Node):
                 # forget the old timeline only: new-timeline poses / camera_infos may have arrived first (the
                 # pose buffer then already restarted itself); old unpaired messages in the sync time out, counted
                 cutoff = stamp + self._poses.history_ns
-                self._pending = [e for e in self._pending if e[0].stamp_ns <= cutoff]
+                kept = [e for e in self._pending if e[0].stamp_ns <= cutoff]
+                self.drops["time_jump_discarded"] += len(self._pending) - len(kept)  # old-timeline frames awaiting a pose
+                self._pending = kept
                 if (self._poses.latest_stamp_ns or 0) > cutoff:
                     self._poses.clear()
                 self._keyframes.reset()

@@ -67,14 +67,16 @@ class PoseBuffer:
     between a camera and its odometry); ``max_gap_s``: bracketing poses farther apart are not
     interpolated (tracking was lost in between). A pose older than the newest by more than
     ``history_s`` means time jumped back (a bag restarted): the buffer is cleared and restarts there.
+    ``history_s=None`` keeps every pose and never clears (offline: a whole bag read before any lookup,
+    where one pose with a wild stamp must not cost the others).
     """
 
-    def __init__(self, history_s: float = 10.0, tolerance_s: float = 0.005, max_gap_s: float = 0.5) -> None:
-        if history_s <= 0 or tolerance_s < 0 or max_gap_s <= 0:
+    def __init__(self, history_s: float | None = 10.0, tolerance_s: float = 0.005, max_gap_s: float = 0.5) -> None:
+        if (history_s is not None and history_s <= 0) or tolerance_s < 0 or max_gap_s <= 0:
             raise ValueError(
-                f"PoseBuffer needs history_s > 0, tolerance_s >= 0, max_gap_s > 0; got {history_s}, {tolerance_s}, {max_gap_s}"
+                f"PoseBuffer needs history_s > 0 or None, tolerance_s >= 0, max_gap_s > 0; got {history_s}, {tolerance_s}, {max_gap_s}"
             )
-        self.history_ns = int(history_s * 1e9)
+        self.history_ns = None if history_s is None else int(history_s * 1e9)
         self.tolerance_ns = int(tolerance_s * 1e9)
         self.max_gap_ns = int(max_gap_s * 1e9)
         self._stamps: list[int] = []
@@ -99,7 +101,7 @@ class PoseBuffer:
         if not is_rigid(T):
             return "not_rigid"
         status: AddStatus = "ok"
-        if self._stamps and stamp_ns < self._stamps[-1] - self.history_ns:
+        if self.history_ns is not None and self._stamps and stamp_ns < self._stamps[-1] - self.history_ns:
             self.clear()
             status = "time_jump"
         i = bisect.bisect_left(self._stamps, stamp_ns)
@@ -108,8 +110,9 @@ class PoseBuffer:
         else:
             self._stamps.insert(i, stamp_ns)
             self._poses.insert(i, T)
-        cut = bisect.bisect_left(self._stamps, self._stamps[-1] - self.history_ns)
-        del self._stamps[:cut], self._poses[:cut]
+        if self.history_ns is not None:
+            cut = bisect.bisect_left(self._stamps, self._stamps[-1] - self.history_ns)
+            del self._stamps[:cut], self._poses[:cut]
         return status
 
     def lookup(self, stamp_ns: int) -> PoseLookup:

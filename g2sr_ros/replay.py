@@ -94,6 +94,13 @@ def keyframe_windows(frames: Sequence[Frame], views: int, min_translation_m: flo
     return wins
 
 
+# what each input topic may carry (pose_to_matrix reads all four pose types; decode_color/decode_depth both image types)
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+CAMERA_INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
+POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseWithCovarianceStamped",
+              "geometry_msgs/msg/TransformStamped")
+
+
 class FrameLoader:
     """One pass over the bag: images paired with camera_info, interpolated pose and GT depth."""
 
@@ -102,20 +109,27 @@ class FrameLoader:
         self.drops: Counter[str] = Counter()
 
     def _check_topics(self, topics: dict[str, str]) -> bool:
+        """ValueError naming a missing topic or one of the wrong type (with what the bag has); -> GT depth present."""
         o = self.opts
+        listing = "\n  ".join(f"{t} [{ty}]" for t, ty in sorted(topics.items())) or "(none)"
         missing = [t for t in (o.image_topic, o.camera_info_topic, o.pose_topic) if t not in topics]
         if missing:
-            listing = "\n  ".join(f"{t} [{ty}]" for t, ty in sorted(topics.items())) or "(none)"
             raise ValueError(f"topic(s) {', '.join(missing)} not in {o.bag}; the bag has:\n  {listing}")
-        return o.gt_depth_topic in topics
+        has_gt = o.gt_depth_topic in topics
+        for topic, accepted in ((o.image_topic, IMAGE_TYPES), (o.camera_info_topic, CAMERA_INFO_TYPES),
+                                (o.pose_topic, POSE_TYPES)) + (((o.gt_depth_topic, IMAGE_TYPES),) if has_gt else ()):
+            if topics[topic] not in accepted:
+                raise ValueError(f"topic {topic} carries {topics[topic]}, expected {' or '.join(accepted)}; the bag has:\n  {listing}")
+        return has_gt
 
     def load(self) -> list[Frame]:
         o = self.opts
         with BagReader(o.bag) as bag:
             has_gt = self._check_topics(bag.topics())
             wanted = [o.image_topic, o.camera_info_topic, o.pose_topic] + ([o.gt_depth_topic] if has_gt else [])
-            # the whole bag is buffered: history covers it; max_gap_s is how far apart bracketing poses may be
-            poses = PoseBuffer(history_s=1e7, tolerance_s=0.0, max_gap_s=o.pose_tolerance_s)
+            # the whole bag is buffered (a pose with a wild stamp clears nothing); max_gap_s is how far apart
+            # bracketing poses may be
+            poses = PoseBuffer(history_s=None, tolerance_s=0.0, max_gap_s=o.pose_tolerance_s)
             infos: list[tuple[int, np.ndarray, int, int]] = []
             images: list[tuple[int, object]] = []
             depths: dict[int, object] = {}
@@ -164,6 +178,9 @@ class FrameLoader:
                         gt = decode_depth(depths[int(depth_stamps[j])])
                     except MessageDecodeError:
                         self.drops["bad_gt_depth"] += 1
+                    if gt is not None and gt.shape != (h, w):  # not registered to the colour image: cannot score
+                        self.drops["gt_depth_size_mismatch"] += 1
+                        gt = None
             if o.width and o.height:
                 gt = None if gt is None else resize_and_crop(gt, cam, o.width, o.height, interpolation=cv2.INTER_NEAREST)[0]
                 rgb, cam = resize_and_crop(rgb, cam, o.width, o.height)

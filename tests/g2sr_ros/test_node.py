@@ -572,3 +572,27 @@ def test_sigint_while_the_kernels_compile_stops_cleanly(tmp_path):
     text = "".join(lines) + out
     assert proc.returncode == 0, text
     assert "kernels compiled" not in text and time.monotonic() - t0 < 30.0
+
+
+def test_a_frame_awaiting_its_pose_when_stamps_jump_back_is_counted(ctx, frames):
+    """Callbacks called directly (no spinning): the old timeline's frame that still waits for its pose
+    is discarded by the time jump, and counted, so every image is accounted for."""
+    node = G2srNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in {**FAST, "mesh_enabled": False}.items()],
+                    reconstructor_factory=build_reconstructor)
+    try:
+        f, t0 = frames[0], 1_700_000_000 * 10**9  # epoch-like stamps: 0 is far behind them
+        for i in range(3):
+            stamp = t0 + i * 10**8
+            node._on_pose(matrix_to_pose_stamped(f.T_world_cam, stamp, "map"))
+            node._on_info(camera_info_msg(f.K, W, H, stamp, "cam"))
+            node._on_image(color_to_image_msg(f.rgb, stamp, "cam"))
+        waiting = t0 + 3 * 10**8  # image + camera_info in, its pose not yet
+        node._on_info(camera_info_msg(f.K, W, H, waiting, "cam"))
+        node._on_image(color_to_image_msg(f.rgb, waiting, "cam"))
+        assert len(node._pending) == 1
+        node._on_info(camera_info_msg(f.K, W, H, 0, "cam"))  # an uninitialised header: stamps jump back
+        node._on_image(color_to_image_msg(f.rgb, 0, "cam"))
+        assert node.counts["time_jumps"] == 1
+        assert node.drops["time_jump_discarded"] == 1 and all(e[0].stamp_ns != waiting for e in node._pending)
+    finally:
+        node.destroy_node()

@@ -72,6 +72,24 @@ def test_history_trim_and_time_jump_resets():
     assert len(buf) == 1 and buf.latest_stamp_ns == 0
 
 
+def test_an_offline_buffer_keeps_every_pose_whatever_a_wild_stamp_says():
+    """history_s=None (a replay reads the whole bag first): a pose stamped 0 or far in the future in an
+    epoch-stamped stream is only one more pose; the others still interpolate."""
+    t0 = 1_700_000_000 * S
+    buf = PoseBuffer(history_s=None, tolerance_s=0.0)
+    for k in range(10):
+        buf.add(t0 + k * S // 10, pose([k, 0, 0], [0, 0, 0]))
+    assert buf.add(0, pose([0, 0, 0], [0, 0, 0])) == "ok"
+    assert buf.add(t0 + 10**6 * S, pose([0, 0, 0], [0, 0, 0])) == "ok"
+    for k in range(10, 20):
+        buf.add(t0 + k * S // 10, pose([k, 0, 0], [0, 0, 0]))
+    assert len(buf) == 22
+    for k in (0.5, 9.5, 15.5):
+        found = buf.lookup(t0 + int(k * S / 10))
+        assert found.status == "ok" and abs(found.T_world_cam[0, 3] - k) < 1e-9
+    assert buf.lookup(t0 + 3 * S).status == "gap"  # between the last real pose and the wild one
+
+
 def test_bad_construction():
     with pytest.raises(ValueError, match="history_s"):
         PoseBuffer(history_s=0)

@@ -111,3 +111,38 @@ def test_bad_messages_are_counted_not_fatal(sequence, tmp_path):
     assert sum(v for k, v in dropped.items() if k.startswith("no_pose")) == 1
     assert summary["frames"] == len(sequence)
     assert summary["windows"] == 5
+
+
+def test_a_topic_of_the_wrong_type_is_a_clear_error(bag, tmp_path, capsys):
+    for flag in ("--image-topic", "--gt-depth-topic"):
+        rc = main([str(bag), "--out", str(tmp_path / "x"), flag, "/camera/color/camera_info", "--quiet"])
+        err = capsys.readouterr().err
+        assert rc == 1, err
+        assert "topic /camera/color/camera_info carries sensor_msgs/msg/CameraInfo, expected sensor_msgs/msg/Image" in err
+        assert "/camera/pose [geometry_msgs/msg/PoseStamped]" in err  # what the bag has
+
+
+def test_ground_truth_depth_of_another_size_is_dropped_and_the_run_still_reconstructs(sequence, tmp_path):
+    path = tmp_path / "small_depth"
+    write_frames_to_bag([BagFrame(f.rgb, np.asarray(f.depth)[::2, ::2], f.K, f.T_world_cam, f.stamp_ns) for f in sequence], path)
+    out = tmp_path / "out"
+    summary = run_replay(grid_opts(path, out, write_bag=False))
+    assert summary["dropped"].get("gt_depth_size_mismatch") == len(sequence)
+    assert summary["windows"] == 5 and summary["windows_scored"] == 0
+    assert not any(k.startswith("window_") for k in summary["dropped"]), summary["dropped"]  # no window failed
+    assert len(read_splat_ply(out / "splats.ply").means) > 100  # the reconstruction is kept, only unscored
+
+
+def test_one_pose_with_a_wild_stamp_costs_no_other_frame(sequence, tmp_path):
+    path, extra, t0 = tmp_path / "clean", tmp_path / "wild", 1_700_000_000 * 10**9  # epoch-like stamps
+    write_frames_to_bag([BagFrame(f.rgb, f.depth, f.K, f.T_world_cam, t0 + f.stamp_ns) for f in sequence], path)
+    from msg_adapters.pose import matrix_to_pose_stamped
+
+    with BagReader(path) as r, BagWriter(extra) as w:
+        for topic, msgtype, t, raw in r.raw_messages():
+            w.write_raw(topic, msgtype, raw, t)
+            if t == t0 + sequence[5].stamp_ns and topic == "/camera/pose":  # an uninitialised header mid-bag
+                w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 0, "map"), t + 1)
+    summary = run_replay(grid_opts(extra, tmp_path / "out", write_bag=False))
+    assert summary["frames"] == len(sequence), summary["dropped"]
+    assert not any(k.startswith(("no_pose", "pose_")) for k in summary["dropped"]), summary["dropped"]
