@@ -57,8 +57,9 @@ class BagReader:
         """topic -> msgtype (``sensor_msgs/msg/Image``)."""
         return {c.topic: c.msgtype for c in self._reader.connections}
 
-    def message_count(self) -> int:
-        return sum(c.msgcount for c in self._reader.connections)
+    def message_count(self, topics: Iterable[str] | None = None) -> int:
+        """Messages the bag's index lists (on ``topics``; default all)."""
+        return sum(c.msgcount for c in self._connections(topics))
 
     def _connections(self, topics: Iterable[str] | None):
         if topics is None:

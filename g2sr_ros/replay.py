@@ -107,6 +107,7 @@ class FrameLoader:
     def __init__(self, opts: ReplayOptions):
         self.opts = opts
         self.drops: Counter[str] = Counter()
+        self.read_error: str | None = None  # why the bag could not be read to its end, if it could not
 
     def _check_topics(self, topics: dict[str, str]) -> bool:
         """ValueError naming a missing topic or one of the wrong type (with what the bag has); -> GT depth present."""
@@ -133,7 +134,9 @@ class FrameLoader:
             infos: list[tuple[int, np.ndarray, int, int]] = []
             images: list[tuple[int, object]] = []
             depths: dict[int, object] = {}
+            read = 0
             for topic, _type, _t, msg in bag.messages(wanted):
+                read += 1
                 try:
                     stamp = stamp_to_ns(msg.header.stamp)
                     if topic == o.pose_topic:
@@ -149,6 +152,9 @@ class FrameLoader:
                 except (MessageDecodeError, AttributeError, ValueError):
                     self.drops[f"bad_{topic.strip('/').replace('/', '_')}"] += 1
             self.drops["bag_decode_errors"] += bag.decode_errors
+            if bag.read_error is not None:  # a damaged chunk: the rest of the bag could not be read
+                self.drops["bag_unread_messages"] += max(0, bag.message_count(wanted) - read - bag.decode_errors)
+                self.read_error = bag.read_error
         if not infos:
             raise ValueError(f"no valid camera_info on {o.camera_info_topic}")
         info_stamps = np.array([s for s, *_ in infos])
@@ -340,6 +346,8 @@ def run_replay(opts: ReplayOptions) -> dict:
         tqdm.write("interrupted: writing what was reconstructed so far")
     finally:
         summary = replay.summary(len(frames), len(windows), loader.drops)
+        if loader.read_error is not None:
+            summary["bag_read_error"] = loader.read_error
         if replay.map_parts:
             write_splat_ply(out / "splats.ply", Surfels.cat(replay.map_parts))
             if not o3d.io.write_triangle_mesh(str(out / "mesh.ply"), tsdf.extract_mesh()):

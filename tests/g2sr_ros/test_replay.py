@@ -146,3 +146,21 @@ def test_one_pose_with_a_wild_stamp_costs_no_other_frame(sequence, tmp_path):
     summary = run_replay(grid_opts(extra, tmp_path / "out", write_bag=False))
     assert summary["frames"] == len(sequence), summary["dropped"]
     assert not any(k.startswith(("no_pose", "pose_")) for k in summary["dropped"]), summary["dropped"]
+
+
+def test_a_damaged_chunk_is_reported_with_the_messages_it_cost(tmp_path):
+    path = tmp_path / "damaged"
+    sequence = make_sequence(num_frames=30, width=W, height=H, fps=10.0, seed=3)  # several MCAP chunks
+    write_frames_to_bag([BagFrame(f.rgb, f.depth, f.K, f.T_world_cam, f.stamp_ns) for f in sequence], path)
+    mcap = next(path.glob("*.mcap"))
+    data = bytearray(mcap.read_bytes())
+    at = int(0.75 * len(data))
+    data[at:at + 64] = bytes(64)  # inside a late (compressed) chunk
+    mcap.write_bytes(bytes(data))
+    with BagReader(path) as r:
+        listed = r.message_count()
+    summary = run_replay(grid_opts(path, tmp_path / "out", write_bag=False))
+    unread = summary["dropped"].get("bag_unread_messages", 0)
+    assert "storage read failed" in summary["bag_read_error"]
+    assert 0 < unread < listed
+    assert 0 < summary["frames"] < len(sequence) and summary["windows"] > 0  # what was read is still replayed
