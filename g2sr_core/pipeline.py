@@ -20,6 +20,10 @@ from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
 from g2sr_core.types import Camera, Splats2D, Surfels, as_index
 
 THREE_VIEW_MODES = ("joint", "pairs")
+# Camera centres farther than this from the world origin are refused: cameras, 2D splats and surfels are
+# float32 (~1 mm resolution at 10 km, 0.5 m at UTM northings), so a UTM-framed map would give garbage
+# quietly (a window 5,400 km out: AbsRel 2.4 -> 52 %). Map in a local frame (REP 105 map/odom).
+MAX_WORLD_COORDINATE_M = 1.0e4
 
 
 @dataclass
@@ -206,6 +210,10 @@ class Reconstructor:
                 raise ValueError(f"view {i}: image is {w}x{h} but its camera is {cam.width}x{cam.height}")
             if not (torch.isfinite(cam.K).all() and torch.isfinite(cam.T_world_cam).all()):
                 raise ValueError(f"view {i}: camera has non-finite intrinsics or pose")
+            far = float(cam.T_world_cam[:3, 3].abs().max())
+            if far > MAX_WORLD_COORDINATE_M:
+                raise ValueError(f"view {i}: camera is {far:.6g} m from the world origin (limit {MAX_WORLD_COORDINATE_M:g} m): "
+                                 "the float32 maths cannot resolve millimetres there; use a local map frame near the robot")
             t = to_rgb_float(img, device=self.device)  # [3, H, W]
             t, c = fit_to_multiple(t, cam.to(self.device), self.config.block_size)
             if out_imgs and t.shape != out_imgs[0].shape:

@@ -46,9 +46,11 @@ def surfels_to_pointcloud2(surfels: Surfels, stamp_ns: int, frame_id: str) -> Po
     points["rgb"] = pack_rgb(dc * SH_C0 + 0.5)
     fields = [PointField(name=name, offset=dtype.fields[name][1], datatype=PointField.FLOAT32, count=1) for name in SPLAT_FIELDS]
     n = points.shape[0]
+    # is_dense promises no invalid (non-finite) point; the rgb field is a bit pattern, not a number
+    dense = all(bool(np.isfinite(points[name]).all()) for name in SPLAT_FIELDS if name != "rgb")
     return PointCloud2(
         header=make_header(stamp_ns, frame_id), height=1, width=n, fields=fields, is_bigendian=False,
-        point_step=dtype.itemsize, row_step=dtype.itemsize * n, data=points.tobytes(), is_dense=True,
+        point_step=dtype.itemsize, row_step=dtype.itemsize * n, data=points.tobytes(), is_dense=dense,
     )
 
 
@@ -56,6 +58,10 @@ def pointcloud2_to_array(msg) -> np.ndarray:
     """Any PointCloud2 -> structured array [height * width] by field name (offsets, point_step, row_step, byte order honoured)."""
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
+    if min(height, width, point_step, row_step) < 0:
+        raise MessageDecodeError(f"PointCloud2 with negative sizes: height {height}, width {width}, point_step {point_step}, row_step {row_step}")
+    if height * width > 0 and point_step == 0:
+        raise MessageDecodeError(f"PointCloud2 of {height}x{width} points has point_step 0")
     order = ">" if bool(msg.is_bigendian) else "<"
     names, formats, offsets = [], [], []
     for f in msg.fields:

@@ -82,6 +82,11 @@ def test_bad_windows_raise_clear_errors(frames, reconstructor):
     T[0, 3] = math.nan
     with pytest.raises(ValueError, match="non-finite"):
         reconstructor.reconstruct([f0.rgb, f1.rgb], [cams[0], Camera(cams[1].K, T, W, H)])
+    far = [Camera(c.K, c.T_world_cam.clone(), W, H) for c in cams]
+    for c in far:  # a UTM-framed map: float32 resolves half a metre there, so this would be garbage, not surfels
+        c.T_world_cam[:3, 3] += torch.tensor([4.5e5, 5.3e6, 0.0], dtype=c.T_world_cam.dtype)
+    with pytest.raises(ValueError, match="view 0: camera is 5.3e\\+06 m from the world origin .* local map frame"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb], far)
 
 
 def test_zero_baseline_gives_no_surfels_and_no_error(frames, reconstructor):

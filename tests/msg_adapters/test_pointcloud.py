@@ -95,6 +95,24 @@ def test_bad_clouds():
         pointcloud2_to_array(c)
     with pytest.raises(MessageDecodeError, match="not a splat cloud"):
         pointcloud2_to_surfels(FakeCloud())
+    c = FakeCloud()
+    c.point_step, c.row_step, c.fields, c.data = 0, 0, [], b""
+    with pytest.raises(MessageDecodeError, match="point_step 0"):
+        pointcloud2_to_array(c)
+    c = FakeCloud()
+    c.height, c.width = -1, -3
+    with pytest.raises(MessageDecodeError, match="negative sizes"):
+        pointcloud2_to_array(c)
+
+
+def test_a_cloud_with_a_non_finite_surfel_does_not_claim_to_be_dense():
+    s = make_surfels(5)
+    s.valid[:] = True
+    assert surfels_to_pointcloud2(s, 0, "map").is_dense
+    s.means[2, 1] = float("nan")
+    s.scales[3, 0] = float("inf")
+    msg = surfels_to_pointcloud2(s, 0, "map")
+    assert not msg.is_dense and np.isnan(pointcloud2_to_array(msg)["y"][2])
 
 
 def test_empty_cloud():
