@@ -131,6 +131,8 @@ def test_ground_truth_depth_of_another_size_is_dropped_and_the_run_still_reconst
     assert summary["windows"] == 5 and summary["windows_scored"] == 0
     assert not any(k.startswith("window_") for k in summary["dropped"]), summary["dropped"]  # no window failed
     assert len(read_splat_ply(out / "splats.ply").means) > 100  # the reconstruction is kept, only unscored
+    resized = run_replay(grid_opts(path, tmp_path / "resized", write_bag=False, width=W // 2, height=H // 2))
+    assert resized["windows"] == 5 and resized["dropped"].get("gt_depth_size_mismatch") == len(sequence)
 
 
 def test_one_pose_with_a_wild_stamp_costs_no_other_frame(sequence, tmp_path):
