@@ -449,9 +449,10 @@ class G2srNode(Node):
             joined, self._mesh_subscribers = subscribers > self._mesh_subscribers, subscribers
             if (self._mesh_dirty or joined) and (force or joined or now - self._last_mesh_s >= cfg.mesh_period_s):
                 blocks = self._tsdf.mesh_blocks(cfg.mesh_block_size_m, cfg.max_triangles) if cfg.mesh_enabled else {}
-                changed, removed = self._mesh_diff.update(blocks, full=joined)
+                changed, removed, digests = self._mesh_diff.changes(blocks, full=joined)
                 if changed or removed:
                     self.pub_mesh.publish(serialize_mesh_blocks(changed, removed, stamp, cfg.world_frame))
+                self._mesh_diff.commit(digests)  # after a failed publish the same changes go out next time
                 self._mesh_dirty, self._last_mesh_s = False, now
 
     # ------------------------------------------------------------------ services
@@ -492,8 +493,13 @@ class G2srNode(Node):
             self._tsdf.reset()
             self._reconstructor.clear_cache()  # a reused view pair would otherwise never reach the new map
             self._map_dirty = self._mesh_dirty = True
-        self._publish_maps_if_due(force=True)  # subscribers see the empty map and the mesh DELETEs now
         response.success, response.message = True, "map, mesh and keyframes cleared"
+        try:
+            self._publish_maps_if_due(force=True)  # subscribers see the empty map and the mesh DELETEs now
+        except Exception as err:  # noqa: BLE001 - a service callback must not take the executor down
+            self.drops["map_publish_error"] += 1
+            response.message += f"; publishing the cleared map failed: {type(err).__name__}: {err}"
+            self.get_logger().error(f"reset: publishing the cleared map failed: {type(err).__name__}: {err}")
         return response
 
     def _on_pause(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:

@@ -6,7 +6,7 @@ Decoders raise ``MessageDecodeError`` (a ValueError) naming the bad field; build
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import color_to_compressed_msg, color_to_image_msg, decode_color, decode_depth, depth_to_image_msg
-from msg_adapters.markers import MeshBlockDiff, block_marker_id, mesh_blocks_to_marker_array, serialize_mesh_blocks
+from msg_adapters.markers import MeshBlockDiff, block_marker_id, block_marker_key, mesh_blocks_to_marker_array, serialize_mesh_blocks
 from msg_adapters.pointcloud import SPLAT_FIELDS, pointcloud2_to_array, pointcloud2_to_surfels, surfels_to_pointcloud2
 from msg_adapters.pose import matrix_to_odometry, matrix_to_pose_stamped, pose_to_matrix
 from msg_adapters.time import make_header, ns_to_stamp, stamp_to_ns
@@ -17,5 +17,5 @@ __all__ = [
     "intrinsics_from_camera_info", "camera_info_msg",
     "pose_to_matrix", "matrix_to_pose_stamped", "matrix_to_odometry",
     "SPLAT_FIELDS", "surfels_to_pointcloud2", "pointcloud2_to_array", "pointcloud2_to_surfels",
-    "mesh_blocks_to_marker_array", "serialize_mesh_blocks", "MeshBlockDiff", "block_marker_id",
+    "mesh_blocks_to_marker_array", "serialize_mesh_blocks", "MeshBlockDiff", "block_marker_id", "block_marker_key",
 ]

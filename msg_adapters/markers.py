@@ -8,7 +8,9 @@ import numpy as np
 from visualization_msgs.msg import Marker, MarkerArray
 
 # Marker ids pack the block key (x: 11 bits, y: 11 bits, z: 10 bits, two's complement) into int32,
-# so an id is stable across updates and unique within this range.
+# so an id is stable across updates and unique within this range; beyond it the namespace names the
+# tile of that size the block lies in (RViz keys markers by namespace and id), so a map of any extent
+# keeps stable, unique markers.
 _ID_BITS = (11, 11, 10)
 
 
@@ -22,6 +24,20 @@ def block_marker_id(key: tuple[int, int, int]) -> int:
             raise ValueError(f"mesh block key {tuple(key)} outside the marker-id range (x, y in [-1024, 1023], z in [-512, 511])")
         packed = (packed << bits) | (value & ((1 << bits) - 1))
     return packed - (1 << 32) if packed >= (1 << 31) else packed
+
+
+def block_marker_key(key: tuple[int, int, int], ns: str) -> tuple[str, int]:
+    """Block key -> (namespace, int32 id): ``block_marker_id`` inside its range (namespace ``ns``), else the
+    key within its tile and ``ns`` suffixed with the tile, e.g. ``g2sr_mesh/1_0_0``."""
+    tile, local = [], []
+    for value, bits in zip(key, _ID_BITS):
+        span, half = 1 << bits, 1 << (bits - 1)
+        t = (int(value) + half) // span  # floor: tile 0 is the id range itself
+        tile.append(t)
+        local.append(int(value) - t * span)
+    if tile == [0, 0, 0]:
+        return ns, block_marker_id(key)
+    return f"{ns}/{tile[0]}_{tile[1]}_{tile[2]}", block_marker_id(tuple(local))
 
 
 class _CdrWriter:
@@ -115,9 +131,9 @@ def serialize_mesh_blocks(
     for key, vertices, triangles, colors in checked:
         corners = triangles.reshape(-1)  # TRIANGLE_LIST wants the corners unrolled
         rgba = np.concatenate([np.clip(colors, 0.0, 1.0), np.ones((len(colors), 1))], 1).astype(np.float32)
-        _write_marker(w, stamp_ns, frame_id, ns, block_marker_id(key), Marker.ADD, vertices[corners], rgba[corners])
+        _write_marker(w, stamp_ns, frame_id, *block_marker_key(key, ns), Marker.ADD, vertices[corners], rgba[corners])
     for key in removed:
-        _write_marker(w, stamp_ns, frame_id, ns, block_marker_id(key), Marker.DELETE,
+        _write_marker(w, stamp_ns, frame_id, *block_marker_key(key, ns), Marker.DELETE,
                       np.zeros((0, 3)), np.zeros((0, 4), np.float32))
     return w.bytes()
 
@@ -151,10 +167,19 @@ class MeshBlockDiff:
     def __init__(self) -> None:
         self.sent: dict[tuple[int, int, int], tuple[int, ...]] = {}
 
-    def update(self, blocks: dict, full: bool = False) -> tuple[dict, list[tuple[int, int, int]]]:
+    def changes(self, blocks: dict, full: bool = False) -> tuple[dict, list[tuple[int, int, int]], dict]:
+        """(changed blocks, removed keys, digests to ``commit`` once they were sent); ``sent`` unchanged."""
         digests = {key: block_digest(*mesh) for key, mesh in blocks.items()}
         changed = {key: mesh for key, mesh in blocks.items() if full or self.sent.get(key) != digests[key]}
         removed = [key for key in self.sent if key not in blocks]
+        return changed, removed, digests
+
+    def commit(self, digests: dict) -> None:
         self.sent = digests
+
+    def update(self, blocks: dict, full: bool = False) -> tuple[dict, list[tuple[int, int, int]]]:
+        """``changes`` and ``commit`` at once: (changed blocks, removed keys)."""
+        changed, removed, digests = self.changes(blocks, full)
+        self.commit(digests)
         return changed, removed
 

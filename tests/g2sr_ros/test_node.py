@@ -596,3 +596,30 @@ def test_a_frame_awaiting_its_pose_when_stamps_jump_back_is_counted(ctx, frames)
         assert node.drops["time_jump_discarded"] == 1 and all(e[0].stamp_ns != waiting for e in node._pending)
     finally:
         node.destroy_node()
+
+
+def test_a_mesh_beyond_the_marker_id_range_publishes_and_reset_clears_it(ctx):
+    """A map 1.1 km from the origin (more than 1,024 one-metre mesh blocks out): the mesh goes out in a tile
+    namespace, and ~/reset (which publishes the DELETEs) answers instead of raising out of the executor."""
+    class NoReconstructor:
+        compiles_kernels = False
+
+        def clear_cache(self):
+            pass
+
+    node = G2srNode(context=ctx, reconstructor_factory=lambda c: NoReconstructor())
+    try:
+        K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+        T = np.eye(4)
+        T[:3, 3] = (1100.0, 0.0, 0.0)
+        with node._map_lock:
+            for _ in range(2):
+                node._tsdf.integrate(np.full((48, 64), 2.0, np.float32), np.full((48, 64, 3), 128, np.uint8), K, T)
+            node._mesh_dirty = True
+        node._publish_maps_if_due(force=True)
+        assert node._mesh_diff.sent and all(k[0] >= 1024 for k in node._mesh_diff.sent)
+        response = node._on_reset(Trigger.Request(), Trigger.Response())
+        assert response.success and response.message == "map, mesh and keyframes cleared", response.message
+        assert node._mesh_diff.sent == {} and node.drops["map_publish_error"] == 0
+    finally:
+        node.destroy_node()

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from visualization_msgs.msg import Marker
 
-from msg_adapters.markers import MeshBlockDiff, block_marker_id, mesh_blocks_to_marker_array, serialize_mesh_blocks
+from msg_adapters.markers import MeshBlockDiff, block_marker_id, block_marker_key, mesh_blocks_to_marker_array, serialize_mesh_blocks
 
 
 def test_ids_are_unique_and_stable():
@@ -13,6 +13,19 @@ def test_ids_are_unique_and_stable():
     assert block_marker_id((1, 2, 3)) == block_marker_id((1, 2, 3))
     with pytest.raises(ValueError, match="marker-id range"):
         block_marker_id((0, 0, 512))
+
+
+def test_blocks_beyond_the_id_range_get_a_tile_namespace_and_stay_unique():
+    keys = [(x, y, z) for x in (-3000, -1025, -1024, 0, 1023, 1024, 5000) for y in (-1024, 2047, 2048) for z in (-513, 0, 511, 512)]
+    markers = [block_marker_key(k, "g2sr_mesh") for k in keys]
+    assert len(set(markers)) == len(keys)
+    assert block_marker_key((5, -7, 3), "g2sr_mesh") == ("g2sr_mesh", block_marker_id((5, -7, 3)))  # the old ids inside the range
+    assert block_marker_key((1100, 0, 0), "g2sr_mesh") == ("g2sr_mesh/1_0_0", block_marker_id((1100 - 2048, 0, 0)))
+    assert block_marker_key((-1025, 0, -513), "m") == ("m/-1_0_-1", block_marker_id((1023, 0, 511)))
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    arr = mesh_blocks_to_marker_array({(1100, 0, 0): (V, np.array([[0, 1, 2]]), np.zeros((3, 3)))}, [(1100, 0, 1)], 0, "map")
+    assert [(m.ns, m.id, m.action) for m in arr.markers] == [
+        ("g2sr_mesh/1_0_0", block_marker_id((-948, 0, 0)), Marker.ADD), ("g2sr_mesh/1_0_0", block_marker_id((-948, 0, 1)), Marker.DELETE)]
 
 
 def test_marker_array_add_and_delete():
