@@ -8,13 +8,12 @@ column of R (the surfel normal). Rows with ``valid == False`` are not written.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from g2sr_core.files import replace_atomically
 from g2sr_core.geometry import quat_to_rotmat
 from g2sr_core.types import Surfels
 
@@ -87,19 +86,13 @@ def write_splat_ply(path, surfels: Surfels) -> Path:
     records = surfels_to_gs_records(surfels)
     header = "ply\nformat binary_little_endian 1.0\ncomment written by g2sr_core.ply\n"
     header += f"element vertex {records.shape[0]}\n" + "".join(f"property float {f}\n" for f in GS_FIELDS) + "end_header\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
             fh.write(header.encode("ascii"))
             fh.write(records.tobytes())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+
+    return replace_atomically(path, write)
 
 
 def _parse_header(path: Path, raw: bytes) -> tuple[int, int, np.dtype]:

@@ -8,10 +8,13 @@ Open3D re-uses freed block buffers without clearing them).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+
+from g2sr_core.files import replace_atomically
 
 BLOCK_RESOLUTION = 8  # voxels per block edge (Open3D's default)
 _KEY_OFFSET, _KEY_MASK = 1 << 20, (1 << 21) - 1  # mesh-block keys packed 21 bits per axis: |key| < 2^20 blocks
@@ -149,3 +152,21 @@ class TsdfMap:
             ijk = ((key >> 42) - _KEY_OFFSET, ((key >> 21) & _KEY_MASK) - _KEY_OFFSET, (key & _KEY_MASK) - _KEY_OFFSET)
             out[ijk] = (verts[used], local.reshape(-1, 3).astype(np.int32), cols[used])
         return out
+
+
+def write_mesh_ply(path, mesh: o3d.geometry.TriangleMesh) -> Path | None:
+    """Write a mesh as PLY atomically, checked: it is read back before it replaces ``path``, because
+    Open3D reports success for a file a full disk cut short. -> the path, or None for an empty mesh
+    (nothing to write; Open3D refuses one). OSError when the write or the check fails (``path`` kept)."""
+    if len(mesh.vertices) == 0:
+        return None
+
+    def write(tmp: Path) -> None:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh):
+            raise OSError(f"Open3D could not write {path}")
+        back = o3d.io.read_triangle_mesh(str(tmp))
+        if (len(back.vertices), len(back.triangles)) != (len(mesh.vertices), len(mesh.triangles)):
+            raise OSError(f"{path}: the written mesh reads back with {len(back.triangles)} of {len(mesh.triangles)} "
+                          "triangles (disk full?)")
+
+    return replace_atomically(path, write, suffix=".tmp.ply")

@@ -112,12 +112,25 @@ class BagWriter:
         self._connections: dict[str, object] = {}
         self.counts: dict[str, int] = {}
 
-    def _remove_old_bag(self) -> None:
-        # Only ever delete what looks like a bag: a lone bag file or a rosbag2 directory.
-        p = self.path
+    @staticmethod
+    def is_bag(path: str | Path) -> bool:
+        """A rosbag2 directory (metadata.yaml inside) or a lone bag file (MCAP magic or SQLite header)."""
+        p = Path(path)
         if p.is_dir() and not p.is_symlink():
-            if not (p / "metadata.yaml").is_file():
-                raise FileExistsError(f"{p} is a directory but not a rosbag2 bag (no metadata.yaml); refusing to delete it")
+            return (p / "metadata.yaml").is_file()
+        if not p.is_file():
+            return False
+        with open(p, "rb") as fh:
+            head = fh.read(16)
+        return head.startswith(b"\x89MCAP") or head.startswith(b"SQLite format 3\x00")
+
+    def _remove_old_bag(self) -> None:
+        # Only ever delete what is a bag: a rosbag2 directory or a lone bag file, never a user's other files.
+        p = self.path
+        if not self.is_bag(p):
+            raise FileExistsError(f"{p} exists and is not a rosbag2 bag (no metadata.yaml, not an MCAP or SQLite file); "
+                                  "refusing to delete it")
+        if p.is_dir():
             shutil.rmtree(p)
         else:
             p.unlink()

@@ -457,9 +457,8 @@ class G2srNode(Node):
 
     # ------------------------------------------------------------------ services
     def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        import open3d as o3d
-
         from g2sr_core.ply import write_splat_ply
+        from g2sr_core.tsdf import write_mesh_ply
 
         out = Path(self.config.output_dir).expanduser()
         tag = datetime.now().strftime("%Y%m%d-%H%M%S-%f")
@@ -469,14 +468,13 @@ class G2srNode(Node):
                 surfels = self._map.surfels()
                 mesh = self._tsdf.extract_mesh()
             splat_path = write_splat_ply(out / f"g2sr_splats_{tag}.ply", surfels)
-            mesh_path = out / f"g2sr_mesh_{tag}.ply"
-            if not o3d.io.write_triangle_mesh(str(mesh_path), mesh):
-                raise OSError(f"Open3D could not write {mesh_path}")
+            mesh_path = write_mesh_ply(out / f"g2sr_mesh_{tag}.ply", mesh)  # checked: a full disk cannot cut it short
         except OSError as err:
             response.success, response.message = False, f"save failed: {err}"
             return response
         response.success = True
-        response.message = f"{splat_path} ({len(surfels)} splats); {mesh_path} ({len(mesh.triangles)} triangles)"
+        mesh_note = f"{mesh_path} ({len(mesh.triangles)} triangles)" if mesh_path else "no mesh yet (nothing fused): not written"
+        response.message = f"{splat_path} ({len(surfels)} splats); {mesh_note}"
         self.get_logger().info(f"saved {response.message}")
         return response
 

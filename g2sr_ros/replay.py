@@ -20,19 +20,19 @@ from typing import Sequence
 
 import cv2
 import numpy as np
-import open3d as o3d
 import torch
 from tqdm import tqdm
 
 from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
+from g2sr_core.files import write_text_atomically
 from g2sr_core.image import resize_and_crop
 from g2sr_core.metrics import DepthMetrics, depth_metrics, mean_metrics
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.ply import write_splat_ply
 from g2sr_core.profiling import PeakMemory, median
 from g2sr_core.render import RenderConfig, render_surfels
-from g2sr_core.tsdf import TsdfConfig, TsdfMap
+from g2sr_core.tsdf import TsdfConfig, TsdfMap, write_mesh_ply
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.bagio import BagReader, BagWriter
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
@@ -296,8 +296,21 @@ def print_table(summary: dict, out=sys.stdout) -> None:
     print("-" * 64, file=out)
 
 
+OUTPUT_FILES = ("splats.ply", "mesh.ply")
+
+
+def _check_out(opts: ReplayOptions) -> None:
+    """Before any work: --out must be a folder (or not yet exist), and its output/ a bag or absent."""
+    out, bag_path = opts.out, opts.out / "output"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    if opts.write_bag and (bag_path.exists() or bag_path.is_symlink()) and not BagWriter.is_bag(bag_path):
+        raise ValueError(f"{bag_path} exists and is not a rosbag2 bag: not replacing it (move it, or pass --no-output-bag)")
+
+
 def run_replay(opts: ReplayOptions) -> dict:
     out = opts.out
+    _check_out(opts)
     out.mkdir(parents=True, exist_ok=True)
     loader = FrameLoader(opts)
     frames = loader.load()
@@ -345,20 +358,38 @@ def run_replay(opts: ReplayOptions) -> dict:
     except KeyboardInterrupt:
         tqdm.write("interrupted: writing what was reconstructed so far")
     finally:
+        # every output gets its own attempt: one that fails (a full disk) must not cost the others, and
+        # the bag must be closed (its metadata written) whatever happened
         summary = replay.summary(len(frames), len(windows), loader.drops)
         if loader.read_error is not None:
             summary["bag_read_error"] = loader.read_error
+        errors, written = [], []
+
+        def attempt(name: str, write) -> None:
+            try:
+                if write() is not None:
+                    written.append(name)
+            except Exception as exc:  # noqa: BLE001 - reported in metrics.json and on the console
+                errors.append(f"{name}: {type(exc).__name__}: {exc}")
+                tqdm.write(f"could not write {out / name}: {exc}")
+
         if replay.map_parts:
-            write_splat_ply(out / "splats.ply", Surfels.cat(replay.map_parts))
-            if not o3d.io.write_triangle_mesh(str(out / "mesh.ply"), tsdf.extract_mesh()):
-                tqdm.write(f"could not write {out / 'mesh.ply'}")
+            attempt("splats.ply", lambda: write_splat_ply(out / "splats.ply", Surfels.cat(replay.map_parts)))
+            attempt("mesh.ply", lambda: write_mesh_ply(out / "mesh.ply", tsdf.extract_mesh()))
             if writer is not None and frames:
-                blocks = tsdf.mesh_blocks()
                 stamp = frames[-1].stamp_ns
-                writer.write_raw("/g2sr/mesh", "visualization_msgs/msg/MarkerArray", serialize_mesh_blocks(blocks, [], stamp, WORLD_FRAME), stamp)
+                attempt("output (mesh)", lambda: writer.write_raw("/g2sr/mesh", "visualization_msgs/msg/MarkerArray",
+                                                                  serialize_mesh_blocks(tsdf.mesh_blocks(), [], stamp, WORLD_FRAME), stamp))
         if writer is not None:
-            writer.close()
-        (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+            attempt("output", lambda: writer.close() or bag_path)
+        summary["outputs"] = written
+        stale = [name for name in OUTPUT_FILES if name not in written and (out / name).exists()]
+        if stale:  # from an earlier run into this folder: say so rather than let them pass for this run's
+            summary["stale_outputs"] = stale
+            tqdm.write(f"{', '.join(stale)} in {out} are from an earlier run (this run wrote none)")
+        if errors:
+            summary["output_errors"] = errors
+        write_text_atomically(out / "metrics.json", json.dumps(summary, indent=2, default=float) + "\n")
     return summary
 
 
@@ -416,7 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         summary = run_replay(opts)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, OSError) as exc:  # a bad bag, topic or output folder
         print(f"g2sr-replay: {exc}", file=sys.stderr)
         return 1
     print_table(summary)

@@ -95,3 +95,32 @@ def test_reset_and_bad_input():
     assert m.num_blocks == 0
     with pytest.raises(ValueError, match="sdf_trunc"):
         TsdfMap(TsdfConfig(voxel_size=0.05, sdf_trunc=0.01))
+
+
+def _fused_mesh():
+    m = TsdfMap(TsdfConfig(voxel_size=0.04, sdf_trunc=0.16))
+    for x in (-0.1, 0.1):
+        m.integrate(plane_depth(cam_at(x), -2.0), np.full((H, W, 3), 200, np.uint8), K, cam_at(x))
+    return m.extract_mesh()
+
+
+def test_a_mesh_cut_short_never_replaces_the_saved_one(tmp_path, monkeypatch):
+    import open3d as o3d
+
+    from g2sr_core.tsdf import write_mesh_ply
+
+    mesh, path = _fused_mesh(), tmp_path / "mesh.ply"
+    assert write_mesh_ply(path, mesh) == path and len(o3d.io.read_triangle_mesh(str(path)).triangles) == len(mesh.triangles)
+    good = path.read_bytes()
+    real_read = o3d.io.read_triangle_mesh
+
+    def cut_short(name):  # what a full disk leaves: Open3D's write says True, the file holds a fraction
+        back = real_read(name)
+        back.triangles = o3d.utility.Vector3iVector(np.asarray(back.triangles)[:10])
+        return back
+
+    monkeypatch.setattr(o3d.io, "read_triangle_mesh", cut_short)
+    with pytest.raises(OSError, match="reads back with 10 of"):
+        write_mesh_ply(path, mesh)
+    assert path.read_bytes() == good and [p.name for p in tmp_path.iterdir()] == ["mesh.ply"]  # no temp file left
+    assert write_mesh_ply(tmp_path / "empty.ply", o3d.geometry.TriangleMesh()) is None and not (tmp_path / "empty.ply").exists()

@@ -161,6 +161,13 @@ def test_writer_never_destroys_user_data(tmp_path):
     with pytest.raises(FileExistsError, match="not a rosbag2 bag"):
         BagWriter(precious, overwrite=True)
     assert (precious / "thesis.tex").is_file()
+    notes = tmp_path / "notes.txt"  # a lone file is replaced only when it is a bag file
+    notes.write_text("do not delete either")
+    with pytest.raises(FileExistsError, match="not a rosbag2 bag"):
+        BagWriter(notes, overwrite=True)
+    assert notes.read_text() == "do not delete either"
+    lone = next((tmp_path / "bag").glob("*.mcap"))
+    assert BagWriter.is_bag(lone) and BagWriter.is_bag(tmp_path / "bag") and not BagWriter.is_bag(precious)
     with pytest.raises(ValueError, match="already carries"):
         with BagWriter(tmp_path / "b2") as w:
             w.write("/x", matrix_to_pose_stamped(np.eye(4), 0, "map"), 0)

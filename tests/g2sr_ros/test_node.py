@@ -623,3 +623,18 @@ def test_a_mesh_beyond_the_marker_id_range_publishes_and_reset_clears_it(ctx):
         assert node._mesh_diff.sent == {} and node.drops["map_publish_error"] == 0
     finally:
         node.destroy_node()
+
+
+def test_save_without_a_mesh_saves_the_splats_and_says_so(ctx, tmp_path):
+    """mesh_enabled false (or nothing fused yet): the splats are saved and the answer is a success that
+    names the missing mesh (Open3D refuses to write an empty mesh, which failed the whole save)."""
+    node = G2srNode(context=ctx, reconstructor_factory=build_reconstructor,
+                    parameter_overrides=[Parameter(k, value=v) for k, v in {**FAST, "mesh_enabled": False,
+                                                                             "output_dir": str(tmp_path)}.items()])
+    try:
+        response = node._on_save(Trigger.Request(), Trigger.Response())
+        assert response.success, response.message
+        assert "no mesh yet (nothing fused): not written" in response.message
+        assert len(list(tmp_path.glob("g2sr_splats_*.ply"))) == 1 and not list(tmp_path.glob("g2sr_mesh_*"))
+    finally:
+        node.destroy_node()

@@ -166,3 +166,40 @@ def test_a_damaged_chunk_is_reported_with_the_messages_it_cost(tmp_path):
     assert "storage read failed" in summary["bag_read_error"]
     assert 0 < unread < listed
     assert 0 < summary["frames"] < len(sequence) and summary["windows"] > 0  # what was read is still replayed
+
+
+def test_output_folders_that_are_not_ours_are_refused_before_any_work(bag, tmp_path, capsys):
+    not_a_folder = tmp_path / "results.txt"
+    not_a_folder.write_text("mine")
+    assert main([str(bag), "--out", str(not_a_folder), "--quiet"]) == 1
+    assert "exists and is not a folder" in capsys.readouterr().err and not_a_folder.read_text() == "mine"
+    out = tmp_path / "run"
+    (out / "output").mkdir(parents=True)
+    (out / "output" / "notes.md").write_text("mine")
+    assert main([str(bag), "--out", str(out), "--quiet"]) == 1
+    assert "is not a rosbag2 bag: not replacing it" in capsys.readouterr().err
+    assert (out / "output" / "notes.md").read_text() == "mine" and not (out / "metrics.json").exists()
+
+
+def test_a_failed_output_costs_no_other_output(bag, tmp_path, monkeypatch):
+    import g2sr_ros.replay as replay_module
+
+    def disk_full(path, surfels):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(replay_module, "write_splat_ply", disk_full)
+    out = tmp_path / "out"
+    summary = run_replay(grid_opts(bag, out))
+    assert summary["output_errors"] == ["splats.ply: OSError: [Errno 28] No space left on device"]
+    assert summary["outputs"] == ["mesh.ply", "output"]
+    assert json.loads((out / "metrics.json").read_text())["output_errors"] == summary["output_errors"]
+    with BagReader(out / "output") as r:  # closed, so readable
+        assert r.message_count() > 0
+
+
+def test_outputs_an_earlier_run_left_are_named_stale(bag, tmp_path):
+    out = tmp_path / "out"
+    first = run_replay(grid_opts(bag, out, write_bag=False))
+    assert first["outputs"] == ["splats.ply", "mesh.ply"] and "stale_outputs" not in first
+    second = run_replay(grid_opts(bag, out, write_bag=False, max_windows=0))
+    assert second["windows"] == 0 and second["outputs"] == [] and second["stale_outputs"] == ["splats.ply", "mesh.ply"]

@@ -1,0 +1,39 @@
+"""Writing result files so that an existing good file is only ever replaced by a complete new one."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+
+def _default_mode() -> int:
+    """What open() would give a new file: 0o666 less the process umask (mkstemp's files are 0o600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def replace_atomically(path, write: Callable[[Path], None], suffix: str = ".tmp") -> Path:
+    """write(tmp) fills a temporary file in path's folder (created if missing); it is flushed to disk and
+    renamed over path. If write raises (a full disk, a failed check) the temporary file goes and path is
+    left as it was. ``suffix`` ends the temporary name (writers that pick the format by extension)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.chmod(tmp, _default_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_text_atomically(path, text: str) -> Path:
+    return replace_atomically(path, lambda tmp: tmp.write_text(text))
