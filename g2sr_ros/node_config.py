@@ -5,6 +5,8 @@ The rclpy layer only declares them from ``NodeConfig`` defaults and calls ``from
 """
 from __future__ import annotations
 
+import array
+
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping
@@ -202,7 +204,9 @@ def _coerce(name: str, value: Any, want: type) -> Any:
         if isinstance(value, str):
             return value
     elif want is tuple:
-        if isinstance(value, (list, tuple, np.ndarray)) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        # array.array: how rclpy hands over a double array set at run time (ros2 param set, SetParameters)
+        if isinstance(value, (list, tuple, np.ndarray, array.array)) and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
             return tuple(float(v) for v in value)
     raise ValueError(f"parameter {name!r} must be of type {_TYPE_NAMES[want]}, got {value!r} ({type(value).__name__})")
 

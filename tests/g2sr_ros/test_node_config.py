@@ -19,6 +19,14 @@ def test_from_mapping_coerces_ints_for_doubles_but_not_strings():
     c = NodeConfig.from_mapping({"keyframe_min_translation_m": 1, "window_size": 3, "T_pose_camera": [1, 2, 3, 0, 0, 0, 1]})
     assert c.keyframe_min_translation_m == 1.0 and isinstance(c.keyframe_min_translation_m, float)
     assert c.window_size == 3 and c.T_pose_camera == (1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0)
+    import array
+
+    from rclpy.parameter import Parameter
+
+    # a double array set at run time (ros2 param set) reaches the node as array.array
+    runtime = Parameter.from_parameter_msg(Parameter("T_pose_camera", value=[0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 1.0]).to_parameter_msg())
+    assert isinstance(runtime.value, array.array)
+    assert NodeConfig.from_mapping({"T_pose_camera": runtime.value}).T_pose_camera == (0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 1.0)
     with pytest.raises(ValueError, match="window_size.*integer"):
         NodeConfig.from_mapping({"window_size": 2.5})
     with pytest.raises(ValueError, match="sync_slop_s.*double"):
