@@ -29,8 +29,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
+import shutil
 import sys
+import tempfile
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +43,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from g2sr_ros.bagio import BagWriter
 from g2sr_ros.demo_bag import COLOR_TOPIC, BagFrame, write_frames_to_bag
 from msg_adapters.pose import ROTATION_TOL, quat_xyzw_to_rotmat
 
@@ -75,6 +79,7 @@ class Source:
     T_color_depth: Optional[np.ndarray] = None  # [4, 4] colour-from-depth; poses are then the depth camera's
     distortion: Optional[np.ndarray] = None  # [4|5] OpenCV k1,k2,p1,p2[,k3] of the colour camera
     color_poses: bool = False  # the frames' poses are the colour camera's even with T_color_depth (--color-poses)
+    unposed_images: int = 0  # colour images beyond the last line of poses.txt (not written, counted)
 
 
 def register_depth(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -162,32 +167,63 @@ def read_poses(path: Path) -> list[Optional[np.ndarray]]:
     return poses
 
 
+def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
+    """A pinhole K [3, 3]: finite, positive focal lengths, last row 0 0 1 (a reader would refuse it later)."""
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0.0, 0.0, 1.0])):
+        raise ValueError(f"{where}: not a pinhole camera matrix (finite, fx and fy > 0, last row 0 0 1): {K.tolist()}")
+    return K
+
+
+def _positive_number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{where} must be a positive number, got {value!r}")
+    return float(value)
+
+
 def load_g2sr(folder: Path) -> Source:
     meta_path = folder / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    if not isinstance(meta, dict):
+        raise ValueError(f"{meta_path}: expected a JSON object (depth_scale, depth_invalid, fps), got {type(meta).__name__}")
     K = np.loadtxt(folder / "intrinsics.txt", dtype=np.float64).reshape(-1)
     if K.size != 9:
         raise ValueError(f"{folder / 'intrinsics.txt'}: expected a 3x3 matrix, got {K.size} numbers")
+    check_intrinsics(K.reshape(3, 3), str(folder / "intrinsics.txt"))
     invalid = meta.get("depth_invalid", [0])
-    invalid = tuple(int(v) for v in (invalid if isinstance(invalid, list) else [invalid]))
+    invalid = invalid if isinstance(invalid, list) else [invalid]
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in invalid):
+        raise ValueError(f"{meta_path}: depth_invalid must be an integer or a list of integers, got {meta['depth_invalid']!r}")
+    invalid = tuple(invalid)
+    depth_scale = _positive_number(meta.get("depth_scale", 1000.0), f"{meta_path}: depth_scale")
+    fps = _positive_number(meta.get("fps", 30.0), f"{meta_path}: fps")
     frames = []
-    for i, T in enumerate(read_poses(folder / "poses.txt")):
+    poses = read_poses(folder / "poses.txt")
+    unposed = sum(1 for f in (folder / "color").glob("*") if f.suffix in (".jpg", ".png") and f.stem.isdigit() and int(f.stem) >= len(poses))
+    for i, T in enumerate(poses):
         stem = f"{i:06d}"
         color = _first_existing(folder / "color" / f"{stem}.jpg", folder / "color" / f"{stem}.png") or folder / "color" / f"{stem}.jpg"
         frames.append(FrameSpec(color, _first_existing(folder / "depth" / f"{stem}.png"), T))
-    return Source(frames, K.reshape(3, 3), float(meta.get("depth_scale", 1000.0)), invalid, float(meta.get("fps", 30.0)))
+    return Source(frames, K.reshape(3, 3), depth_scale, invalid, fps, unposed_images=unposed)
 
 
-def _read_list(path: Path) -> tuple[np.ndarray, list[list[str]]]:
-    """TUM list file -> (timestamps [N], remaining columns per line); '#' lines are comments."""
-    stamps, rest = [], []
-    for line in path.read_text().splitlines():
+def _read_list(path: Path, min_columns: int = 2) -> tuple[np.ndarray, list[list[str]]]:
+    """TUM list file -> (timestamps [N], remaining columns per line), sorted by timestamp (the lists are
+    meant to be in time order; a shuffled one would otherwise play back and forth); '#' lines are comments.
+    ValueError naming the file and line for a line with too few columns or an unreadable timestamp."""
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
         tok = line.split()
         if not tok or tok[0].startswith("#"):
             continue
-        stamps.append(float(tok[0]))
-        rest.append(tok[1:])
-    return np.asarray(stamps, dtype=np.float64), rest
+        try:
+            stamp = float(tok[0])
+        except ValueError:
+            stamp = math.nan
+        if len(tok) < min_columns or not math.isfinite(stamp):
+            raise ValueError(f"{path}:{n}: expected a timestamp and {min_columns - 1} more column(s), got {line.strip()!r}")
+        rows.append((stamp, tok[1:]))
+    rows.sort(key=lambda r: r[0])
+    return np.asarray([r[0] for r in rows], dtype=np.float64), [r[1] for r in rows]
 
 
 def _nearest(stamps: np.ndarray, t: float) -> Optional[int]:
@@ -207,13 +243,18 @@ def tum_intrinsics(folder: Path, override: Optional[tuple[float, float, float, f
 def load_tum(folder: Path, intrinsics: Optional[tuple[float, float, float, float]]) -> Source:
     rgb_t, rgb_rest = _read_list(folder / "rgb.txt")
     depth_t, depth_rest = _read_list(folder / "depth.txt") if (folder / "depth.txt").is_file() else (np.zeros(0), [])
-    gt_t, gt_rest = _read_list(folder / "groundtruth.txt")
+    gt_t, gt_rest = _read_list(folder / "groundtruth.txt", min_columns=1)  # a short pose line: no pose, counted
     frames = []
     for t, rest in zip(rgb_t, rgb_rest):
         jd, jp = _nearest(depth_t, t), _nearest(gt_t, t)
         T = None
+        v = None
         if jp is not None and len(gt_rest[jp]) == 7:
-            v = np.array([float(x) for x in gt_rest[jp]])
+            try:
+                v = np.array([float(x) for x in gt_rest[jp]])
+            except ValueError:  # an unreadable pose line: the frame has no usable pose (counted when loading)
+                v = None
+        if v is not None:
             T = np.eye(4)
             q = v[3:]
             T[:3, :3] = quat_xyzw_to_rotmat(q / np.linalg.norm(q)) if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0 else np.nan
@@ -238,6 +279,7 @@ def color_pose(src: Source, T: np.ndarray) -> np.ndarray:
 
 def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, problems: Counter) -> Iterator[BagFrame]:
     """Load frames lazily, counting in ``problems`` the frames skipped (and those kept without depth) by reason."""
+    size = None  # (width, height) of the first frame written: the intrinsics hold for that size only
     for i, spec in enumerate(specs):
         if not _pose_ok(spec.T_world_cam):
             problems["skipped: missing, non-finite or non-rotation pose"] += 1
@@ -246,6 +288,10 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
         if bgr is None:
             problems["skipped: missing or unreadable image"] += 1
             continue
+        if size is not None and (bgr.shape[1], bgr.shape[0]) != size:
+            problems[f"skipped: colour image not {size[0]}x{size[1]} like the first"] += 1
+            continue
+        size = (bgr.shape[1], bgr.shape[0])
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         if src.distortion is not None:
             rgb = undistort_color(rgb, src.K, src.distortion)
@@ -260,8 +306,9 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
                 invalid = (*invalid, 0)  # 0 = nothing projected there
             elif src.depth_K is not None:
                 raw = register_depth(raw, src.depth_K, src.K, rgb.shape[1], rgb.shape[0])
-            elif raw.shape != rgb.shape[:2]:
+            elif raw.shape != rgb.shape[:2]:  # registered depth at another resolution
                 raw = cv2.resize(raw, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
+                problems["depth resized to the colour size"] += 1
             depth = raw.astype(np.float32) / np.float32(src.depth_scale)
             depth[np.isin(raw, invalid)] = np.nan
         else:
@@ -342,6 +389,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _write_then_replace(frames: Iterator[BagFrame], a: argparse.Namespace) -> Counter:
+    """Write the bag beside OUT and move it there only once it holds frames: a run that fails (or writes
+    nothing) leaves an existing bag at OUT as it was, and no half-written one."""
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{a.out.name}.", dir=a.out.parent))  # same file system: renames are atomic
+    try:
+        new = staging / a.out.name  # the bag's own name, which its MCAP file is named after
+        counts = write_frames_to_bag(frames, new, compressed=a.compressed, image_topic=a.image_topic, jpeg_quality=a.jpeg_quality)
+        if counts.get(a.image_topic, 0):
+            if a.out.exists() or a.out.is_symlink():  # checked to be a bag: move it aside, then delete it
+                a.out.rename(staging / "replaced")
+            new.rename(a.out)
+        return counts
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
@@ -361,19 +425,30 @@ def main(argv: Sequence[str] | None = None) -> int:
             for spec, T in zip(src.frames, poses):
                 spec.T_world_cam = T
             src.color_poses = True
+        check_intrinsics(src.K, "--intrinsics")
         specs = src.frames[:: a.stride][: a.max_frames]
         fps = a.fps if a.fps is not None else src.fps / a.stride
-        if not fps > 0:
-            raise ValueError(f"--fps must be positive, got {fps}")
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"--fps must be a positive number, got {fps}")
+        if not (math.isfinite(a.t0) and a.t0 >= 0):
+            raise ValueError(f"--t0 must be a time since the epoch (>= 0), got {a.t0}")
+        if a.out.exists() or a.out.is_symlink():
+            if not a.overwrite:
+                raise FileExistsError(f"{a.out} exists; pass --overwrite to replace it")
+            if not BagWriter.is_bag(a.out):
+                raise FileExistsError(f"{a.out} exists and is not a rosbag2 bag; refusing to replace it")
         problems: Counter = Counter()
+        if src.unposed_images:
+            problems["skipped: colour image without a line in poses.txt"] += src.unposed_images
         frames = tqdm(load_frames(src, specs, fps, int(round(a.t0 * 1e9)), problems), total=len(specs), unit="frame",
                       desc="g2sr-make-bag", disable=None)
-        counts = write_frames_to_bag(frames, a.out, compressed=a.compressed, overwrite=a.overwrite,
-                                     image_topic=a.image_topic, jpeg_quality=a.jpeg_quality)
+        counts = _write_then_replace(frames, a)
     except (FileNotFoundError, FileExistsError, ValueError, OSError) as err:
         print(f"g2sr-make-bag: error: {err}", file=sys.stderr)
         return 2
     written = counts.get(a.image_topic, 0)
+    if not written:
+        print(f"g2sr-make-bag: no frame could be written; {a.out} left as it was", file=sys.stderr)
     print(f"{layout} layout, {len(specs)} frames selected, {written} written to {a.out}")
     for topic, n in sorted(counts.items()):
         print(f"  {topic}: {n}")

@@ -350,3 +350,55 @@ def test_depth_extrinsic_with_a_coarser_depth_camera_fills_the_sampling_holes(g2
     b = decode_depth(read_bag(tmp_path / "rigid0")["/camera/depth/image_raw"][0][1])[2:-2, 2:-2]
     both = np.isfinite(a) & np.isfinite(b)
     assert both.mean() > 0.95 and np.abs(a[both] - b[both]).max() < 1e-6
+
+
+def test_a_failed_run_leaves_the_bag_at_out_as_it_was(g2sr_folder, tmp_path, capsys):
+    out = tmp_path / "bag"
+    assert main([str(g2sr_folder), str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    # fails while writing (the JPEG encoder refuses the quality after the bag was started)
+    assert main([str(g2sr_folder), str(out), "--overwrite", "--compressed", "--jpeg-quality", "-5"]) == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    (g2sr_folder / "poses.txt").write_text("nan " * 16 + "\n")  # no usable pose: nothing to write
+    assert main([str(g2sr_folder), str(out), "--overwrite"]) == 1
+    assert "left as it was" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "seq"]  # no staging folder left behind
+    assert main([str(g2sr_folder), str(tmp_path / "nothing")]) == 1 and not (tmp_path / "nothing").exists()
+
+
+@pytest.mark.parametrize("change, args, message", [
+    (None, ["--t0", "-1"], "--t0 must be"),
+    (None, ["--fps", "inf"], "--fps must be a positive number"),
+    ({"meta.json": "[]"}, [], "expected a JSON object"),
+    ({"meta.json": json.dumps({"depth_scale": 0})}, [], "depth_scale must be a positive number"),
+    ({"meta.json": json.dumps({"depth_invalid": {}})}, [], "depth_invalid must be an integer or a list"),
+    ({"intrinsics.txt": "0 0 0\n0 0 0\n0 0 0\n"}, [], "not a pinhole camera matrix"),
+])
+def test_inputs_that_would_make_garbage_are_refused(g2sr_folder, tmp_path, capsys, change, args, message):
+    for name, text in (change or {}).items():
+        (g2sr_folder / name).write_text(text)
+    assert main([str(g2sr_folder), str(tmp_path / "bag"), *args]) == 2
+    assert message in capsys.readouterr().err and not (tmp_path / "bag").exists()
+
+
+def test_colour_images_of_another_size_and_images_without_a_pose_are_counted(g2sr_folder, tmp_path, capsys):
+    cv2.imwrite(str(g2sr_folder / "color" / "000003.png"), np.zeros((H + 1, W, 3), np.uint8))  # another size
+    cv2.imwrite(str(g2sr_folder / "color" / "000006.png"), np.zeros((H, W, 3), np.uint8))  # beyond poses.txt
+    assert main([str(g2sr_folder), str(tmp_path / "bag")]) == 0
+    text = capsys.readouterr().out
+    assert f"skipped: colour image not {W}x{H} like the first: 1" in text
+    assert "skipped: colour image without a line in poses.txt: 1" in text
+    assert len(read_bag(tmp_path / "bag")["/camera/color/image_raw"]) == 3  # frames 0, 1, 5 (2: pose, 3: size, 4: no image)
+
+
+def test_tum_lists_are_read_in_time_order_and_a_short_line_names_its_place(tum_folder, tmp_path, capsys):
+    lines = (tum_folder / "rgb.txt").read_text().splitlines()
+    (tum_folder / "rgb.txt").write_text("\n".join([lines[0], *reversed(lines[1:])]) + "\n")  # shuffled
+    assert main([str(tum_folder), str(tmp_path / "bag")]) == 0
+    poses = [pose_to_matrix(m) for _, m in read_bag(tmp_path / "bag")["/camera/pose"]]
+    for T, i in zip(poses, range(3)):  # written in time order, whatever the list's order
+        np.testing.assert_allclose(T, pose(i), atol=1e-6)
+    (tum_folder / "depth.txt").write_text("# depth maps\n100.004000\n")
+    assert main([str(tum_folder), str(tmp_path / "bag2")]) == 2
+    assert f"{tum_folder / 'depth.txt'}:2: expected a timestamp and 1 more column(s)" in capsys.readouterr().err
