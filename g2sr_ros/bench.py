@@ -180,6 +180,13 @@ def print_report(r: dict, out=None) -> None:
         print(f"{k:<34}{v:>12}", file=out)
 
 
+def _at_least_one(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {value}")
+    return value
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     use_persistent_compile_cache()
     p = argparse.ArgumentParser(prog="g2sr-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -191,7 +198,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--height", type=int, default=384)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--windows", type=int, default=20, help="timed windows (after warm-up)")
+    p.add_argument("--windows", type=_at_least_one, default=20, help="timed windows (after warm-up)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--context-gap", type=int, default=4)
     p.add_argument("--detector", choices=("learned", "grid"), default="learned")
@@ -214,7 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         r = run_bench(bag, a.views, a.width, a.height, a.device, a.windows, a.warmup, a.context_gap, a.detector,
                       a.three_view_mode, a.flow_finest_scale, a.set, a.sliding)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:  # bad settings, too few frames, a bag that is missing or no bag
         print(f"g2sr-bench: {exc}", file=sys.stderr)
         return 2
     print_report(r)

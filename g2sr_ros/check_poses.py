@@ -40,8 +40,10 @@ def check_poses(opts: ReplayOptions, gap: int, every: int) -> dict:
         pairs.append({"frames": [i, i + gap], "points": r.points, "median_px": r.median_px, "p90_px": r.p90_px,
                       "median_motion_px": r.median_motion_px})
     scored = [p["median_px"] for p in pairs if p["points"] > 0]
-    return {"bag": str(opts.bag), "gap": gap, "pairs": pairs,
-            "median_px": float(np.median(scored)) if scored else float("nan")}
+    if not scored:
+        raise ValueError(f"{opts.bag}: no frame pair {gap} frames apart could be checked ({len(frames)} frames with a pose; "
+                         "a shorter --gap, or a longer bag)")
+    return {"bag": str(opts.bag), "gap": gap, "pairs": pairs, "median_px": float(np.median(scored))}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -62,6 +64,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     opts = ReplayOptions(bag=a.bag, out=Path("."), image_topic=a.image_topic, camera_info_topic=a.camera_info_topic,
                          pose_topic=a.pose_topic, gt_depth_topic=a.depth_topic, width=a.width, height=a.height, progress=False)
+    if a.json is not None and not a.json.parent.is_dir():  # before the work, not after it
+        print(f"g2sr-check-poses: --json {a.json}: no folder {a.json.parent}", file=sys.stderr)
+        return 2
     try:
         result = check_poses(opts, a.gap, a.every)
     except (ValueError, OSError) as err:

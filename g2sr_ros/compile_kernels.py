@@ -19,15 +19,24 @@ from g2sr_ros.node_config import NodeConfig
 
 
 def load_node_parameters(path: Path, node_name: str = "g2sr") -> dict[str, Any]:
-    """The ``ros__parameters`` of ``node_name`` (or of the ``/**`` wildcard) in a ROS 2 parameters file."""
-    data = yaml.safe_load(path.read_text())
+    """The parameters ``node_name`` gets from a ROS 2 parameters file, merged as the node's own loading does:
+    the ``/**`` wildcard's ``ros__parameters``, then the node's own section's over them."""
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ValueError(f"{path}: not valid YAML: {err}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: not a ROS 2 parameters file (a mapping of node names)")
-    for key in (node_name, f"/{node_name}", "/**"):
+    merged: dict[str, Any] = {}
+    found = False
+    for key in ("/**", node_name, f"/{node_name}"):
         section = data.get(key)
         if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
-            return section["ros__parameters"]
-    raise ValueError(f"{path}: no '{node_name}: ros__parameters:' section (found {sorted(map(str, data))})")
+            merged.update(section["ros__parameters"])
+            found = True
+    if not found:
+        raise ValueError(f"{path}: no '{node_name}: ros__parameters:' section (found {sorted(map(str, data))})")
+    return merged
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -94,7 +94,10 @@ def play_bag(
                 log.warning("skipping %s: %s", topic, err)
                 publishers[topic] = None
                 continue
-            publishers[topic] = (node.create_publisher(cls, remap.get(topic, topic), profile), cls)
+            try:
+                publishers[topic] = (node.create_publisher(cls, remap.get(topic, topic), profile), cls)
+            except Exception as err:  # rclpy: an invalid topic name, or a name another type already uses
+                raise ValueError(f"cannot publish {topic} [{msgtype}] as {remap.get(topic, topic)!r}: {err}") from None
         wanted = [t for t, p in publishers.items() if p is not None]
         deadline = time.monotonic() + wait_for_subscribers_s
         while wait_for_subscribers_s > 0 and not should_stop():
@@ -118,7 +121,13 @@ def play_bag(
                 if delay > 0:
                     time.sleep(delay)
                 pub, cls = publishers[topic]
-                pub.publish(deserialize_message(data, cls))
+                try:
+                    msg = deserialize_message(data, cls)
+                except Exception as err:  # a garbled message: skip it, counted, and play on
+                    published[f"undecodable on {topic}"] += 1
+                    log.warning("skipping an undecodable %s on %s at %d ns: %s", cls.__name__, topic, t_ns, err)
+                    continue
+                pub.publish(msg)
                 published[remap.get(topic, topic)] += 1
             if not loop or t_first is None:
                 break
@@ -167,7 +176,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.destroy_node()
         if context.ok():
             rclpy.shutdown(context=context)
-    print("g2sr-play: " + ("interrupted; " if interrupted else "") + f"published {sum(published.values())} messages")
+    skipped = {k: v for k, v in published.items() if k.startswith("undecodable on ")}
+    print("g2sr-play: " + ("interrupted; " if interrupted else "")
+          + f"published {sum(published.values()) - sum(skipped.values())} messages")
     for topic, n in sorted(published.items()):
         print(f"  {topic}: {n}")
     return 130 if interrupted else 0

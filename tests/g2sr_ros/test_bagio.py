@@ -297,3 +297,18 @@ def test_play_loops_until_stopped(tmp_path):
         node.destroy_node()
         rclpy.shutdown(context=ctx)
     assert published == {"/camera/pose": 5}  # 2 per pass: the bag was replayed from the start
+
+
+def test_play_skips_a_garbled_message_and_refuses_a_bad_remap(tmp_path, capsys):
+    path = tmp_path / "bag"
+    with BagWriter(path) as w:
+        for i in range(3):
+            w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), T0 + i, "map"), T0 + i)
+        data = serialize_message(matrix_to_pose_stamped(np.eye(4), T0 + 3, "map"))
+        w.write_raw("/camera/pose", "geometry_msgs/msg/PoseStamped", data[:20], T0 + 3)  # cut short
+        w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), T0 + 4, "map"), T0 + 4)
+    assert play_main([str(path), "--rate", "1000"]) == 0
+    out = capsys.readouterr().out
+    assert "published 4 messages" in out and "undecodable on /camera/pose: 1" in out
+    assert play_main([str(path), "--remap", "/camera/pose:=not a topic"]) == 2
+    assert "cannot publish /camera/pose [geometry_msgs/msg/PoseStamped] as 'not a topic'" in capsys.readouterr().err

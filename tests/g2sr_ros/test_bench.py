@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from g2sr_ros.bench import main
 from g2sr_ros.demo import ensure_demo_bag
 
@@ -60,3 +62,11 @@ def test_bench_on_synthetic_frames_needs_no_bag_tools_ros_messages_or_open3d(tmp
     assert "tsdf" not in r["per_stage_ms"]  # no Open3D: the stage is not timed rather than faked
     assert r["splats_per_window"] > 100 and r["dense_baseline"]["rps"] > 0
     assert "RPS (detect-track-triangulate)" in run.stdout
+
+
+def test_bench_refuses_a_missing_bag_and_zero_windows(tmp_path, capsys):
+    assert main(["--bag", str(tmp_path / "nope"), "--windows", "1"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--synthetic", "--windows", "0"])
+    assert "expected at least 1" in capsys.readouterr().err

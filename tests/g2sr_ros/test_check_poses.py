@@ -41,3 +41,11 @@ def test_bag_without_depth_is_refused(tmp_path, sequence, capsys):
     assert main([str(tmp_path / "bag")]) == 2
     assert "no depth" in capsys.readouterr().err
     assert main([str(tmp_path / "bag"), "--width", "64"]) == 2
+
+
+def test_a_bag_too_short_for_the_gap_is_an_error_not_nan(tmp_path, sequence, capsys):
+    write_frames_to_bag(sequence[:3], tmp_path / "bag")
+    assert main([str(tmp_path / "bag"), "--json", str(tmp_path / "r.json")]) == 2  # default --gap 20
+    assert "no frame pair 20 frames apart could be checked" in capsys.readouterr().err and not (tmp_path / "r.json").exists()
+    assert main([str(tmp_path / "bag"), "--gap", "1", "--json", str(tmp_path / "missing" / "r.json")]) == 2
+    assert "no folder" in capsys.readouterr().err

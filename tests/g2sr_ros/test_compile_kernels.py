@@ -30,6 +30,10 @@ def test_reads_the_nodes_section_or_the_wildcard(tmp_path):
     f = tmp_path / "p.yaml"
     f.write_text("/**:\n  ros__parameters:\n    window_size: 3\n")
     assert load_node_parameters(f) == {"window_size": 3}
+    # both: merged as the node loads them, its own section over the wildcard's
+    f.write_text("/**:\n  ros__parameters:\n    device: cuda\n    window_size: 2\n"
+                 "g2sr:\n  ros__parameters:\n    window_size: 3\n")
+    assert load_node_parameters(f) == {"device": "cuda", "window_size": 3}
     f.write_text("other:\n  ros__parameters: {}\n")
     with pytest.raises(ValueError, match="no 'g2sr: ros__parameters:' section"):
         load_node_parameters(f)
@@ -40,7 +44,7 @@ def test_reads_the_nodes_section_or_the_wildcard(tmp_path):
     ("g2sr:\n  ros__parameters:\n    window_size: 4\n", "window_size"),
     pytest.param("g2sr:\n  ros__parameters:\n    device: cuda\n", "CUDA",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")),
-    ("g2sr: [unclosed\n", "p.yaml|expected"),
+    ("g2sr: [unclosed\n", "p.yaml: not valid YAML"),
 ])
 def test_bad_parameters_exit_2_naming_the_problem(recording_compile, tmp_path, capsys, text, message):
     f = tmp_path / "p.yaml"
