@@ -252,12 +252,23 @@ class DISFlow:
             if finest_scale is not None:
                 dis.setFinestScale(finest_scale)
             dis.setVariationalRefinementAlpha(alpha)
-            self._local.dis = dis
+            self._local.dis, self._local.finest = dis, dis.getFinestScale()
         return dis
 
     def calc_grey(self, grey0: np.ndarray, grey1: np.ndarray) -> np.ndarray:
-        """Flow between grey uint8 numpy images [H, W] -> [H, W, 2] float32 numpy (thread-safe)."""
-        return self._instance().calc(grey0, grey1, None)
+        """Flow between grey uint8 numpy images [H, W] -> [H, W, 2] float32 numpy (thread-safe).
+
+        ValueError for images DIS cannot take (both sides under 12 px, or too few rows for its pyramid)."""
+        dis = self._instance()
+        # DIS lowers its finest scale for itself on a small image and keeps it: set it again every call, or
+        # one tiny window would change every later flow (finer, 3x slower, other tracks)
+        dis.setFinestScale(self._local.finest)
+        try:
+            return dis.calc(grey0, grey1, None)
+        except cv2.error as err:
+            self._local.dis = None  # a failed call may leave its state behind too
+            h, w = grey0.shape[:2]
+            raise ValueError(f"DIS flow cannot work on {w}x{h} images: {str(err).strip().splitlines()[-1]}") from None
 
     def __call__(self, image0: Tensor, image1: Tensor) -> Tensor:
         check_pair(image0, image1, "DISFlow")

@@ -24,6 +24,10 @@ THREE_VIEW_MODES = ("joint", "pairs")
 # float32 (~1 mm resolution at 10 km, 0.5 m at UTM northings), so a UTM-framed map would give garbage
 # quietly (a window 5,400 km out: AbsRel 2.4 -> 52 %). Map in a local frame (REP 105 map/odom).
 MAX_WORLD_COORDINATE_M = 1.0e4
+# A view whose pixels all but agree (a capped lens, a black frame) carries no correspondence: flow over it
+# is whatever the smoothness term makes of nothing, and it triangulated into a phantom surface (468 "valid"
+# surfels at 35 % AbsRel from two constant images). Its problems are skipped. Real images: std >= 0.05.
+UNIFORM_VIEW_STD = 1.0 / 255.0
 
 
 @dataclass
@@ -210,6 +214,9 @@ class Reconstructor:
                 raise ValueError(f"view {i}: image is {w}x{h} but its camera is {cam.width}x{cam.height}")
             if not (torch.isfinite(cam.K).all() and torch.isfinite(cam.T_world_cam).all()):
                 raise ValueError(f"view {i}: camera has non-finite intrinsics or pose")
+            fx, fy = float(cam.K[0, 0]), float(cam.K[1, 1])
+            if not (fx > 0 and fy > 0):
+                raise ValueError(f"view {i}: focal lengths must be positive, got fx {fx:g}, fy {fy:g}")
             far = float(cam.T_world_cam[:3, 3].abs().max())
             if far > MAX_WORLD_COORDINATE_M:
                 raise ValueError(f"view {i}: camera is {far:.6g} m from the world origin (limit {MAX_WORLD_COORDINATE_M:g} m): "
@@ -256,9 +263,13 @@ class Reconstructor:
             problems = [(0, list(range(1, len(imgs))))] if joint else [(0, [1]), (1, [2])]
             parts: list[Surfels | None] = [None] * len(problems)
             new_parts, todo, n_det, n_trk = [], [], 0, 0
+            uniform = [float(im.std()) < UNIFORM_VIEW_STD for im in imgs]
             for p, (ref_i, others) in enumerate(problems):
                 key = None if keys is None else (keys[ref_i], tuple(keys[k] for k in others))
-                if key in self._problem_cache:
+                if any(uniform[k] for k in (ref_i, *others)):
+                    parts[p] = Surfels.empty(self.device)
+                    new_parts.append(parts[p])
+                elif key in self._problem_cache:
                     self._problem_cache.move_to_end(key)
                     parts[p], det, trk = self._problem_cache[key]
                     n_det, n_trk = n_det + det, n_trk + trk

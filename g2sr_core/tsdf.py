@@ -73,10 +73,11 @@ class TsdfMap:
         T = np.asarray(T_world_cam, dtype=np.float64)
         if K.shape != (3, 3) or T.shape != (4, 4) or not (np.isfinite(K).all() and np.isfinite(T).all()):
             raise ValueError(f"K must be finite [3, 3] and T_world_cam finite [4, 4], got {K.shape}, {T.shape}")
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
         depth_max = self.config.max_depth_m
         if self.config.clear_radius_m is not None:
             depth_max = min(depth_max, self.config.clear_radius_m)
+        # what Open3D would integrate; with none of it (all beyond depth_max) it raises "No block is touched"
+        depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= depth_max), depth, 0.0).astype(np.float32)
         if (depth > 0).any():
             d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth)))
             c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0))

@@ -276,3 +276,15 @@ def test_grey_cpu_path_matches_torch_including_nan_and_out_of_range():
     out = _grey_np(bad)
     assert np.isfinite(out).all()
     torch.testing.assert_close(torch.from_numpy(out), _grey(bad), atol=1e-6, rtol=0)
+
+
+def test_a_tiny_image_changes_no_later_flow_and_one_dis_refuses_is_a_clear_error():
+    dis = DISFlow()
+    g0, g1 = (_texture(120, 160, s)[..., 0].copy() for s in (0, 1))  # grey uint8
+    before = dis.calc_grey(g0, g1)
+    tiny = _texture(16, 16, 2)[..., 0].copy()
+    dis.calc_grey(tiny, tiny)  # DIS lowers its finest scale for this one and would keep it
+    np.testing.assert_array_equal(dis.calc_grey(g0, g1), before)
+    with pytest.raises(ValueError, match="DIS flow cannot work on 8x8 images"):
+        dis.calc_grey(_texture(8, 8, 3)[..., 0].copy(), _texture(8, 8, 4)[..., 0].copy())
+    np.testing.assert_array_equal(dis.calc_grey(g0, g1), before)

@@ -87,6 +87,24 @@ def test_bad_windows_raise_clear_errors(frames, reconstructor):
         c.T_world_cam[:3, 3] += torch.tensor([4.5e5, 5.3e6, 0.0], dtype=c.T_world_cam.dtype)
     with pytest.raises(ValueError, match="view 0: camera is 5.3e\\+06 m from the world origin .* local map frame"):
         reconstructor.reconstruct([f0.rgb, f1.rgb], far)
+    K = cams[1].K.clone()
+    K[0, 0], K[1, 1] = -K[0, 0], -K[1, 1]  # a mirrored camera: every depth would come out wrong
+    with pytest.raises(ValueError, match="view 1: focal lengths must be positive"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb], [cams[0], Camera(K, cams[1].T_world_cam, W, H)])
+    with pytest.raises(ValueError, match="DIS flow cannot work on 8x8 images"):  # cropped to the 8-px block
+        reconstructor.reconstruct([f0.rgb[:15, :15], f1.rgb[:15, :15]],
+                                  [Camera(c.K, c.T_world_cam, 15, 15) for c in cams])
+
+
+def test_a_uniform_view_gives_no_surfels(frames, reconstructor):
+    """A capped lens or a black frame: no correspondence, so no surfel (two constant images triangulated
+    into hundreds of valid phantom surfels)."""
+    f0, f1 = frames[0], frames[GAP]
+    for value in (0, 128):
+        flat = np.full_like(f1.rgb, value)
+        assert len(reconstructor.reconstruct([f0.rgb, flat], [_camera(f0), _camera(f1)]).surfels) == 0
+        assert len(reconstructor.reconstruct([flat, flat.copy()], [_camera(f0), _camera(f1)]).surfels) == 0
+    assert len(reconstructor.reconstruct([f0.rgb, f1.rgb], [_camera(f0), _camera(f1)]).surfels) > 1000
 
 
 def test_zero_baseline_gives_no_surfels_and_no_error(frames, reconstructor):

@@ -124,3 +124,13 @@ def test_a_mesh_cut_short_never_replaces_the_saved_one(tmp_path, monkeypatch):
         write_mesh_ply(path, mesh)
     assert path.read_bytes() == good and [p.name for p in tmp_path.iterdir()] == ["mesh.ply"]  # no temp file left
     assert write_mesh_ply(tmp_path / "empty.ply", o3d.geometry.TriangleMesh()) is None and not (tmp_path / "empty.ply").exists()
+
+
+def test_depth_all_beyond_the_range_integrates_nothing_and_raises_nothing():
+    m = TsdfMap(TsdfConfig(voxel_size=0.04, sdf_trunc=0.16, max_depth_m=5.0))
+    far = np.full((H, W), 6.0, np.float32)  # all beyond max_depth_m: Open3D raised "No block is touched"
+    m.integrate(far, np.full((H, W, 3), 200, np.uint8), K, cam_at(0.0))
+    assert m.num_blocks == 0 and len(m.extract_mesh().triangles) == 0
+    radius = TsdfMap(TsdfConfig(voxel_size=0.04, sdf_trunc=0.16, clear_radius_m=1.0))
+    radius.integrate(np.full((H, W), 3.0, np.float32), np.full((H, W, 3), 200, np.uint8), K, cam_at(0.0))
+    assert radius.num_blocks == 0
