@@ -247,13 +247,12 @@ def load_tum(folder: Path, intrinsics: Optional[tuple[float, float, float, float
     frames = []
     for t, rest in zip(rgb_t, rgb_rest):
         jd, jp = _nearest(depth_t, t), _nearest(gt_t, t)
-        T = None
-        v = None
+        T, v = None, None
         if jp is not None and len(gt_rest[jp]) == 7:
             try:
                 v = np.array([float(x) for x in gt_rest[jp]])
             except ValueError:  # an unreadable pose line: the frame has no usable pose (counted when loading)
-                v = None
+                pass
         if v is not None:
             T = np.eye(4)
             q = v[3:]

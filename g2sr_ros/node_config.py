@@ -6,7 +6,6 @@ The rclpy layer only declares them from ``NodeConfig`` defaults and calls ``from
 from __future__ import annotations
 
 import array
-
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping

@@ -67,9 +67,11 @@ def play_bag(
     should_stop: Callable[[], bool] = lambda: False,
     published: Optional[Counter] = None,
     wait_for_subscribers_s: float = 0.0,
+    undecodable: Optional[Counter] = None,
 ) -> Counter:
     """Publish ``bag`` on ``node``; counts messages per output topic into ``published`` (returned; it
-    stays valid when Ctrl-C interrupts). Stops early when ``should_stop()`` is true.
+    stays valid when Ctrl-C interrupts) and garbled ones, skipped, per bag topic into ``undecodable``.
+    Stops early when ``should_stop()`` is true.
     wait_for_subscribers_s: wait up to that long, before the start delay, until every topic has a
     subscriber (discovery across processes takes a moment; a reliable subscriber that has not matched
     yet misses the first messages)."""
@@ -80,6 +82,7 @@ def play_bag(
     remap = remap or {}
     profile = _qos(qos)
     published = Counter() if published is None else published
+    undecodable = Counter() if undecodable is None else undecodable
     publishers: dict[str, tuple[object, type] | None] = {}
     with BagReader(bag) as reader:
         available = reader.topics()
@@ -124,7 +127,7 @@ def play_bag(
                 try:
                     msg = deserialize_message(data, cls)
                 except Exception as err:  # a garbled message: skip it, counted, and play on
-                    published[f"undecodable on {topic}"] += 1
+                    undecodable[topic] += 1
                     log.warning("skipping an undecodable %s on %s at %d ns: %s", cls.__name__, topic, t_ns, err)
                     continue
                 pub.publish(msg)
@@ -163,10 +166,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     rclpy.init(args=[], context=context)  # not sys.argv: '--remap FROM:=TO' there would read as a ROS remap rule
     node = rclpy.create_node("g2sr_play", context=context)
     published: Counter = Counter()
+    undecodable: Counter = Counter()
     interrupted = False
     try:
         play_bag(node, a.bag, a.rate, a.loop, a.topics, remap, a.start_delay, a.qos,
-                 should_stop=lambda: not context.ok(), published=published, wait_for_subscribers_s=a.wait_for_subscribers)
+                 should_stop=lambda: not context.ok(), published=published, wait_for_subscribers_s=a.wait_for_subscribers,
+                 undecodable=undecodable)
     except KeyboardInterrupt:
         interrupted = True
     except (FileNotFoundError, ValueError) as err:
@@ -176,11 +181,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.destroy_node()
         if context.ok():
             rclpy.shutdown(context=context)
-    skipped = {k: v for k, v in published.items() if k.startswith("undecodable on ")}
-    print("g2sr-play: " + ("interrupted; " if interrupted else "")
-          + f"published {sum(published.values()) - sum(skipped.values())} messages")
+    print("g2sr-play: " + ("interrupted; " if interrupted else "") + f"published {sum(published.values())} messages")
     for topic, n in sorted(published.items()):
         print(f"  {topic}: {n}")
+    for topic, n in sorted(undecodable.items()):
+        print(f"  undecodable on {topic}: {n}")
     return 130 if interrupted else 0
 
 

@@ -381,7 +381,11 @@ def run_replay(opts: ReplayOptions) -> dict:
                 attempt("output (mesh)", lambda: writer.write_raw("/g2sr/mesh", "visualization_msgs/msg/MarkerArray",
                                                                   serialize_mesh_blocks(tsdf.mesh_blocks(), [], stamp, WORLD_FRAME), stamp))
         if writer is not None:
-            attempt("output", lambda: writer.close() or bag_path)
+            def close_output() -> Path:
+                writer.close()
+                return bag_path
+
+            attempt("output", close_output)
         summary["outputs"] = written
         stale = [name for name in OUTPUT_FILES if name not in written and (out / name).exists()]
         if stale:  # from an earlier run into this folder: say so rather than let them pass for this run's
