@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -94,21 +95,28 @@ class BagReader:
 class BagWriter:
     """Context manager writing a rosbag2 directory with MCAP storage from rclpy messages.
 
-    ``compress`` zstd-compresses MCAP chunks (the MCAP library's own default; ros2 bag, Foxglove and
-    rosbags all read it).
+    The bag is written beside ``path`` (a hidden ``.NAME.*.partial`` folder on the same file system) and
+    moved to ``path`` by ``close()``: until then a bag already there (``overwrite``) is untouched, and a
+    write that fails or is ``discard()``-ed (the ``with`` block raised) leaves it as it was, with no
+    half-written bag in its place. ``compress`` zstd-compresses MCAP chunks (the MCAP library's own
+    default; ros2 bag, Foxglove and rosbags all read it).
     """
 
     def __init__(self, path: str | Path, overwrite: bool = False, compress: bool = True):
         self.path = Path(path)
-        if self.path.exists() or self.path.is_symlink():
-            if not overwrite:
-                raise FileExistsError(f"{self.path} exists; pass overwrite=True to replace it")
-            self._remove_old_bag()
+        self.overwrite = overwrite
+        self.check_target(self.path, overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
-        if compress:
-            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        self._writer.open()
+        self._staging = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent))
+        try:
+            # the bag's own name inside the staging folder: rosbag2 names its MCAP file after the folder
+            self._writer = Writer(self._staging / self.path.name, version=9, storage_plugin=StoragePlugin.MCAP)
+            if compress:
+                self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+            self._writer.open()
+        except BaseException:
+            shutil.rmtree(self._staging, ignore_errors=True)
+            raise
         self._connections: dict[str, object] = {}
         self.counts: dict[str, int] = {}
 
@@ -124,27 +132,65 @@ class BagWriter:
             head = fh.read(16)
         return head.startswith(b"\x89MCAP") or head.startswith(b"SQLite format 3\x00")
 
-    def _remove_old_bag(self) -> None:
-        # Only ever delete what is a bag: a rosbag2 directory or a lone bag file, never a user's other files.
-        p = self.path
-        if not self.is_bag(p):
+    @classmethod
+    def check_target(cls, path: str | Path, overwrite: bool) -> None:
+        """FileExistsError unless a bag may be written at path: nothing is there, or (overwrite) a bag is.
+        Only ever a bag is replaced (a rosbag2 directory or a lone bag file), never a user's other files."""
+        p = Path(path)
+        if not (p.exists() or p.is_symlink()):
+            return
+        if not overwrite:
+            raise FileExistsError(f"{p} exists; pass overwrite=True to replace it")
+        if not cls.is_bag(p):
             raise FileExistsError(f"{p} exists and is not a rosbag2 bag (no metadata.yaml, not an MCAP or SQLite file); "
-                                  "refusing to delete it")
-        if p.is_dir():
-            shutil.rmtree(p)
-        else:
-            p.unlink()
+                                  "refusing to replace it")
 
     def __enter__(self) -> "BagWriter":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.discard()
+
+    @property
+    def closed(self) -> bool:
+        return self._writer is None
 
     def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+        """Finish the bag and move it to ``path``, replacing the bag there (overwrite). If finishing or
+        moving fails, the bag that was at ``path`` stays and the new one is gone (the error is raised)."""
+        if self._writer is None:
+            return
+        writer, self._writer = self._writer, None
+        try:
+            writer.close()
+            self.check_target(self.path, self.overwrite)  # again: something may have appeared since
+            new, old = self._staging / self.path.name, None
+            if self.path.exists() or self.path.is_symlink():
+                old = self._staging / "replaced"
+                self.path.rename(old)
+            try:
+                new.rename(self.path)
+            except OSError:
+                if old is not None:
+                    old.rename(self.path)
+                raise
+        finally:
+            shutil.rmtree(self._staging, ignore_errors=True)
+
+    def discard(self) -> None:
+        """Drop what was written; ``path`` is left as it was."""
+        if self._writer is None:
+            return
+        writer, self._writer = self._writer, None
+        try:
+            writer.close()
+        except Exception as exc:  # noqa: BLE001 - the bag is dropped anyway
+            log.debug("closing a discarded bag failed: %s", exc)
+        finally:
+            shutil.rmtree(self._staging, ignore_errors=True)
 
     def _connection(self, topic: str, msgtype: str):
         conn = self._connections.get(topic)

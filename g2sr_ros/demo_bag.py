@@ -56,7 +56,8 @@ def write_frames_to_bag(
 ) -> Counter:
     """Write colour (rgb8, or JPEG CompressedImage), camera_info, PoseStamped in ``map`` and 16UC1 depth per frame.
 
-    Log time = header stamp = ``frame.stamp_ns``. Returns messages written per topic.
+    Log time = header stamp = ``frame.stamp_ns``. Returns messages written per topic. The bag reaches
+    ``out`` only once it holds a frame (BagWriter): a run that fails or writes none leaves ``out`` as it was.
     """
     with BagWriter(out, overwrite=overwrite) as bag:
         for f in frames:
@@ -70,6 +71,8 @@ def write_frames_to_bag(
             bag.write(POSE_TOPIC, matrix_to_pose_stamped(np.asarray(f.T_world_cam, dtype=np.float64), t, WORLD_FRAME), t)
             if f.depth is not None:
                 bag.write(DEPTH_TOPIC, depth_to_image_msg(np.asarray(f.depth, dtype=np.float32), t, CAMERA_FRAME, "16UC1"), t)
+        if not bag.counts.get(image_topic):
+            bag.discard()
         return Counter(bag.counts)
 
 

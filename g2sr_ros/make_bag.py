@@ -31,9 +31,7 @@ import argparse
 import json
 import math
 import re
-import shutil
 import sys
-import tempfile
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -388,23 +386,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _write_then_replace(frames: Iterator[BagFrame], a: argparse.Namespace) -> Counter:
-    """Write the bag beside OUT and move it there only once it holds frames: a run that fails (or writes
-    nothing) leaves an existing bag at OUT as it was, and no half-written one."""
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{a.out.name}.", dir=a.out.parent))  # same file system: renames are atomic
-    try:
-        new = staging / a.out.name  # the bag's own name, which its MCAP file is named after
-        counts = write_frames_to_bag(frames, new, compressed=a.compressed, image_topic=a.image_topic, jpeg_quality=a.jpeg_quality)
-        if counts.get(a.image_topic, 0):
-            if a.out.exists() or a.out.is_symlink():  # checked to be a bag: move it aside, then delete it
-                a.out.rename(staging / "replaced")
-            new.rename(a.out)
-        return counts
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
@@ -431,17 +412,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--fps must be a positive number, got {fps}")
         if not (math.isfinite(a.t0) and a.t0 >= 0):
             raise ValueError(f"--t0 must be a time since the epoch (>= 0), got {a.t0}")
-        if a.out.exists() or a.out.is_symlink():
-            if not a.overwrite:
-                raise FileExistsError(f"{a.out} exists; pass --overwrite to replace it")
-            if not BagWriter.is_bag(a.out):
-                raise FileExistsError(f"{a.out} exists and is not a rosbag2 bag; refusing to replace it")
+        if a.out.exists() and not a.overwrite:  # before the work; BagWriter refuses a non-bag itself
+            raise FileExistsError(f"{a.out} exists; pass --overwrite to replace it")
+        BagWriter.check_target(a.out, a.overwrite)
         problems: Counter = Counter()
         if src.unposed_images:
             problems["skipped: colour image without a line in poses.txt"] += src.unposed_images
         frames = tqdm(load_frames(src, specs, fps, int(round(a.t0 * 1e9)), problems), total=len(specs), unit="frame",
                       desc="g2sr-make-bag", disable=None)
-        counts = _write_then_replace(frames, a)
+        counts = write_frames_to_bag(frames, a.out, compressed=a.compressed, overwrite=a.overwrite, image_topic=a.image_topic,
+                                     jpeg_quality=a.jpeg_quality)
     except (FileNotFoundError, FileExistsError, ValueError, OSError) as err:
         print(f"g2sr-make-bag: error: {err}", file=sys.stderr)
         return 2

@@ -296,7 +296,7 @@ def print_table(summary: dict, out=sys.stdout) -> None:
     print("-" * 64, file=out)
 
 
-OUTPUT_FILES = ("splats.ply", "mesh.ply")
+OUTPUT_FILES = ("splats.ply", "mesh.ply", "output")  # output: the bag of the node's topics
 
 
 def _check_out(opts: ReplayOptions) -> None:
@@ -304,8 +304,11 @@ def _check_out(opts: ReplayOptions) -> None:
     out, bag_path = opts.out, opts.out / "output"
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
-    if opts.write_bag and (bag_path.exists() or bag_path.is_symlink()) and not BagWriter.is_bag(bag_path):
-        raise ValueError(f"{bag_path} exists and is not a rosbag2 bag: not replacing it (move it, or pass --no-output-bag)")
+    if opts.write_bag:
+        try:
+            BagWriter.check_target(bag_path, overwrite=True)
+        except FileExistsError:
+            raise ValueError(f"{bag_path} exists and is not a rosbag2 bag: not replacing it (move it, or pass --no-output-bag)") from None
 
 
 def run_replay(opts: ReplayOptions) -> dict:
@@ -381,8 +384,11 @@ def run_replay(opts: ReplayOptions) -> dict:
                 attempt("output (mesh)", lambda: writer.write_raw("/g2sr/mesh", "visualization_msgs/msg/MarkerArray",
                                                                   serialize_mesh_blocks(tsdf.mesh_blocks(), [], stamp, WORLD_FRAME), stamp))
         if writer is not None:
-            def close_output() -> Path:
-                writer.close()
+            def close_output() -> Path | None:
+                if not writer.counts:  # no window made it: an earlier run's bag stays (named stale below)
+                    writer.discard()
+                    return None
+                writer.close()  # replaces an earlier run's bag only now, with a complete one
                 return bag_path
 
             attempt("output", close_output)

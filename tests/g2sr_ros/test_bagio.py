@@ -174,6 +174,50 @@ def test_writer_never_destroys_user_data(tmp_path):
             w.write("/x", camera_info_msg(K, 6, 8, 0, "cam"), 1)
 
 
+def test_writer_replaces_a_bag_only_with_a_complete_one(tmp_path, monkeypatch):
+    """The new bag is written beside the old one and moved in by close(); a write that raises, is
+    discarded or fails to move in leaves the old bag readable, and no staging folder behind."""
+    msgs = sample_messages(3)
+    path = tmp_path / "bag"
+    write_mcap_dir(path, msgs)
+    w = BagWriter(path, overwrite=True)
+    w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
+    check_contents(path, msgs)  # still the old bag while the new one is written
+    w.discard()
+    assert w.closed and sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
+    check_contents(path, msgs)
+    with pytest.raises(RuntimeError, match="camera died"):
+        with BagWriter(path, overwrite=True) as w:
+            w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
+            raise RuntimeError("camera died")
+    check_contents(path, msgs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
+
+    w = BagWriter(path, overwrite=True)
+    w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
+    real_rename = Path.rename
+
+    def rename(self, target):  # moving the new bag in fails (after the old one was moved aside)
+        if self.name == "bag" and self.parent.name.endswith(".partial"):
+            raise OSError(5, "Input/output error")
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename)
+    with pytest.raises(OSError, match="Input/output"):
+        w.close()
+    monkeypatch.undo()
+    check_contents(path, msgs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
+
+    with BagWriter(path, overwrite=True) as w:  # and a complete one does replace it
+        w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
+    with BagReader(path) as r:
+        assert [(topic, t) for topic, _, t, _ in r.messages()] == [("/camera/pose", 5)]
+    with pytest.raises(ValueError, match="is closed"):
+        w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 6, "map"), 6)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
+
+
 def test_play_helpers():
     from sensor_msgs.msg import Image
 

@@ -197,9 +197,21 @@ def test_a_failed_output_costs_no_other_output(bag, tmp_path, monkeypatch):
         assert r.message_count() > 0
 
 
-def test_outputs_an_earlier_run_left_are_named_stale(bag, tmp_path):
+def test_outputs_an_earlier_run_left_are_named_stale_and_kept(bag, tmp_path, monkeypatch):
+    import g2sr_ros.replay as replay_module
+
     out = tmp_path / "out"
-    first = run_replay(grid_opts(bag, out, write_bag=False))
-    assert first["outputs"] == ["splats.ply", "mesh.ply"] and "stale_outputs" not in first
-    second = run_replay(grid_opts(bag, out, write_bag=False, max_windows=0))
-    assert second["windows"] == 0 and second["outputs"] == [] and second["stale_outputs"] == ["splats.ply", "mesh.ply"]
+    first = run_replay(grid_opts(bag, out))
+    assert first["outputs"] == ["splats.ply", "mesh.ply", "output"] and "stale_outputs" not in first
+    with BagReader(out / "output") as r:
+        kept = r.message_count()
+    second = run_replay(grid_opts(bag, out, max_windows=0))
+    assert second["windows"] == 0 and second["outputs"] == [] and second["stale_outputs"] == ["splats.ply", "mesh.ply", "output"]
+    # a rerun that dies in its first window (here: out of memory) leaves the earlier run's bag as it was
+    monkeypatch.setattr(replay_module.Replay, "run_window", lambda self, frames, win: (_ for _ in ()).throw(MemoryError()))
+    with pytest.raises(MemoryError):
+        run_replay(grid_opts(bag, out))
+    with BagReader(out / "output") as r:
+        assert r.message_count() == kept > 0
+    assert sorted(p.name for p in out.iterdir()) == ["mesh.ply", "metrics.json", "output", "splats.ply"]  # no staging left
+    assert json.loads((out / "metrics.json").read_text())["stale_outputs"] == ["splats.ply", "mesh.ply", "output"]
