@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from g2sr_ros.bagio import BagWriter
 from g2sr_ros.demo_bag import COLOR_TOPIC, BagFrame, write_frames_to_bag
+from msg_adapters.camera_info import pinhole_problem
 from msg_adapters.pose import ROTATION_TOL, quat_xyzw_to_rotmat
 
 DEFAULT_T0_S = 1_700_000_000.0  # a fixed epoch keeps the output deterministic
@@ -166,9 +167,10 @@ def read_poses(path: Path) -> list[Optional[np.ndarray]]:
 
 
 def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
-    """A pinhole K [3, 3]: finite, positive focal lengths, last row 0 0 1 (a reader would refuse it later)."""
-    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0.0, 0.0, 1.0])):
-        raise ValueError(f"{where}: not a pinhole camera matrix (finite, fx and fy > 0, last row 0 0 1): {K.tolist()}")
+    """K [3, 3] if it is a pinhole camera matrix the bag's readers accept (msg_adapters' check), else ValueError."""
+    problem = pinhole_problem(K)
+    if problem is not None:
+        raise ValueError(f"{where}: not a pinhole camera matrix: it {problem}")
     return K
 
 
@@ -318,8 +320,8 @@ def _intrinsics_arg(text: str) -> tuple[float, float, float, float]:
         vals = tuple(float(v) for v in text.split(","))
     except ValueError:
         vals = ()
-    if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
-        raise argparse.ArgumentTypeError(f"--intrinsics wants fx,fy,cx,cy with positive focal lengths, got {text!r}")
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
+        raise argparse.ArgumentTypeError(f"wants fx,fy,cx,cy: finite, with positive focal lengths, got {text!r}")
     return vals  # type: ignore[return-value]
 
 

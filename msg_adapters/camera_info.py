@@ -19,6 +19,23 @@ def _field(msg, *names):
     raise MessageDecodeError(f"CameraInfo: no field {'/'.join(names)}")
 
 
+def pinhole_problem(K: np.ndarray) -> str | None:
+    """What makes K [3, 3] no pinhole camera matrix (finite, fx and fy > 0, zero below the diagonal,
+    K[2, 2] = 1), or None. One check for what is read (CameraInfo) and what is written (g2sr-make-bag)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        return f"is not a 3x3 matrix (shape {K.shape})"
+    if not np.all(np.isfinite(K)):
+        return f"is not finite: {K.reshape(-1).tolist()}"
+    if not np.any(K):
+        return "is all zeros (uncalibrated camera)"
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        return f"has non-positive focal lengths fx={K[0, 0]}, fy={K[1, 1]}"
+    if abs(K[2, 2] - 1.0) > 1e-6 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
+        return f"is not an upper-triangular pinhole matrix with k[8] = 1: {K.reshape(-1).tolist()}"
+    return None
+
+
 def intrinsics_from_camera_info(msg) -> tuple[np.ndarray, int, int]:
     """CameraInfo -> (K [3, 3] float64, width, height)."""
     width, height = int(msg.width), int(msg.height)
@@ -28,14 +45,9 @@ def intrinsics_from_camera_info(msg) -> tuple[np.ndarray, int, int]:
     if k.size != 9:
         raise MessageDecodeError(f"CameraInfo.k has {k.size} values, expected 9")
     K = k.reshape(3, 3)
-    if not np.all(np.isfinite(K)):
-        raise MessageDecodeError(f"CameraInfo.k is not finite: {k.tolist()}")
-    if not np.any(K):
-        raise MessageDecodeError("CameraInfo.k is all zeros (uncalibrated camera)")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise MessageDecodeError(f"CameraInfo.k has non-positive focal lengths fx={K[0, 0]}, fy={K[1, 1]}")
-    if abs(K[2, 2] - 1.0) > 1e-6 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
-        raise MessageDecodeError(f"CameraInfo.k is not an upper-triangular pinhole matrix with k[8] = 1: {k.tolist()}")
+    problem = pinhole_problem(K)
+    if problem is not None:
+        raise MessageDecodeError(f"CameraInfo.k {problem}")
     return K.copy(), width, height
 
 

@@ -367,6 +367,15 @@ def test_a_failed_run_leaves_the_bag_at_out_as_it_was(g2sr_folder, tmp_path, cap
     assert main([str(g2sr_folder), str(tmp_path / "nothing")]) == 1 and not (tmp_path / "nothing").exists()
 
 
+@pytest.mark.parametrize("flag", ["--intrinsics", "--depth-intrinsics"])
+@pytest.mark.parametrize("value", ["nan,525,320,240", "525,525,inf,240", "0,525,320,240", "525,525,320"])
+def test_intrinsics_flags_refuse_what_is_no_camera(g2sr_folder, tmp_path, capsys, flag, value):
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(g2sr_folder), str(tmp_path / "bag"), f"{flag}={value}"])
+    assert exit_info.value.code == 2 and "finite, with positive focal lengths" in capsys.readouterr().err
+    assert not (tmp_path / "bag").exists()
+
+
 @pytest.mark.parametrize("change, args, message", [
     (None, ["--t0", "-1"], "--t0 must be"),
     (None, ["--fps", "inf"], "--fps must be a positive number"),
@@ -374,6 +383,8 @@ def test_a_failed_run_leaves_the_bag_at_out_as_it_was(g2sr_folder, tmp_path, cap
     ({"meta.json": json.dumps({"depth_scale": 0})}, [], "depth_scale must be a positive number"),
     ({"meta.json": json.dumps({"depth_invalid": {}})}, [], "depth_invalid must be an integer or a list"),
     ({"intrinsics.txt": "0 0 0\n0 0 0\n0 0 0\n"}, [], "not a pinhole camera matrix"),
+    # a matrix the bag readers would refuse is refused when the bag is made (skew below the diagonal)
+    ({"intrinsics.txt": "500 0 320\n0.5 500 240\n0 0 1\n"}, [], "upper-triangular"),
 ])
 def test_inputs_that_would_make_garbage_are_refused(g2sr_folder, tmp_path, capsys, change, args, message):
     for name, text in (change or {}).items():
