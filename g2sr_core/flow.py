@@ -15,9 +15,8 @@ from __future__ import annotations
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
-from typing import Callable, Iterator, Optional, Protocol, Sequence
+from typing import Callable, Optional, Protocol, Sequence
 
 import cv2
 import numpy as np
@@ -319,33 +318,6 @@ def _fast_parts(estimator: FlowEstimator) -> Optional[tuple[DISFlow, Optional[Ph
 
 # Run the directions of DIS concurrently on the pool (cv2 releases the GIL). Off: sequential, same results.
 PARALLEL_FORWARD_BACKWARD = True
-# While the pool computes flow, OpenCV's own thread pool is set to one thread: each DIS call would
-# otherwise split its loops over every core while the other pool workers do the same, and the
-# oversubscribed cores took 1.10x as long for a 3-view pairs window's flow (README). Same results.
-SERIAL_OPENCV_IN_POOL = True
-
-_CV_SERIAL_LOCK = threading.Lock()
-_cv_serial_users = 0
-_cv_threads_before = 0
-
-
-@contextmanager
-def _serial_opencv() -> Iterator[None]:
-    """OpenCV single-threaded while any caller is inside (cv2.setNumThreads is process-wide, so nested
-    and concurrent callers share one count and the last one out restores the previous setting)."""
-    global _cv_serial_users, _cv_threads_before
-    with _CV_SERIAL_LOCK:
-        if _cv_serial_users == 0:
-            _cv_threads_before = cv2.getNumThreads()
-            cv2.setNumThreads(1)
-        _cv_serial_users += 1
-    try:
-        yield
-    finally:
-        with _CV_SERIAL_LOCK:
-            _cv_serial_users -= 1
-            if _cv_serial_users == 0:
-                cv2.setNumThreads(_cv_threads_before)
 
 
 def flow_forward_backward(estimator: FlowEstimator, image0: Tensor, image1: Tensor) -> tuple[Tensor, Tensor]:
@@ -383,9 +355,8 @@ def flows_forward_backward(estimator: FlowEstimator, pairs: Sequence[tuple[Tenso
 
     directions = [d for a, b in pairs for d in ((a, b), (b, a))]
     if PARALLEL_FORWARD_BACKWARD:
-        with _serial_opencv() if SERIAL_OPENCV_IN_POOL else nullcontext():
-            futures = [_pool().submit(one, a, b) for a, b in directions]
-            flows = [f.result() for f in futures]
+        futures = [_pool().submit(one, a, b) for a, b in directions]
+        flows = [f.result() for f in futures]
     else:
         flows = [one(a, b) for a, b in directions]
     return [(flows[2 * i], flows[2 * i + 1]) for i in range(len(pairs))]

@@ -209,51 +209,6 @@ def test_fast_forward_backward_matches_two_estimator_calls(monkeypatch):
             assert torch.isnan(fwd).any()
 
 
-def test_pooled_flow_runs_opencv_serially_and_restores_its_threads(monkeypatch):
-    """Inside the pooled flow OpenCV has one thread (the pool is the parallelism), the flows are the
-    same as with OpenCV's own threads, and every caller, nested or concurrent, gets the setting back."""
-    import threading
-
-    a, b = _shifted_pair(3.0, -2.0, seed=8)
-    est = build_flow(FlowConfig())
-    seen = []
-    calc = DISFlow.calc_grey
-    monkeypatch.setattr(DISFlow, "calc_grey", lambda self, g0, g1: (seen.append(cv2.getNumThreads()), calc(self, g0, g1))[1])
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(2)
-    try:
-        monkeypatch.setattr(flow_mod, "SERIAL_OPENCV_IN_POOL", False)
-        threaded = flow_forward_backward(est, a, b)
-        assert seen == [2, 2]
-        monkeypatch.setattr(flow_mod, "SERIAL_OPENCV_IN_POOL", True)
-        seen.clear()
-        serial = flow_forward_backward(est, a, b)
-        assert seen == [1, 1] and cv2.getNumThreads() == 2
-        for x, y in zip(threaded, serial):
-            torch.testing.assert_close(x, y, equal_nan=True, rtol=0, atol=0)
-        with flow_mod._serial_opencv():  # nested: the inner call does not restore early
-            flow_forward_backward(est, a, b)
-            assert cv2.getNumThreads() == 1
-        assert cv2.getNumThreads() == 2
-        errors = []
-
-        def worker():
-            try:
-                for _ in range(3):
-                    flow_forward_backward(est, a, b)
-            except Exception as err:  # noqa: BLE001 - reported below
-                errors.append(err)
-
-        threads = [threading.Thread(target=worker) for _ in range(3)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        assert not errors and cv2.getNumThreads() == 2
-    finally:
-        cv2.setNumThreads(before)
-
-
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_images_get_the_cpu_flows_on_their_device():
     """DIS runs on the CPU either way: CUDA images take the same pooled path, the flows come back to CUDA."""
