@@ -35,5 +35,16 @@ def replace_atomically(path, write: Callable[[Path], None], suffix: str = ".tmp"
     return path
 
 
+def check_result_file(path, what: str) -> Path:
+    """ValueError unless a result file can be written at path: not a folder, in a folder that exists.
+    For command lines, before their work rather than after it (a 20-minute run ending in a traceback)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {path} is a folder; name a file")
+    if not path.parent.is_dir():
+        raise ValueError(f"{what} {path}: no folder {path.parent}")
+    return path
+
+
 def write_text_atomically(path, text: str) -> Path:
     return replace_atomically(path, lambda tmp: tmp.write_text(text))

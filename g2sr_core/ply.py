@@ -115,6 +115,8 @@ def _parse_header(path: Path, raw: bytes) -> tuple[int, int, np.dtype]:
                 raise ValueError(f"{path}: unsupported PLY format {' '.join(tok[1:])!r} (binary only)")
             order = "<" if tok[1] == "binary_little_endian" else ">"
         elif tok[0] == "element" and len(tok) == 3:
+            if not tok[2].isdigit():  # a negative count read every trailing byte as vertices
+                raise ValueError(f"{path}: bad PLY element count in {line!r} (expected an integer >= 0)")
             elements.append((tok[1], int(tok[2]), []))
         elif tok[0] == "property" and elements:
             if tok[1] == "list":

@@ -27,11 +27,13 @@ import torch
 
 from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
+from g2sr_core.files import check_result_file, write_text_atomically
 from g2sr_core.detect import default_weights_path
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.profiling import PeakMemory, median
 from g2sr_core.render import render_surfels
 from g2sr_core.types import Camera
+from g2sr_ros.cli_args import at_least
 from g2sr_ros.demo import DEMO_BAG, ensure_demo_bag
 from g2sr_ros.window_plan import Frame, plan_windows
 
@@ -180,13 +182,6 @@ def print_report(r: dict, out=None) -> None:
         print(f"{k:<34}{v:>12}", file=out)
 
 
-def _at_least_one(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected at least 1, got {value}")
-    return value
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     use_persistent_compile_cache()
     p = argparse.ArgumentParser(prog="g2sr-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -198,8 +193,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--height", type=int, default=384)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--windows", type=_at_least_one, default=20, help="timed windows (after warm-up)")
-    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--windows", type=at_least(1), default=20, help="timed windows (after warm-up)")
+    p.add_argument("--warmup", type=at_least(0), default=3, help="untimed windows first")
     p.add_argument("--context-gap", type=int, default=4)
     p.add_argument("--detector", choices=("learned", "grid"), default="learned")
     p.add_argument("--three-view-mode", choices=("joint", "pairs"), default=ReconstructorConfig.three_view_mode)
@@ -212,6 +207,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.device.startswith("cuda") and not torch.cuda.is_available():
         print("g2sr-bench: CUDA requested but not available", file=sys.stderr)
         return 1
+    try:
+        if a.json is not None:
+            check_result_file(a.json, "--json")
+    except ValueError as exc:
+        print(f"g2sr-bench: {exc}", file=sys.stderr)
+        return 2
     if a.synthetic:
         bag = None
     elif a.bag is not None:
@@ -226,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print_report(r)
     if a.json:
-        a.json.write_text(json.dumps(r, indent=2) + "\n")
+        write_text_atomically(a.json, json.dumps(r, indent=2) + "\n")
     return 0
 
 

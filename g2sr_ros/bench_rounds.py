@@ -134,6 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.rounds < 1:
         p.error(f"--rounds must be >= 1, got {a.rounds}")
+    if a.out.exists() and not a.out.is_dir():
+        p.error(f"--out {a.out} is a file; name a folder")
     try:
         configs = parse_configs(a.config) if a.config else {k: shlex.split(v) for k, v in DEFAULT_CONFIGS.items()}
     except ValueError as exc:

@@ -19,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
+from g2sr_core.files import check_result_file, write_text_atomically
 from g2sr_core.flow import FlowConfig, build_flow
 from g2sr_core.pose_check import flow_pose_consistency
 from g2sr_ros.replay import FrameLoader, ReplayOptions
@@ -64,8 +65,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     opts = ReplayOptions(bag=a.bag, out=Path("."), image_topic=a.image_topic, camera_info_topic=a.camera_info_topic,
                          pose_topic=a.pose_topic, gt_depth_topic=a.depth_topic, width=a.width, height=a.height, progress=False)
-    if a.json is not None and not a.json.parent.is_dir():  # before the work, not after it
-        print(f"g2sr-check-poses: --json {a.json}: no folder {a.json.parent}", file=sys.stderr)
+    try:
+        if a.json is not None:
+            check_result_file(a.json, "--json")  # before the work, not after it
+    except ValueError as err:
+        print(f"g2sr-check-poses: {err}", file=sys.stderr)
         return 2
     try:
         result = check_poses(opts, a.gap, a.every)
@@ -77,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{r['frames'][0]:>5}-{r['frames'][1]:<6}  {r['points']:>7}  {r['median_px']:>9.2f}  {r['p90_px']:>7.2f}  {r['median_motion_px']:>9.1f}")
     print(f"median over pairs: {result['median_px']:.2f} px (consistent data: a few tenths)")
     if a.json is not None:
-        a.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_text_atomically(a.json, json.dumps(result, indent=2) + "\n")
     return 0
 
 

@@ -42,6 +42,7 @@ import numpy as np
 from tqdm import tqdm
 
 from g2sr_ros.bagio import BagWriter
+from g2sr_ros.cli_args import at_least
 from g2sr_ros.demo_bag import COLOR_TOPIC, BagFrame, write_frames_to_bag
 from msg_adapters.camera_info import pinhole_problem
 from msg_adapters.pose import ROTATION_TOL, quat_xyzw_to_rotmat
@@ -79,6 +80,7 @@ class Source:
     distortion: Optional[np.ndarray] = None  # [4|5] OpenCV k1,k2,p1,p2[,k3] of the colour camera
     color_poses: bool = False  # the frames' poses are the colour camera's even with T_color_depth (--color-poses)
     unposed_images: int = 0  # colour images beyond the last line of poses.txt (not written, counted)
+    size: Optional[tuple[int, int]] = None  # (width, height) the intrinsics are for (meta.json), None = the first image's
 
 
 def register_depth(raw: np.ndarray, depth_K: np.ndarray, color_K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -196,6 +198,9 @@ def load_g2sr(folder: Path) -> Source:
     invalid = tuple(invalid)
     depth_scale = _positive_number(meta.get("depth_scale", 1000.0), f"{meta_path}: depth_scale")
     fps = _positive_number(meta.get("fps", 30.0), f"{meta_path}: fps")
+    size = None
+    if "width" in meta or "height" in meta:
+        size = tuple(int(_positive_number(meta.get(k), f"{meta_path}: {k}")) for k in ("width", "height"))
     frames = []
     poses = read_poses(folder / "poses.txt")
     unposed = sum(1 for f in (folder / "color").glob("*") if f.suffix in (".jpg", ".png") and f.stem.isdigit() and int(f.stem) >= len(poses))
@@ -203,7 +208,7 @@ def load_g2sr(folder: Path) -> Source:
         stem = f"{i:06d}"
         color = _first_existing(folder / "color" / f"{stem}.jpg", folder / "color" / f"{stem}.png") or folder / "color" / f"{stem}.jpg"
         frames.append(FrameSpec(color, _first_existing(folder / "depth" / f"{stem}.png"), T))
-    return Source(frames, K.reshape(3, 3), depth_scale, invalid, fps, unposed_images=unposed)
+    return Source(frames, K.reshape(3, 3), depth_scale, invalid, fps, unposed_images=unposed, size=size)
 
 
 def _read_list(path: Path, min_columns: int = 2) -> tuple[np.ndarray, list[list[str]]]:
@@ -276,9 +281,19 @@ def color_pose(src: Source, T: np.ndarray) -> np.ndarray:
     return T if src.T_color_depth is None or src.color_poses else T @ np.linalg.inv(src.T_color_depth)
 
 
+def _check_principal_point(K: np.ndarray, size: tuple[int, int]) -> tuple[int, int]:
+    cx, cy = K[0, 2], K[1, 2]
+    if not (0 <= cx <= size[0] and 0 <= cy <= size[1]):
+        raise ValueError(f"the principal point ({cx:g}, {cy:g}) lies outside the {size[0]}x{size[1]} colour images: "
+                         "the intrinsics are for another image size")
+    return size
+
+
 def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, problems: Counter) -> Iterator[BagFrame]:
     """Load frames lazily, counting in ``problems`` the frames skipped (and those kept without depth) by reason."""
-    size = None  # (width, height) of the first frame written: the intrinsics hold for that size only
+    size = src.size  # (width, height) the intrinsics hold for: meta.json's, else the first frame's
+    if size is not None:
+        _check_principal_point(src.K, size)
     for i, spec in enumerate(specs):
         if not _pose_ok(spec.T_world_cam):
             problems["skipped: missing, non-finite or non-rotation pose"] += 1
@@ -288,9 +303,11 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
             problems["skipped: missing or unreadable image"] += 1
             continue
         if size is not None and (bgr.shape[1], bgr.shape[0]) != size:
-            problems[f"skipped: colour image not {size[0]}x{size[1]} like the first"] += 1
+            like = "as meta.json says" if src.size is not None else "like the first"
+            problems[f"skipped: colour image not {size[0]}x{size[1]} {like}"] += 1
             continue
-        size = (bgr.shape[1], bgr.shape[0])
+        if size is None:
+            size = _check_principal_point(src.K, (bgr.shape[1], bgr.shape[0]))
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         if src.distortion is not None:
             rgb = undistort_color(rgb, src.K, src.distortion)
@@ -349,13 +366,6 @@ def _extrinsic_arg(text: str) -> np.ndarray:
     return T
 
 
-def _positive_int(text: str) -> int:
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return v
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="g2sr-make-bag", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
@@ -364,8 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compressed", action="store_true", help="colour as JPEG sensor_msgs/CompressedImage")
     p.add_argument("--image-topic", default=COLOR_TOPIC, help=f"colour topic (default {COLOR_TOPIC})")
     p.add_argument("--jpeg-quality", type=int, default=90)
-    p.add_argument("--max-frames", type=_positive_int, default=None, help="keep at most N frames (after --stride)")
-    p.add_argument("--stride", type=_positive_int, default=1, help="keep every K-th source frame")
+    p.add_argument("--max-frames", type=at_least(1), default=None, help="keep at most N frames (after --stride)")
+    p.add_argument("--stride", type=at_least(1), default=1, help="keep every K-th source frame")
     p.add_argument("--fps", type=float, default=None, help="output frame rate (default: source fps / stride)")
     p.add_argument("--t0", type=float, default=DEFAULT_T0_S, help="stamp of the first frame, seconds since the epoch")
     p.add_argument("--layout", choices=("auto", "g2sr", "tum"), default="auto")

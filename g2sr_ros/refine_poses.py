@@ -34,6 +34,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from g2sr_core.files import check_result_file, write_text_atomically
 from g2sr_ros.make_bag import (Source, _extrinsic_arg, _intrinsics_arg, _K_from_values, _pose_ok, color_pose, detect_layout,
                                 load_g2sr, load_tum)
 
@@ -83,8 +84,11 @@ def run_sfm(images: Sequence[Path], K: np.ndarray, workdir: Path, overlap: int, 
     for i, path in enumerate(images):  # index-named links: COLMAP orders sequential matching by name
         name = f"{i:06d}{path.suffix.lower()}"
         link = image_dir / name
-        if not link.exists():
-            link.symlink_to(path.resolve())
+        if link.is_symlink():  # a reused --workdir: an earlier run's link may point at another folder's image
+            link.unlink()
+        elif link.exists():
+            raise ValueError(f"{link} is not a link this tool made; give --workdir a folder of its own")
+        link.symlink_to(path.resolve())
         names.append(name)
     database = workdir / "database.db"
     if database.exists():
@@ -198,8 +202,20 @@ def refine_poses(src: Source, workdir: Path, overlap: int = 10, refine_focal: bo
 def write_poses(path: Path, poses: Sequence[Optional[np.ndarray]]) -> None:
     """g2sr poses.txt layout; a frame without any pose gets a line of NaN (g2sr-make-bag skips and counts it)."""
     lines = [" ".join(f"{v:.9f}" for v in (T if T is not None else np.full((4, 4), np.nan)).reshape(-1)) for T in poses]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomically(path, "\n".join(lines) + "\n")
+
+
+def check_outputs(a: argparse.Namespace) -> None:
+    """Before the ~20-minute SfM: OUT and --json can be written, and OUT replaces nothing it should not
+    (an existing file only with --overwrite; the folder's own poses, which OUT is refined from, never)."""
+    check_result_file(a.out, "OUT")
+    if a.json is not None:
+        check_result_file(a.json, "--json")
+    sources = {(a.folder / name).resolve() for name in ("poses.txt", "groundtruth.txt")}
+    if a.out.resolve() in sources:
+        raise ValueError(f"OUT {a.out} is the folder's own poses; write the refined poses elsewhere")
+    if a.out.exists() and not a.overwrite:
+        raise FileExistsError(f"OUT {a.out} exists; pass --overwrite to replace it")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -218,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the refined intrinsics are printed for g2sr-make-bag --intrinsics")
     p.add_argument("--workdir", type=Path, default=None, help="keep COLMAP's database and model here (default: a temporary folder)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT (never the folder's own poses)")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's progress log")
     return p
 
@@ -230,6 +247,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise FileNotFoundError(f"{a.folder}: no such folder")
         if a.overlap < 1:
             raise ValueError(f"--overlap must be >= 1, got {a.overlap}")
+        check_outputs(a)
         layout = detect_layout(a.folder) if a.layout == "auto" else a.layout
         src = load_tum(a.folder, a.intrinsics) if layout == "tum" else load_g2sr(a.folder)
         if a.intrinsics is not None:
@@ -257,7 +275,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"  colour intrinsics: --intrinsics {','.join(f'{v:.2f}' for v in summary['intrinsics'])}")
     print(f"  written: {a.out}")
     if a.json is not None:
-        a.json.write_text(json.dumps(summary, indent=2) + "\n")
+        write_text_atomically(a.json, json.dumps(summary, indent=2) + "\n")
     return 0
 
 

@@ -35,6 +35,7 @@ from g2sr_core.render import RenderConfig, render_surfels
 from g2sr_core.tsdf import TsdfConfig, TsdfMap, write_mesh_ply
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.bagio import BagReader, BagWriter
+from g2sr_ros.cli_args import at_least
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.node_config import NodeConfig
 from g2sr_ros.pose_buffer import PoseBuffer
@@ -313,6 +314,8 @@ def _check_out(opts: ReplayOptions) -> None:
 
 def run_replay(opts: ReplayOptions) -> dict:
     out = opts.out
+    if opts.window_stride < 1 or (opts.max_windows is not None and opts.max_windows < 0):
+        raise ValueError(f"window_stride must be >= 1 and max_windows >= 0, got {opts.window_stride}, {opts.max_windows}")
     _check_out(opts)
     out.mkdir(parents=True, exist_ok=True)
     loader = FrameLoader(opts)
@@ -322,6 +325,7 @@ def run_replay(opts: ReplayOptions) -> dict:
     else:
         node = NodeConfig()
         windows = keyframe_windows(frames, opts.views, node.keyframe_min_translation_m, node.keyframe_min_rotation_deg)
+        windows = windows[:: opts.window_stride]
     if opts.max_windows is not None:
         windows = windows[: opts.max_windows]
     map_every = opts.map_every or opts.context_gap or 1
@@ -412,12 +416,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-topic", default="/camera/pose")
     p.add_argument("--gt-depth-topic", default="/camera/depth/image_raw")
     p.add_argument("--views", type=int, choices=(2, 3), default=2)
-    p.add_argument("--context-gap", type=int, default=None, help="frames between context views (default: keyframe policy)")
-    p.add_argument("--window-stride", type=int, default=1, help="first frames of consecutive windows differ by this")
+    p.add_argument("--context-gap", type=at_least(2), default=None, help="frames between context views (default: keyframe policy)")
+    p.add_argument("--window-stride", type=at_least(1), default=1,
+                   help="first frames of consecutive windows differ by this (keyframe policy: every N-th window)")
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--device", default="cpu", help="cpu | cuda")
-    p.add_argument("--max-windows", type=int, default=None)
+    p.add_argument("--max-windows", type=at_least(0), default=None)
     p.add_argument("--method", choices=("g2sr", "dense"), default="g2sr", help="dense: per-pixel DIS-flow triangulation baseline")
     p.add_argument("--detector", choices=("learned", "grid"), default="learned")
     p.add_argument("--weights", default=None, help="detector weights (default: shipped)")
@@ -427,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DIS finest pyramid level (default: the preset's; 0 = full resolution, more accurate, ~3x the flow time)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="any reconstruction setting, e.g. fb_threshold_px=2 or triangulation.min_parallax_deg=1 (repeatable)")
-    p.add_argument("--map-every", type=int, default=None, help="add every n-th window to splats.ply/mesh.ply (default: context gap)")
+    p.add_argument("--map-every", type=at_least(1), default=None, help="add every n-th window to splats.ply/mesh.ply (default: context gap)")
     p.add_argument("--voxel-size", type=float, default=TsdfConfig.voxel_size)
     p.add_argument("--no-output-bag", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -96,6 +96,8 @@ def test_foreign_ply_with_extra_properties_and_non_finite_row(tmp_path):
         (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n", "binary only"),
         (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nend_header\n\0\0\0\0", "lacks the 3DGS"),
         (b"ply\nformat binary_little_endian 1.0\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n", "list property"),
+        (b"ply\nformat binary_little_endian 1.0\nelement vertex -1\nproperty float x\nend_header\n" + bytes(64), "element count"),
+        (b"ply\nformat binary_little_endian 1.0\nelement vertex abc\nproperty float x\nend_header\n", "element count"),
     ],
 )
 def test_bad_files(tmp_path, content, match):

@@ -69,4 +69,12 @@ def test_bench_refuses_a_missing_bag_and_zero_windows(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--synthetic", "--windows", "0"])
-    assert "expected at least 1" in capsys.readouterr().err
+    assert "expected an integer >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--synthetic", "--warmup", "-1"])
+    assert "expected an integer >= 0" in capsys.readouterr().err
+    # the report's place is checked before the work, not after it
+    assert main(["--synthetic", "--json", str(tmp_path / "no" / "r.json")]) == 2
+    assert "no folder" in capsys.readouterr().err
+    assert main(["--synthetic", "--json", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err

@@ -33,6 +33,15 @@ def test_configs_need_a_label():
         parse_configs(["--views 2"])
 
 
+def test_an_out_that_is_a_file_is_refused(tmp_path, capsys):
+    from g2sr_ros.bench_rounds import main
+
+    (tmp_path / "notes").write_text("mine")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--out", str(tmp_path / "notes")])
+    assert exit_info.value.code == 2 and "is a file" in capsys.readouterr().err and (tmp_path / "notes").read_text() == "mine"
+
+
 def test_rounds_run_each_configuration_in_its_own_process(tmp_path, capsys):
     out = tmp_path / "rounds"
     assert main(["--rounds", "2", "--out", str(out), "--config", "2-view=--views 2", "--config", "3-view=--views 3",

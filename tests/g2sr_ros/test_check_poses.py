@@ -49,3 +49,5 @@ def test_a_bag_too_short_for_the_gap_is_an_error_not_nan(tmp_path, sequence, cap
     assert "no frame pair 20 frames apart could be checked" in capsys.readouterr().err and not (tmp_path / "r.json").exists()
     assert main([str(tmp_path / "bag"), "--gap", "1", "--json", str(tmp_path / "missing" / "r.json")]) == 2
     assert "no folder" in capsys.readouterr().err
+    assert main([str(tmp_path / "bag"), "--gap", "1", "--json", str(tmp_path)]) == 2  # a folder: refused before the work
+    assert "is a folder" in capsys.readouterr().err

@@ -119,6 +119,13 @@ def test_invalid_depth_value_and_options(g2sr_folder, tmp_path, capsys):
     assert main([str(tmp_path / "nowhere"), str(tmp_path / "x")]) == 2
 
 
+TUM_SIZE = (640, 480)  # the TUM sequences' size, which their built-in intrinsics are for
+
+
+def tum_size(a):
+    return cv2.resize(a, TUM_SIZE, interpolation=cv2.INTER_NEAREST)
+
+
 @pytest.fixture
 def tum_folder(tmp_path):
     root = tmp_path / "rgbd_dataset_freiburg2_desk"
@@ -127,9 +134,9 @@ def tum_folder(tmp_path):
     rgb_lines, depth_lines, gt_lines = ["# color images"], ["# depth maps"], ["# timestamp tx ty tz qx qy qz qw"]
     for i in range(4):
         t = 100.0 + i / 30.0
-        cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), cv2.cvtColor(image(i), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), cv2.cvtColor(tum_size(image(i)), cv2.COLOR_RGB2BGR))
         rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
-        cv2.imwrite(str(root / "depth" / f"{t + 0.004:.6f}.png"), (depth_mm(i).astype(np.uint32) * 5 % 65535).astype(np.uint16))
+        cv2.imwrite(str(root / "depth" / f"{t + 0.004:.6f}.png"), tum_size((depth_mm(i).astype(np.uint32) * 5 % 65535).astype(np.uint16)))
         depth_lines.append(f"{t + 0.004:.6f} depth/{t + 0.004:.6f}.png")
         if i != 3:  # frame 3 has no ground truth within 20 ms -> skipped
             T = pose(i)
@@ -154,7 +161,7 @@ def test_tum_layout(tum_folder, tmp_path, capsys):
     for (_, ps), i in zip(bag["/camera/pose"], range(3)):
         np.testing.assert_allclose(pose_to_matrix(ps), pose(i), atol=1e-6)
     d = decode_depth(bag["/camera/depth/image_raw"][1][1])
-    raw = (depth_mm(1).astype(np.uint32) * 5 % 65535).astype(np.uint16)
+    raw = tum_size((depth_mm(1).astype(np.uint32) * 5 % 65535).astype(np.uint16))
     ok = raw > 0
     np.testing.assert_allclose(d[ok], raw[ok] / 5000.0, atol=5e-4)  # TUM depth scale 5000, stored as mm
     assert main([str(tum_folder), str(tmp_path / "b2"), "--intrinsics", "100,101,15,11"]) == 0
@@ -413,3 +420,19 @@ def test_tum_lists_are_read_in_time_order_and_a_short_line_names_its_place(tum_f
     (tum_folder / "depth.txt").write_text("# depth maps\n100.004000\n")
     assert main([str(tum_folder), str(tmp_path / "bag2")]) == 2
     assert f"{tum_folder / 'depth.txt'}:2: expected a timestamp and 1 more column(s)" in capsys.readouterr().err
+
+
+def test_images_of_another_size_than_meta_json_says_are_not_given_its_intrinsics(g2sr_folder, tmp_path, capsys):
+    meta = json.loads((g2sr_folder / "meta.json").read_text())
+    (g2sr_folder / "meta.json").write_text(json.dumps({**meta, "width": 2 * W, "height": 2 * H}))  # the images are W x H
+    assert main([str(g2sr_folder), str(tmp_path / "bag")]) == 1
+    assert f"skipped: colour image not {2 * W}x{2 * H} as meta.json says: 4" in capsys.readouterr().out
+    assert not (tmp_path / "bag").exists()
+    (g2sr_folder / "meta.json").write_text(json.dumps({**meta, "width": W, "height": H}))
+    assert main([str(g2sr_folder), str(tmp_path / "bag")]) == 0
+    # intrinsics of a camera twice the size: the principal point lies outside the images
+    assert main([str(g2sr_folder), str(tmp_path / "big"), "--intrinsics", f"60,62,{2 * W - 1},{2 * H - 1}"]) == 2
+    assert "principal point" in capsys.readouterr().err and not (tmp_path / "big").exists()
+    (g2sr_folder / "meta.json").write_text(json.dumps(meta))  # no size in meta.json: the first image's
+    assert main([str(g2sr_folder), str(tmp_path / "big2"), "--intrinsics", f"60,62,{2 * W - 1},{2 * H - 1}"]) == 2
+    assert "principal point" in capsys.readouterr().err

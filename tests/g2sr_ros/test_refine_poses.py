@@ -90,3 +90,53 @@ def test_errors_are_reported_not_raised(tmp_path, capsys):
     (root / "poses.txt").write_text(" ".join(["1"] * 16) + "\n")
     assert main([str(root), str(tmp_path / "p.txt")]) == 2
     assert "too few" in capsys.readouterr().err
+
+
+def test_outputs_are_checked_before_the_sfm(perturbed_folder, tmp_path, capsys):
+    root, _, _ = perturbed_folder
+    source = (root / "poses.txt").read_text()
+    assert main([str(root), str(root / "poses.txt"), "--overwrite"]) == 2  # never the poses it refines
+    assert "the folder's own poses" in capsys.readouterr().err and (root / "poses.txt").read_text() == source
+    kept = tmp_path / "kept.txt"
+    kept.write_text("mine")
+    assert main([str(root), str(kept)]) == 2
+    assert "pass --overwrite" in capsys.readouterr().err and kept.read_text() == "mine"
+    assert main([str(root), str(tmp_path / "p.txt"), "--json", str(tmp_path / "no" / "r.json")]) == 2
+    assert "no folder" in capsys.readouterr().err
+    assert main([str(root), str(tmp_path), "--json", str(tmp_path / "r.json")]) == 2
+    assert "is a folder" in capsys.readouterr().err and not (tmp_path / "r.json").exists()
+
+
+def test_a_reused_workdir_links_this_runs_images(tmp_path, monkeypatch):
+    """An earlier run's index-named links point at its own folder's images: each run links its own."""
+    import g2sr_ros.refine_poses as R
+
+    class Stop(Exception):
+        pass
+
+    def extract_features(database, image_dir, **kw):
+        raise Stop(sorted((p.name, p.resolve()) for p in image_dir.iterdir()))
+
+    from types import SimpleNamespace
+
+    stub = SimpleNamespace(extract_features=extract_features, ImageReaderOptions=SimpleNamespace,
+                           FeatureExtractionOptions=SimpleNamespace, CameraMode=SimpleNamespace(SINGLE=0),
+                           Device=SimpleNamespace(cpu=0))
+    monkeypatch.setattr(R, "_import_pycolmap", lambda: stub)
+    workdir = tmp_path / "work"
+    runs = {}
+    for name in ("a", "b"):
+        folder = tmp_path / name
+        folder.mkdir()
+        images = [folder / f"{i}.png" for i in range(2)]
+        for p in images:
+            p.write_bytes(b"png")
+        with pytest.raises(Stop) as stop:
+            R.run_sfm(images, np.eye(3), workdir, overlap=1, verbose=True)
+        runs[name] = stop.value.args[0]
+    assert runs["b"] == [("000000.png", (tmp_path / "b" / "0.png").resolve()), ("000001.png", (tmp_path / "b" / "1.png").resolve())]
+    (workdir / "images" / "000000.png").unlink()
+    (workdir / "images" / "000000.png").write_bytes(b"a user's file")
+    with pytest.raises(ValueError, match="not a link this tool made"):
+        R.run_sfm([tmp_path / "a" / "0.png"], np.eye(3), workdir, overlap=1, verbose=True)
+    assert (workdir / "images" / "000000.png").read_bytes() == b"a user's file"

@@ -215,3 +215,26 @@ def test_outputs_an_earlier_run_left_are_named_stale_and_kept(bag, tmp_path, mon
         assert r.message_count() == kept > 0
     assert sorted(p.name for p in out.iterdir()) == ["mesh.ply", "metrics.json", "output", "splats.ply"]  # no staging left
     assert json.loads((out / "metrics.json").read_text())["stale_outputs"] == ["splats.ply", "mesh.ply", "output"]
+
+
+def test_window_stride_thins_keyframe_windows_too_and_counts_are_checked(bag, tmp_path, capsys, monkeypatch):
+    import g2sr_ros.replay as replay_module
+
+    def planned_only(self, frames, win):  # only the planning is under test
+        raise ValueError("not reconstructed")
+
+    monkeypatch.setattr(replay_module.Replay, "run_window", planned_only)
+    every = run_replay(ReplayOptions(bag=bag, out=tmp_path / "a", progress=False, write_bag=False,
+                                     reconstructor=ReconstructorConfig(detector="grid")))
+    thinned = run_replay(ReplayOptions(bag=bag, out=tmp_path / "b", progress=False, write_bag=False, window_stride=2,
+                                       reconstructor=ReconstructorConfig(detector="grid")))
+    monkeypatch.undo()
+    assert every["windows_planned"] >= 2 and thinned["windows_planned"] == (every["windows_planned"] + 1) // 2
+    for flag, value in (("--window-stride", "0"), ("--window-stride", "-3"), ("--max-windows", "-1"), ("--context-gap", "1"),
+                        ("--map-every", "0")):
+        with pytest.raises(SystemExit) as exit_info:
+            main([str(bag), "--out", str(tmp_path / "c"), flag, value])
+        assert exit_info.value.code == 2 and "expected an integer >=" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+    with pytest.raises(ValueError, match="window_stride must be >= 1"):
+        run_replay(grid_opts(bag, tmp_path / "d", window_stride=0))
