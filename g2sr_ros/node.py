@@ -79,6 +79,7 @@ class _Info:
 class _Job:
     window: list[Keyframe]
     enqueued_s: float  # monotonic time the window's newest keyframe was enqueued
+    epoch: int = 0  # the node's map epoch when the window was made: ~/reset starts a new one
 
 
 _DESCRIPTIONS = {  # one line each; config/g2sr.yaml documents them in full
@@ -128,6 +129,7 @@ class G2srNode(Node):
         self._busy = False  # the worker is reconstructing a window (queue_depth excludes it)
         self._last_window_splats = 0
         self._paused = False
+        self._epoch = 0  # ~/reset counts up; windows carry the epoch they were made in
         self._last_image_stamp: int | None = None
         self._pending: list[tuple[Pair, float]] = []  # paired frames waiting for a pose
         self._queue: deque[_Job] = deque()
@@ -199,8 +201,8 @@ class G2srNode(Node):
         try:
             new = NodeConfig.from_mapping(changes, base=self.config)
             rebuilt = self._factory(new) if RECONSTRUCTOR_FIELDS & changes.keys() else None
-        except (ValueError, FileNotFoundError, RuntimeError) as err:
-            return SetParametersResult(successful=False, reason=str(err))
+        except Exception as err:  # noqa: BLE001 - e.g. weights_path unreadable (PermissionError): refused, not raised
+            return SetParametersResult(successful=False, reason=f"{type(err).__name__}: {err}")
         self._apply_config(new, rebuilt, changes.keys())
         return SetParametersResult(successful=True)
 
@@ -210,10 +212,11 @@ class G2srNode(Node):
         with self._lock:
             self.config = new
             self._sync.slop_ns, self._sync.timeout_s = int(new.sync_slop_s * 1e9), new.sync_timeout_s
+            # the buffer holds camera poses made with the old extrinsic: a new T_pose_camera starts it over
             self._poses = PoseBuffer(new.pose_history_s, new.pose_tolerance_s, new.pose_max_gap_s) if {
-                "pose_history_s", "pose_tolerance_s", "pose_max_gap_s"} & set(changed) else self._poses
+                "pose_history_s", "pose_tolerance_s", "pose_max_gap_s", "T_pose_camera"} & set(changed) else self._poses
             self._T_pose_cam = new.T_pose_camera_matrix()
-            if {"keyframe_min_translation_m", "keyframe_min_rotation_deg", "window_size"} & set(changed):
+            if {"keyframe_min_translation_m", "keyframe_min_rotation_deg", "window_size", "T_pose_camera"} & set(changed):
                 self._keyframes = KeyframeWindow(new.keyframe_min_translation_m, new.keyframe_min_rotation_deg, new.window_size)
         with self._map_lock:
             if reconstructor is not None:
@@ -279,6 +282,12 @@ class G2srNode(Node):
                 self.drops["pose_invalid"] += 1
                 self.get_logger().warning(f"pose dropped: {err}", throttle_duration_sec=5.0)
                 return
+            frame = msg.header.frame_id
+            if frame and frame.lstrip("/") != self.config.world_frame:  # the splats would go out labelled world_frame
+                self.drops["pose_wrong_frame"] += 1
+                self.get_logger().warning(f"pose dropped: it is in frame {frame!r}, but world_frame is "
+                                          f"{self.config.world_frame!r}", throttle_duration_sec=5.0)
+                return
             status = self._poses.add(stamp, T_world_pose @ self._T_pose_cam)
             if status in ("nan", "not_rigid"):
                 self.drops["pose_invalid"] += 1
@@ -293,7 +302,11 @@ class G2srNode(Node):
         for pair, received in sorted(self._pending, key=lambda e: e[0].stamp_ns):
             look = self._poses.lookup(pair.stamp_ns)
             if look.status == "ok":
-                self._on_synced_frame(pair, look.T_world_cam)
+                try:
+                    self._on_synced_frame(pair, look.T_world_cam)
+                except Exception as err:  # noqa: BLE001 - one bad frame must neither end spin() nor stay pending
+                    self.drops["frame_error"] += 1
+                    self.get_logger().error(f"frame dropped: {type(err).__name__}: {err}", throttle_duration_sec=5.0)
             elif look.status == "wait" and now - received <= self.config.pose_wait_s:
                 keep.append((pair, received))
             else:
@@ -328,7 +341,7 @@ class G2srNode(Node):
         self.counts["keyframes"] += 1
         window = self._keyframes.add(Keyframe(pair.stamp_ns, rgb, info.K, T_world_cam, pair.image.header.frame_id))
         if window is not None:
-            self._enqueue(_Job(window, time.monotonic()))
+            self._enqueue(_Job(window, time.monotonic(), self._epoch))
 
     def _enqueue(self, job: _Job) -> None:
         with self._cond:
@@ -396,7 +409,7 @@ class G2srNode(Node):
                         self._run_window(job, reconstructor)
                 self._publish_maps_if_due()
             except Exception as err:  # noqa: BLE001 - the worker must outlive any bad window
-                self.drops["reconstruction_error"] += 1
+                self._count_drop("reconstruction_error")
                 self.get_logger().error(f"window failed: {type(err).__name__}: {err}", throttle_duration_sec=5.0)
             finally:
                 self._busy = False
@@ -412,7 +425,7 @@ class G2srNode(Node):
             keys = [(k.stamp_ns, k.frame_id, k.T_world_cam.tobytes()) for k in window]
             recon = reconstructor.reconstruct([k.rgb for k in window], cams, keys)
         except ValueError as err:
-            self.drops["reconstruction_error"] += 1
+            self._count_drop("reconstruction_error")
             self.get_logger().warning(f"window dropped: {err}", throttle_duration_sec=5.0)
             return
         on_device: Surfels = recon.surfels.only_valid()
@@ -426,11 +439,18 @@ class G2srNode(Node):
             self.pub_depth.publish(depth_to_image_msg(depth, ref.stamp_ns, ref.frame_id, "32FC1"))
             self.pub_depth_info.publish(camera_info_msg(ref.K, w, h, ref.stamp_ns, ref.frame_id))
         with self._map_lock:
-            self._map.add(new_on_device.to("cpu"), cams[-1].center)
-            self._map_dirty = True
-            if cfg.mesh_enabled:
-                self._tsdf.integrate(depth, ref.rgb, ref.K, ref.T_world_cam)
-                self._mesh_dirty = True
+            stale = job.epoch != self._epoch  # ~/reset came while this window was being reconstructed
+            if stale:
+                reconstructor.clear_cache()  # its problems were cached after the reset cleared the cache
+            else:
+                self._map.add(new_on_device.to("cpu"), cams[-1].center)
+                self._map_dirty = True
+                if cfg.mesh_enabled:
+                    self._tsdf.integrate(depth, ref.rgb, ref.K, ref.T_world_cam)
+                    self._mesh_dirty = True
+        if stale:
+            self._count_drop("reset_discarded")
+            return
         done = time.monotonic()
         with self._lock:
             self.counts["windows"] += 1
@@ -460,16 +480,16 @@ class G2srNode(Node):
         from g2sr_core.ply import write_splat_ply
         from g2sr_core.tsdf import write_mesh_ply
 
-        out = Path(self.config.output_dir).expanduser()
         tag = datetime.now().strftime("%Y%m%d-%H%M%S-%f")
         try:
+            out = Path(self.config.output_dir).expanduser()  # RuntimeError for "~user/..." of an unknown user
             out.mkdir(parents=True, exist_ok=True)
             with self._map_lock:
                 surfels = self._map.surfels()
                 mesh = self._tsdf.extract_mesh()
             splat_path = write_splat_ply(out / f"g2sr_splats_{tag}.ply", surfels)
             mesh_path = write_mesh_ply(out / f"g2sr_mesh_{tag}.ply", mesh)  # checked: a full disk cannot cut it short
-        except OSError as err:
+        except (OSError, RuntimeError) as err:
             response.success, response.message = False, f"save failed: {err}"
             return response
         response.success = True
@@ -479,13 +499,13 @@ class G2srNode(Node):
         return response
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        with self._cond:
-            self.drops["reset_discarded"] += len(self._queue)
-            self._queue.clear()
-        with self._lock:
-            self._sync.clear()
-            self._pending.clear()
+        with self._lock:  # first: no callback can enqueue a window of pre-reset keyframes after the queue is cleared
+            self._epoch += 1  # a window in flight is not added to the cleared map (checked under _map_lock)
+            self._discard_waiting_frames("reset_discarded")
             self._keyframes.reset()
+            with self._cond:
+                self.drops["reset_discarded"] += len(self._queue)
+                self._queue.clear()
         with self._map_lock:
             self._map.reset()
             self._tsdf.reset()
@@ -495,7 +515,7 @@ class G2srNode(Node):
         try:
             self._publish_maps_if_due(force=True)  # subscribers see the empty map and the mesh DELETEs now
         except Exception as err:  # noqa: BLE001 - a service callback must not take the executor down
-            self.drops["map_publish_error"] += 1
+            self._count_drop("map_publish_error")
             response.message += f"; publishing the cleared map failed: {type(err).__name__}: {err}"
             self.get_logger().error(f"reset: publishing the cleared map failed: {type(err).__name__}: {err}")
         return response
@@ -504,10 +524,20 @@ class G2srNode(Node):
         with self._lock:
             self._paused = bool(request.data)
             if self._paused:
-                self._pending.clear()
-                self._sync.clear()
+                self._discard_waiting_frames("paused_discarded")
         response.success, response.message = True, "paused" if request.data else "resumed"
         return response
+
+    def _count_drop(self, reason: str) -> None:
+        """A drop counted from the worker or a service: under the lock the diagnostics read the counters with."""
+        with self._lock:
+            self.drops[reason] += 1
+
+    def _discard_waiting_frames(self, reason: str) -> None:
+        """Forget frames awaiting their pose or their camera_info, counted (lock held)."""
+        self.drops[reason] += len(self._pending) + self._sync.waiting[0]
+        self._pending.clear()
+        self._sync.clear()
 
     # ------------------------------------------------------------------ housekeeping and diagnostics
     def _housekeeping(self) -> None:
@@ -595,7 +625,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         try:
             node = G2srNode()
-        except (ValueError, FileNotFoundError) as err:  # bad parameters, missing detector weights
+        except (ValueError, OSError) as err:  # bad parameters, missing or unreadable detector weights
             print(f"g2sr: invalid configuration: {err}", file=sys.stderr)
             return 2
         node.get_logger().info(f"g2sr ready: {node.describe()}")  # after construction: SIGINT from here is clean

@@ -8,6 +8,7 @@ from __future__ import annotations
 import array
 import math
 from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
@@ -21,6 +22,9 @@ INPUT_QOS = ("sensor_data", "reliable", "system_default")
 DETECTORS = ("learned", "grid")
 THREE_VIEW_MODES = ("joint", "pairs")
 MAP_DROP_POLICIES = ("oldest", "farthest")
+
+# Longest duration parameter (a year): durations become integer nanoseconds, where 1e300 s overflowed.
+MAX_DURATION_S = 3.2e7
 
 # Parameters that shape subscriptions, threads or devices: changing them needs a restart.
 READ_ONLY = frozenset({"image_transport", "pose_type", "input_qos", "input_qos_depth", "queue_size", "device", "world_frame"})
@@ -108,6 +112,10 @@ class NodeConfig:
                  "diagnostics_period_s")
         positive("sync_slop_s", "pose_tolerance_s", "keyframe_min_translation_m", "keyframe_min_rotation_deg",
                  "tsdf_clear_radius_m", "border_margin_px", allow_zero=True)
+        for f in fields(self):  # durations become integer nanoseconds: 1e300 s overflowed at apply time
+            v = getattr(self, f.name)
+            if f.name.endswith("_s") and isinstance(v, float) and math.isfinite(v) and v > MAX_DURATION_S:
+                e.append(f"{f.name} must be <= {MAX_DURATION_S:g} s, got {v}")
         if self.keyframe_min_translation_m == 0 and self.keyframe_min_rotation_deg == 0:
             e.append("keyframe_min_translation_m and keyframe_min_rotation_deg cannot both be 0")
         for n, lo in (("input_qos_depth", 1), ("queue_size", 1), ("block_size", 2), ("splats_per_block", 1),
@@ -124,6 +132,11 @@ class NodeConfig:
             e.append("world_frame must not be empty")
         if not self.output_dir:
             e.append("output_dir must not be empty")
+        else:
+            try:
+                Path(self.output_dir).expanduser()
+            except RuntimeError as err:  # "~user/..." of an unknown user: ~/save would raise later
+                e.append(f"output_dir {self.output_dir!r}: {err}")
         t = self.T_pose_camera
         if len(t) != 7 or not all(math.isfinite(x) for x in t):
             e.append(f"T_pose_camera must be 7 finite numbers (x y z qx qy qz qw), got {list(t)}")

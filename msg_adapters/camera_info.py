@@ -1,7 +1,9 @@
 """sensor_msgs/CameraInfo <-> (K, width, height).
 
-We assume rectified input: a non-zero distortion vector is accepted and ignored (the pipeline uses
-the pinhole K only), so feed images from image_proc's rectify node when the camera distorts.
+We assume rectified input: a non-zero distortion vector is accepted and ignored, so feed images from
+image_proc's rectify node when the camera distorts. The camera of a rectified image is P's left 3x3
+(CameraInfo.msg; what image_geometry projects with), not K, which is the raw image's: P is used
+whenever it is set, K only where P is all zeros.
 """
 from __future__ import annotations
 
@@ -41,13 +43,20 @@ def intrinsics_from_camera_info(msg) -> tuple[np.ndarray, int, int]:
     width, height = int(msg.width), int(msg.height)
     if width <= 0 or height <= 0:
         raise MessageDecodeError(f"CameraInfo: image size {width}x{height} is empty")
-    k = np.asarray(_field(msg, "k", "K"), dtype=np.float64).reshape(-1)
-    if k.size != 9:
-        raise MessageDecodeError(f"CameraInfo.k has {k.size} values, expected 9")
-    K = k.reshape(3, 3)
+    p = next((getattr(msg, n) for n in ("p", "P") if hasattr(msg, n)), None)
+    if p is not None and np.any(np.asarray(p, dtype=np.float64)):
+        P = np.asarray(p, dtype=np.float64).reshape(-1)
+        if P.size != 12:
+            raise MessageDecodeError(f"CameraInfo.p has {P.size} values, expected 12")
+        K, name = P.reshape(3, 4)[:, :3], "CameraInfo.p"
+    else:
+        k = np.asarray(_field(msg, "k", "K"), dtype=np.float64).reshape(-1)
+        if k.size != 9:
+            raise MessageDecodeError(f"CameraInfo.k has {k.size} values, expected 9")
+        K, name = k.reshape(3, 3), "CameraInfo.k"
     problem = pinhole_problem(K)
     if problem is not None:
-        raise MessageDecodeError(f"CameraInfo.k {problem}")
+        raise MessageDecodeError(f"{name} {problem}")
     return K.copy(), width, height
 
 

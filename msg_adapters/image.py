@@ -64,10 +64,19 @@ def _imdecode(msg) -> np.ndarray:
     buf = as_bytes(msg.data, "CompressedImage.data")
     if buf.size == 0:
         raise MessageDecodeError(f"CompressedImage.data is empty (format {msg.format!r})")
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    img = _cv_decode(buf, f"CompressedImage with format {msg.format!r}")
     if img is None:
         raise MessageDecodeError(f"CompressedImage with format {msg.format!r}: OpenCV could not decode {buf.size} bytes")
     return img
+
+
+def _cv_decode(buf: np.ndarray, what: str) -> np.ndarray | None:
+    """cv2.imdecode, whose refusals (a header claiming more than OpenCV's pixel limit, e.g. from one
+    flipped bit) are cv2.error rather than None: both are a message that does not decode."""
+    try:
+        return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    except cv2.error as err:
+        raise MessageDecodeError(f"{what}: OpenCV refused the data: {str(err).strip().splitlines()[-1]}") from None
 
 
 def decode_color(msg) -> np.ndarray:
@@ -115,7 +124,7 @@ def _decode_compressed_depth(msg) -> np.ndarray:
     if buf.size <= 12:
         raise MessageDecodeError(f"compressedDepth payload of {buf.size} bytes is too short for its 12-byte header")
     quant_a, quant_b = np.frombuffer(buf[4:12].tobytes(), dtype="<f4")
-    img = cv2.imdecode(buf[12:], cv2.IMREAD_UNCHANGED)
+    img = _cv_decode(buf[12:], f"compressedDepth ({fmt!r})")
     if img is None:
         raise MessageDecodeError(f"compressedDepth ({fmt!r}): OpenCV could not decode the PNG payload")
     if img.ndim != 2 or img.dtype != np.uint16:

@@ -41,3 +41,19 @@ def test_bad_camera_info(k, size, match):
     msg = SimpleNamespace(width=size[0], height=size[1], k=k)
     with pytest.raises(MessageDecodeError, match=match):
         intrinsics_from_camera_info(msg)
+
+
+def test_a_rectified_camera_is_taken_from_p_not_k():
+    """image_proc's rectified image goes with the camera's own CameraInfo: K is the raw (distorted) image's
+    camera, P's left 3x3 the rectified one's. All-zero P (some drivers): K."""
+    msg = camera_info_msg(K, 640, 480, 0, "cam")
+    msg.d = [-0.3, 0.1, 0.0, 0.0, 0.0]
+    P = np.zeros((3, 4))
+    P[:, :3] = [[461.0, 0, 318.0], [0, 460.0, 242.0], [0, 0, 1]]
+    msg.p = P.reshape(-1)
+    np.testing.assert_array_equal(intrinsics_from_camera_info(msg)[0], P[:, :3])
+    msg.p = np.zeros(12)
+    np.testing.assert_array_equal(intrinsics_from_camera_info(msg)[0], K)
+    bad = SimpleNamespace(width=640, height=480, k=K.reshape(-1), p=np.r_[P.reshape(-1)[:8], 0.0, 0.0, 2.0, 0.0])
+    with pytest.raises(MessageDecodeError, match="CameraInfo.p is not an upper-triangular"):
+        intrinsics_from_camera_info(bad)
