@@ -15,13 +15,13 @@ g2sr:
     T_pose_camera: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     input_qos: sensor_data        # [restart] sensor_data (best effort) | reliable | system_default
     input_qos_depth: 10           # [restart] subscription history depth
-    world_frame: map              # [restart] frame of ~/splats, ~/map_splats, ~/mesh (REP 105); poses must be in it
+    world_frame: map              # [restart] frame of ~/splats, ~/map_splats, ~/mesh (REP 105); poses must be in it (others dropped, counted)
 
     # ---------------------------------------------------------------- synchronisation and poses
     sync_slop_s: 0.02             # image and camera_info pair when their stamps differ by at most this
     sync_timeout_s: 1.0           # an image (or camera_info) without a partner after this long is dropped, counted
     sync_warn_after_s: 5.0        # warn (naming topics and counts) after this long without a synchronized frame
-    pose_history_s: 10.0          # poses kept for interpolation; a stamp jump back by more than this restarts sync
+    pose_history_s: 10.0          # poses kept for interpolation; a stamp jump back by more than 1 s (or sync_timeout_s) restarts sync
     pose_tolerance_s: 0.005       # a frame this close outside the buffered poses uses the end pose (no extrapolation)
     pose_max_gap_s: 0.5           # bracketing poses farther apart than this are not interpolated (frame dropped)
     pose_wait_s: 1.0              # a frame newer than the latest pose waits this long for the next pose

@@ -51,6 +51,7 @@ from msg_adapters.pose import pose_to_matrix
 from msg_adapters.time import stamp_to_ns
 
 HOUSEKEEPING_PERIOD_S = 0.1
+STREAM_RESTART_S = 1.0  # stamps going back by more than this (or sync_timeout_s): the stream restarted
 LATENCY_HISTORY = 200  # windows kept for the latency percentiles
 
 
@@ -186,11 +187,18 @@ class G2srNode(Node):
         from g2sr_core.tsdf import TsdfMap
 
         self._sync: ApproxTimeSync[Any, _Info] = ApproxTimeSync(cfg.sync_slop_s, cfg.sync_timeout_s)
-        self._poses = PoseBuffer(cfg.pose_history_s, cfg.pose_tolerance_s, cfg.pose_max_gap_s)
+        self._poses = self._pose_buffer(cfg)
         self._keyframes = KeyframeWindow(cfg.keyframe_min_translation_m, cfg.keyframe_min_rotation_deg, cfg.window_size)
         self._T_pose_cam = cfg.T_pose_camera_matrix()
         self._map = MapStore(cfg.max_map_splats, cfg.map_drop_policy)
         self._tsdf = TsdfMap(cfg.tsdf_config())
+
+    @staticmethod
+    def _pose_buffer(cfg: NodeConfig) -> PoseBuffer:
+        # stamps going back by more than a second (or sync_timeout_s) are a restarted stream, not a late
+        # message: a bag looping in less than pose_history_s was dropped as stamp_backwards on every later pass
+        return PoseBuffer(cfg.pose_history_s, cfg.pose_tolerance_s, cfg.pose_max_gap_s,
+                          jump_s=max(STREAM_RESTART_S, cfg.sync_timeout_s))
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         known = {f.name for f in fields(NodeConfig)}
@@ -213,8 +221,8 @@ class G2srNode(Node):
             self.config = new
             self._sync.slop_ns, self._sync.timeout_s = int(new.sync_slop_s * 1e9), new.sync_timeout_s
             # the buffer holds camera poses made with the old extrinsic: a new T_pose_camera starts it over
-            self._poses = PoseBuffer(new.pose_history_s, new.pose_tolerance_s, new.pose_max_gap_s) if {
-                "pose_history_s", "pose_tolerance_s", "pose_max_gap_s", "T_pose_camera"} & set(changed) else self._poses
+            self._poses = self._pose_buffer(new) if {
+                "pose_history_s", "pose_tolerance_s", "pose_max_gap_s", "sync_timeout_s", "T_pose_camera"} & set(changed) else self._poses
             self._T_pose_cam = new.T_pose_camera_matrix()
             if {"keyframe_min_translation_m", "keyframe_min_rotation_deg", "window_size", "T_pose_camera"} & set(changed):
                 self._keyframes = KeyframeWindow(new.keyframe_min_translation_m, new.keyframe_min_rotation_deg, new.window_size)
@@ -240,13 +248,13 @@ class G2srNode(Node):
             except MessageDecodeError:
                 self.drops["bad_stamp"] += 1
                 return
-            if self._last_image_stamp is not None and stamp < self._last_image_stamp - self._poses.history_ns:
+            if self._last_image_stamp is not None and stamp < self._last_image_stamp - self._poses.jump_ns:
                 # time jumped far back (a bag restarted, sim time reset): start the stream over
                 self.get_logger().warning("image stamps jumped back: restarting synchronisation and keyframes")
                 self.counts["time_jumps"] += 1
                 # forget the old timeline only: new-timeline poses / camera_infos may have arrived first (the
                 # pose buffer then already restarted itself); old unpaired messages in the sync time out, counted
-                cutoff = stamp + self._poses.history_ns
+                cutoff = stamp + self._poses.jump_ns
                 kept = [e for e in self._pending if e[0].stamp_ns <= cutoff]
                 self.drops["time_jump_discarded"] += len(self._pending) - len(kept)  # old-timeline frames awaiting a pose
                 self._pending = kept

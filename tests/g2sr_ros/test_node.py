@@ -739,3 +739,22 @@ def test_poses_in_another_frame_than_world_frame_are_dropped_and_a_new_extrinsic
         assert node._poses.latest_stamp_ns is None and node._keyframes.last is None
     finally:
         node.destroy_node()
+
+
+def test_a_bag_looping_in_less_than_the_pose_history_is_mapped_on_every_pass(ctx, frames):
+    """Replayed stamps jump back by the bag's length (2.1 s here, 10 s of pose history): the stream
+    restarts (keyframes and poses) instead of dropping every later pass as stamp_backwards."""
+    node = _direct_node(ctx)
+    try:
+        keyframes = []
+        for _ in range(2):
+            for k, f in enumerate(frames):
+                stamp = 10**9 + k * 3 * 10**8
+                node._on_pose(matrix_to_pose_stamped(f.T_world_cam, stamp, "map"))
+                node._on_info(camera_info_msg(f.K, W, H, stamp, "cam"))
+                node._on_image(color_to_image_msg(f.rgb, stamp, "cam"))
+            keyframes.append(node.counts["keyframes"])
+        assert node.counts["time_jumps"] >= 1 and node.drops["stamp_backwards"] == 0
+        assert keyframes[0] >= 2 and keyframes[1] == 2 * keyframes[0]
+    finally:
+        node.destroy_node()
