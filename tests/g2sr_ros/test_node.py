@@ -640,121 +640,113 @@ def test_save_without_a_mesh_saves_the_splats_and_says_so(ctx, tmp_path):
         node.destroy_node()
 
 
-def _direct_node(ctx, **params):
-    return G2srNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in {**FAST, "mesh_enabled": False,
-                                                                                         **params}.items()],
-                    reconstructor_factory=build_reconstructor)
+@pytest.fixture
+def direct_node(ctx):
+    """A node whose callbacks the test calls itself (no spinning), destroyed after the test."""
+    made = []
+
+    def make(**params) -> G2srNode:
+        made.append(G2srNode(context=ctx, reconstructor_factory=build_reconstructor,
+                             parameter_overrides=[Parameter(k, value=v) for k, v in {**FAST, "mesh_enabled": False, **params}.items()]))
+        return made[-1]
+
+    yield make
+    for node in made:
+        node.destroy_node()
 
 
-def test_a_corrupt_compressed_image_is_a_counted_drop_and_blocks_no_later_frame(ctx, frames):
-    """A JPEG whose header claims 2^31 pixels (one flipped bit) made OpenCV raise instead of return None: the
+def test_a_corrupt_compressed_image_is_a_counted_drop_and_blocks_no_later_frame(direct_node, frames):
+    """A JPEG whose header claims 65535 x 65535 pixels (a few flipped bits) made OpenCV raise, not return None: the
     exception left the callback (ending spin()) and the frame stayed pending, re-raising on every callback."""
-    node = _direct_node(ctx, image_transport="compressed")
-    try:
-        f = frames[0]
-        bad = color_to_compressed_msg(f.rgb, f.stamp_ns, "cam", quality=90)
-        data = bytearray(bad.data)
-        sof = data.index(b"\xff\xc0")  # baseline frame header: precision, height, width
-        data[sof + 5:sof + 9] = (0xFFFF).to_bytes(2, "big") * 2  # 65535 x 65535
-        bad.data = bytes(data)
-        node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
-        node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
-        node._on_image(bad)
-        assert node.drops["image_decode"] == 1 and not node._pending
-        g = frames[2]
-        node._on_pose(matrix_to_pose_stamped(g.T_world_cam, g.stamp_ns, "map"))
-        node._on_info(camera_info_msg(g.K, W, H, g.stamp_ns, "cam"))
-        node._on_image(color_to_compressed_msg(g.rgb, g.stamp_ns, "cam", quality=90))
-        assert node.counts["keyframes"] == 1 and not node._pending
-    finally:
-        node.destroy_node()
+    node = direct_node(image_transport="compressed")
+    f = frames[0]
+    bad = color_to_compressed_msg(f.rgb, f.stamp_ns, "cam", quality=90)
+    data = bytearray(bad.data)
+    sof = data.index(b"\xff\xc0")  # baseline frame header: precision, height, width
+    data[sof + 5:sof + 9] = (0xFFFF).to_bytes(2, "big") * 2  # 65535 x 65535
+    bad.data = bytes(data)
+    node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
+    node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
+    node._on_image(bad)
+    assert node.drops["image_decode"] == 1 and not node._pending
+    g = frames[2]
+    node._on_pose(matrix_to_pose_stamped(g.T_world_cam, g.stamp_ns, "map"))
+    node._on_info(camera_info_msg(g.K, W, H, g.stamp_ns, "cam"))
+    node._on_image(color_to_compressed_msg(g.rgb, g.stamp_ns, "cam", quality=90))
+    assert node.counts["keyframes"] == 1 and not node._pending
 
 
-def test_parameters_that_would_fail_when_applied_are_refused(ctx, tmp_path, monkeypatch):
-    node = _direct_node(ctx)
-    try:
-        for change in ({"sync_slop_s": 1e300}, {"pose_history_s": 1e300}, {"output_dir": "~no_such_user_g2sr/maps"},
-                       {"detector": "learned", "weights_path": str(tmp_path / ("x" * 300) / "w.pt")}):  # name too long: OSError
-            result = node._on_set_parameters([Parameter(k, value=v) for k, v in change.items()])
-            assert not result.successful and result.reason, (change, result.reason)
-        assert node.config.sync_slop_s == FAST.get("sync_slop_s", 0.02) and node.config.pose_history_s == 10.0
-        def no_home(self):  # e.g. HOME unset for a service account
-            raise RuntimeError("Could not determine home directory.")
+def test_parameters_that_would_fail_when_applied_are_refused(direct_node, tmp_path, monkeypatch):
+    node = direct_node()
+    for change in ({"sync_slop_s": 1e300}, {"pose_history_s": 1e300}, {"output_dir": "~no_such_user_g2sr/maps"},
+                   {"detector": "learned", "weights_path": str(tmp_path / ("x" * 300) / "w.pt")}):  # name too long: OSError
+        result = node._on_set_parameters([Parameter(k, value=v) for k, v in change.items()])
+        assert not result.successful and result.reason, (change, result.reason)
+    assert node.config.sync_slop_s == FAST.get("sync_slop_s", 0.02) and node.config.pose_history_s == 10.0
 
-        monkeypatch.setattr(type(tmp_path), "expanduser", no_home)
-        response = node._on_save(Trigger.Request(), Trigger.Response())
-        assert not response.success and response.message.startswith("save failed")
-    finally:
-        node.destroy_node()
+    def no_home(self):  # e.g. HOME unset for a service account
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(type(tmp_path), "expanduser", no_home)
+    response = node._on_save(Trigger.Request(), Trigger.Response())
+    assert not response.success and response.message.startswith("save failed")
 
 
-def test_reset_during_a_window_keeps_that_window_out_of_the_cleared_map(ctx, frames):
-    node = _direct_node(ctx)
-    try:
-        from g2sr_ros.node import _Job
+def test_reset_during_a_window_keeps_that_window_out_of_the_cleared_map(direct_node, frames):
+    node = direct_node()
+    from g2sr_ros.node import _Job
 
-        for f in (frames[0], frames[-1]):
-            node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
-            node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
-            node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, "cam"))
-        job = node._queue.popleft()  # what the worker took before ~/reset came
-        assert node._on_reset(Trigger.Request(), Trigger.Response()).success
-        node._run_window(job, node._reconstructor)
-        assert len(node._map.surfels()) == 0 and node.drops["reset_discarded"] == 1
-        node._run_window(_Job(job.window, job.enqueued_s, node._epoch), node._reconstructor)  # a window made after it
-        assert len(node._map.surfels()) > 0
-    finally:
-        node.destroy_node()
-
-
-def test_pause_and_reset_count_the_frames_they_discard(ctx, frames):
-    node = _direct_node(ctx)
-    try:
-        f = frames[0]
-        node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
-        node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, "cam"))  # paired, awaiting its pose
-        node._on_image(color_to_image_msg(f.rgb, f.stamp_ns + 10**8, "cam"))  # awaiting its camera_info
-        node._on_pause(SetBool.Request(data=True), SetBool.Response())
-        assert node.drops["paused_discarded"] == 2
-        node._on_pause(SetBool.Request(data=False), SetBool.Response())
-        node._on_image(color_to_image_msg(f.rgb, f.stamp_ns + 2 * 10**8, "cam"))
-        node._on_reset(Trigger.Request(), Trigger.Response())
-        assert node.drops["reset_discarded"] == 1
-    finally:
-        node.destroy_node()
-
-
-def test_poses_in_another_frame_than_world_frame_are_dropped_and_a_new_extrinsic_starts_over(ctx, frames):
-    node = _direct_node(ctx)
-    try:
-        f = frames[0]
-        node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "odom"))
-        assert node.drops["pose_wrong_frame"] == 1 and node._poses.latest_stamp_ns is None
+    for f in (frames[0], frames[-1]):
         node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
         node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
         node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, "cam"))
-        assert node.counts["keyframes"] == 1 and node._poses.latest_stamp_ns == f.stamp_ns
-        assert node._on_set_parameters([Parameter("T_pose_camera", value=[0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0])]).successful
-        # poses and keyframes made with the old extrinsic are gone: no window pairs old with new
-        assert node._poses.latest_stamp_ns is None and node._keyframes.last is None
-    finally:
-        node.destroy_node()
+    job = node._queue.popleft()  # what the worker took before ~/reset came
+    assert node._on_reset(Trigger.Request(), Trigger.Response()).success
+    node._run_window(job, node._reconstructor)
+    assert len(node._map.surfels()) == 0 and node.drops["reset_discarded"] == 1
+    node._run_window(_Job(job.window, job.enqueued_s, node._epoch), node._reconstructor)  # a window made after it
+    assert len(node._map.surfels()) > 0
 
 
-def test_a_bag_looping_in_less_than_the_pose_history_is_mapped_on_every_pass(ctx, frames):
+def test_pause_and_reset_count_the_frames_they_discard(direct_node, frames):
+    node = direct_node()
+    f = frames[0]
+    node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
+    node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, "cam"))  # paired, awaiting its pose
+    node._on_image(color_to_image_msg(f.rgb, f.stamp_ns + 10**8, "cam"))  # awaiting its camera_info
+    node._on_pause(SetBool.Request(data=True), SetBool.Response())
+    assert node.drops["paused_discarded"] == 2
+    node._on_pause(SetBool.Request(data=False), SetBool.Response())
+    node._on_image(color_to_image_msg(f.rgb, f.stamp_ns + 2 * 10**8, "cam"))
+    node._on_reset(Trigger.Request(), Trigger.Response())
+    assert node.drops["reset_discarded"] == 1
+
+
+def test_poses_in_another_frame_than_world_frame_are_dropped_and_a_new_extrinsic_starts_over(direct_node, frames):
+    node = direct_node()
+    f = frames[0]
+    node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "odom"))
+    assert node.drops["pose_wrong_frame"] == 1 and node._poses.latest_stamp_ns is None
+    node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
+    node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
+    node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, "cam"))
+    assert node.counts["keyframes"] == 1 and node._poses.latest_stamp_ns == f.stamp_ns
+    assert node._on_set_parameters([Parameter("T_pose_camera", value=[0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0])]).successful
+    # poses and keyframes made with the old extrinsic are gone: no window pairs old with new
+    assert node._poses.latest_stamp_ns is None and node._keyframes.last is None
+
+
+def test_a_bag_looping_in_less_than_the_pose_history_is_mapped_on_every_pass(direct_node, frames):
     """Replayed stamps jump back by the bag's length (2.1 s here, 10 s of pose history): the stream
     restarts (keyframes and poses) instead of dropping every later pass as stamp_backwards."""
-    node = _direct_node(ctx)
-    try:
-        keyframes = []
-        for _ in range(2):
-            for k, f in enumerate(frames):
-                stamp = 10**9 + k * 3 * 10**8
-                node._on_pose(matrix_to_pose_stamped(f.T_world_cam, stamp, "map"))
-                node._on_info(camera_info_msg(f.K, W, H, stamp, "cam"))
-                node._on_image(color_to_image_msg(f.rgb, stamp, "cam"))
-            keyframes.append(node.counts["keyframes"])
-        assert node.counts["time_jumps"] >= 1 and node.drops["stamp_backwards"] == 0
-        assert keyframes[0] >= 2 and keyframes[1] == 2 * keyframes[0]
-    finally:
-        node.destroy_node()
+    node = direct_node()
+    keyframes = []
+    for _ in range(2):
+        for k, f in enumerate(frames):
+            stamp = 10**9 + k * 3 * 10**8
+            node._on_pose(matrix_to_pose_stamped(f.T_world_cam, stamp, "map"))
+            node._on_info(camera_info_msg(f.K, W, H, stamp, "cam"))
+            node._on_image(color_to_image_msg(f.rgb, stamp, "cam"))
+        keyframes.append(node.counts["keyframes"])
+    assert node.counts["time_jumps"] >= 1 and node.drops["stamp_backwards"] == 0
+    assert keyframes[0] >= 2 and keyframes[1] == 2 * keyframes[0]
