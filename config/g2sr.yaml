@@ -9,6 +9,7 @@ g2sr:
     image_transport: raw          # [restart] raw: sensor_msgs/Image on 'image'; compressed: sensor_msgs/CompressedImage
                                   #   on 'image' (remap it to e.g. /camera/image_raw/compressed)
     pose_type: pose               # [restart] pose: geometry_msgs/PoseStamped; odometry: nav_msgs/Odometry
+                                  #   (their header.frame_id must be world_frame: Odometry in 'odom' needs world_frame: odom)
     # The camera's optical frame (x right, y down, z forward) in the frame the pose messages describe:
     # x y z (metres) qx qy qz qw. Identity when 'pose' already is the optical frame's pose in 'map'.
     # Example, body frame x-forward/z-up with the camera looking forward: [0, 0, 0, -0.5, 0.5, -0.5, 0.5]
@@ -21,7 +22,7 @@ g2sr:
     sync_slop_s: 0.02             # image and camera_info pair when their stamps differ by at most this
     sync_timeout_s: 1.0           # an image (or camera_info) without a partner after this long is dropped, counted
     sync_warn_after_s: 5.0        # warn (naming topics and counts) after this long without a synchronized frame
-    pose_history_s: 10.0          # poses kept for interpolation; a stamp jump back by more than 1 s (or sync_timeout_s) restarts sync
+    pose_history_s: 10.0          # poses kept for interpolation; image stamps jumping back by more than this, or twice by more than 1 s (or sync_timeout_s), restart sync
     pose_tolerance_s: 0.005       # a frame this close outside the buffered poses uses the end pose (no extrapolation)
     pose_max_gap_s: 0.5           # bracketing poses farther apart than this are not interpolated (frame dropped)
     pose_wait_s: 1.0              # a frame newer than the latest pose waits this long for the next pose

@@ -107,7 +107,8 @@ class BagWriter:
         self.overwrite = overwrite
         self.check_target(self.path, overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._staging = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent))
+        # a short prefix: a long bag name plus the staging decoration must still be a valid file name
+        self._staging = Path(tempfile.mkdtemp(prefix=f".{self.path.name[:64]}.", suffix=".partial", dir=self.path.parent))
         try:
             # the bag's own name inside the staging folder: rosbag2 names its MCAP file after the folder
             self._writer = Writer(self._staging / self.path.name, version=9, storage_plugin=StoragePlugin.MCAP)
@@ -164,6 +165,7 @@ class BagWriter:
         if self._writer is None:
             return
         writer, self._writer = self._writer, None
+        keep_staging = False
         try:
             writer.close()
             self.check_target(self.path, self.overwrite)  # again: something may have appeared since
@@ -173,12 +175,18 @@ class BagWriter:
                 self.path.rename(old)
             try:
                 new.rename(self.path)
-            except OSError:
+            except OSError as err:
                 if old is not None:
-                    old.rename(self.path)
+                    try:
+                        old.rename(self.path)
+                    except OSError:  # the old bag must not go with the staging folder
+                        keep_staging = True
+                        raise OSError(f"could not move the new bag to {self.path} ({err}) nor the old one back: "
+                                      f"the old bag is {old}, the new one {new}") from err
                 raise
         finally:
-            shutil.rmtree(self._staging, ignore_errors=True)
+            if not keep_staging:
+                shutil.rmtree(self._staging, ignore_errors=True)
 
     def discard(self) -> None:
         """Drop what was written; ``path`` is left as it was."""

@@ -131,6 +131,7 @@ class G2srNode(Node):
         self._last_window_splats = 0
         self._paused = False
         self._epoch = 0  # ~/reset counts up; windows carry the epoch they were made in
+        self._images_behind = 0  # consecutive images far behind the stream (two: it restarted)
         self._last_image_stamp: int | None = None
         self._pending: list[tuple[Pair, float]] = []  # paired frames waiting for a pose
         self._queue: deque[_Job] = deque()
@@ -195,10 +196,13 @@ class G2srNode(Node):
 
     @staticmethod
     def _pose_buffer(cfg: NodeConfig) -> PoseBuffer:
-        # stamps going back by more than a second (or sync_timeout_s) are a restarted stream, not a late
-        # message: a bag looping in less than pose_history_s was dropped as stamp_backwards on every later pass
-        return PoseBuffer(cfg.pose_history_s, cfg.pose_tolerance_s, cfg.pose_max_gap_s,
-                          jump_s=max(STREAM_RESTART_S, cfg.sync_timeout_s))
+        return PoseBuffer(cfg.pose_history_s, cfg.pose_tolerance_s, cfg.pose_max_gap_s)
+
+    @staticmethod
+    def _restart_ns(cfg: NodeConfig) -> int:
+        """Images this far behind the stream, two in a row, are a restarted stream (a bag looping in less
+        than pose_history_s was dropped as stamp_backwards on every later pass); one is a late image."""
+        return int(min(cfg.pose_history_s, max(STREAM_RESTART_S, cfg.sync_timeout_s)) * 1e9)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         known = {f.name for f in fields(NodeConfig)}
@@ -208,10 +212,13 @@ class G2srNode(Node):
                 return SetParametersResult(successful=False, reason=f"{name} is read-only at runtime: restart the node to change it")
         try:
             new = NodeConfig.from_mapping(changes, base=self.config)
-            rebuilt = self._factory(new) if RECONSTRUCTOR_FIELDS & changes.keys() else None
+            # only what differs: a parameter file loaded again (same values) must not restart poses or keyframes
+            changed = {name for name in changes if getattr(new, name) != getattr(self.config, name)}
+            rebuilt = self._factory(new) if RECONSTRUCTOR_FIELDS & changed else None
         except Exception as err:  # noqa: BLE001 - e.g. weights_path unreadable (PermissionError): refused, not raised
             return SetParametersResult(successful=False, reason=f"{type(err).__name__}: {err}")
-        self._apply_config(new, rebuilt, changes.keys())
+        if changed:
+            self._apply_config(new, rebuilt, changed)
         return SetParametersResult(successful=True)
 
     def _apply_config(self, new: NodeConfig, reconstructor: ReconstructorLike | None, changed) -> None:
@@ -222,7 +229,7 @@ class G2srNode(Node):
             self._sync.slop_ns, self._sync.timeout_s = int(new.sync_slop_s * 1e9), new.sync_timeout_s
             # the buffer holds camera poses made with the old extrinsic: a new T_pose_camera starts it over
             self._poses = self._pose_buffer(new) if {
-                "pose_history_s", "pose_tolerance_s", "pose_max_gap_s", "sync_timeout_s", "T_pose_camera"} & set(changed) else self._poses
+                "pose_history_s", "pose_tolerance_s", "pose_max_gap_s", "T_pose_camera"} & set(changed) else self._poses
             self._T_pose_cam = new.T_pose_camera_matrix()
             if {"keyframe_min_translation_m", "keyframe_min_rotation_deg", "window_size", "T_pose_camera"} & set(changed):
                 self._keyframes = KeyframeWindow(new.keyframe_min_translation_m, new.keyframe_min_rotation_deg, new.window_size)
@@ -248,20 +255,25 @@ class G2srNode(Node):
             except MessageDecodeError:
                 self.drops["bad_stamp"] += 1
                 return
-            if self._last_image_stamp is not None and stamp < self._last_image_stamp - self._poses.jump_ns:
-                # time jumped far back (a bag restarted, sim time reset): start the stream over
+            last, restart_ns = self._last_image_stamp, self._restart_ns(self.config)
+            behind = last is not None and stamp < last - restart_ns
+            self._images_behind = self._images_behind + 1 if behind else 0
+            if behind and (stamp < last - self._poses.history_ns or self._images_behind >= 2):
+                # time jumped back (a bag restarted, sim time reset): start the stream over
                 self.get_logger().warning("image stamps jumped back: restarting synchronisation and keyframes")
                 self.counts["time_jumps"] += 1
+                self._images_behind = 0
                 # forget the old timeline only: new-timeline poses / camera_infos may have arrived first (the
                 # pose buffer then already restarted itself); old unpaired messages in the sync time out, counted
-                cutoff = stamp + self._poses.jump_ns
+                cutoff = stamp + restart_ns
                 kept = [e for e in self._pending if e[0].stamp_ns <= cutoff]
                 self.drops["time_jump_discarded"] += len(self._pending) - len(kept)  # old-timeline frames awaiting a pose
                 self._pending = kept
                 if (self._poses.latest_stamp_ns or 0) > cutoff:
                     self._poses.clear()
                 self._keyframes.reset()
-            self._last_image_stamp = stamp
+            if not self._images_behind:  # a first image far behind is compared with the next against the same stamp
+                self._last_image_stamp = stamp
             self._pending.extend((p, now) for p in self._sync.add_image(stamp, msg, now))
             self._process_pending(now)
 
@@ -291,7 +303,7 @@ class G2srNode(Node):
                 self.get_logger().warning(f"pose dropped: {err}", throttle_duration_sec=5.0)
                 return
             frame = msg.header.frame_id
-            if frame and frame.lstrip("/") != self.config.world_frame:  # the splats would go out labelled world_frame
+            if frame and frame.lstrip("/") != self.config.world_frame.lstrip("/"):  # splats would go out labelled world_frame
                 self.drops["pose_wrong_frame"] += 1
                 self.get_logger().warning(f"pose dropped: it is in frame {frame!r}, but world_frame is "
                                           f"{self.config.world_frame!r}", throttle_duration_sec=5.0)
@@ -441,6 +453,10 @@ class G2srNode(Node):
         depth = render_surfels(cams[0], on_device).depth.cpu().numpy().astype(np.float32)  # [H, W] NaN where empty
         surfels = on_device.to("cpu")
         ref, cfg = window[0], self.config
+        if job.epoch != self._epoch:  # ~/reset came meanwhile: nothing of this window goes out (checked again below)
+            reconstructor.clear_cache()
+            self._count_drop("reset_discarded")
+            return
         self.pub_splats.publish(surfels_to_pointcloud2(surfels, ref.stamp_ns, cfg.world_frame))
         if cfg.publish_depth:
             h, w = depth.shape

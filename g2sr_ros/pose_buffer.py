@@ -66,20 +66,17 @@ class PoseBuffer:
     ``tolerance_s``: a stamp this close outside the buffered span snaps to the end pose (clock jitter
     between a camera and its odometry); ``max_gap_s``: bracketing poses farther apart are not
     interpolated (tracking was lost in between). A pose older than the newest by more than
-    ``jump_s`` (default ``history_s``) means time jumped back (a bag restarted, also one shorter than
-    the history): the buffer is cleared and restarts there.
+    ``history_s`` means time jumped back (a bag restarted): the buffer is cleared and restarts there.
     ``history_s=None`` keeps every pose and never clears (offline: a whole bag read before any lookup,
     where one pose with a wild stamp must not cost the others).
     """
 
-    def __init__(self, history_s: float | None = 10.0, tolerance_s: float = 0.005, max_gap_s: float = 0.5,
-                 jump_s: float | None = None) -> None:
-        if (history_s is not None and history_s <= 0) or tolerance_s < 0 or max_gap_s <= 0 or (jump_s is not None and jump_s <= 0):
-            raise ValueError(f"PoseBuffer needs history_s > 0 or None, tolerance_s >= 0, max_gap_s > 0, jump_s > 0 or None; "
-                             f"got {history_s}, {tolerance_s}, {max_gap_s}, {jump_s}")
+    def __init__(self, history_s: float | None = 10.0, tolerance_s: float = 0.005, max_gap_s: float = 0.5) -> None:
+        if (history_s is not None and history_s <= 0) or tolerance_s < 0 or max_gap_s <= 0:
+            raise ValueError(
+                f"PoseBuffer needs history_s > 0 or None, tolerance_s >= 0, max_gap_s > 0; got {history_s}, {tolerance_s}, {max_gap_s}"
+            )
         self.history_ns = None if history_s is None else int(history_s * 1e9)
-        # None with history_s None: offline, every pose kept
-        self.jump_ns = None if history_s is None else min(self.history_ns, int((jump_s or history_s) * 1e9))
         self.tolerance_ns = int(tolerance_s * 1e9)
         self.max_gap_ns = int(max_gap_s * 1e9)
         self._stamps: list[int] = []
@@ -104,7 +101,7 @@ class PoseBuffer:
         if not is_rigid(T):
             return "not_rigid"
         status: AddStatus = "ok"
-        if self.jump_ns is not None and self._stamps and stamp_ns < self._stamps[-1] - self.jump_ns:
+        if self.history_ns is not None and self._stamps and stamp_ns < self._stamps[-1] - self.history_ns:
             self.clear()
             status = "time_jump"
         i = bisect.bisect_left(self._stamps, stamp_ns)

@@ -340,6 +340,7 @@ def run_replay(opts: ReplayOptions) -> dict:
     bag_path = out / "output"
     writer = BagWriter(bag_path, overwrite=True) if opts.write_bag else None
     summary: dict = {}
+    crashed = False
     try:
         for wi, win in enumerate(tqdm(windows, desc="windows", unit="win", disable=not opts.progress)):
             try:
@@ -364,6 +365,9 @@ def run_replay(opts: ReplayOptions) -> dict:
                 writer.write("/g2sr/pose", matrix_to_pose_stamped(T, ref.stamp_ns, WORLD_FRAME), ref.stamp_ns)
     except KeyboardInterrupt:
         tqdm.write("interrupted: writing what was reconstructed so far")
+    except BaseException:
+        crashed = True
+        raise
     finally:
         # every output gets its own attempt: one that fails (a full disk) must not cost the others, and
         # the bag must be closed (its metadata written) whatever happened
@@ -389,10 +393,12 @@ def run_replay(opts: ReplayOptions) -> dict:
                                                                   serialize_mesh_blocks(tsdf.mesh_blocks(), [], stamp, WORLD_FRAME), stamp))
         if writer is not None:
             def close_output() -> Path | None:
-                if not writer.counts:  # no window made it: an earlier run's bag stays (named stale below)
+                # no window made it, or the run crashed with an earlier run's bag there: that bag stays
+                # (named stale below); otherwise it is replaced only now, by this run's closed bag
+                if not writer.counts or (crashed and (bag_path.exists() or bag_path.is_symlink())):
                     writer.discard()
                     return None
-                writer.close()  # replaces an earlier run's bag only now, with a complete one
+                writer.close()
                 return bag_path
 
             attempt("output", close_output)

@@ -209,6 +209,29 @@ def test_writer_replaces_a_bag_only_with_a_complete_one(tmp_path, monkeypatch):
     check_contents(path, msgs)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
 
+    w = BagWriter(path, overwrite=True)  # moving the new bag in fails and so does moving the old one back
+    w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
+
+    def both_fail(self, target):
+        if self.name in ("bag", "replaced") and self.parent.name.endswith(".partial"):
+            raise OSError(5, "Input/output error")
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", both_fail)
+    with pytest.raises(OSError, match="nor the old one back: the old bag is"):
+        w.close()
+    monkeypatch.undo()
+    staging = next(tmp_path.glob(".bag.*.partial"))  # kept: it holds the old bag
+    (staging / "replaced").rename(path)
+    shutil.rmtree(staging)
+    check_contents(path, msgs)
+
+    long_name = tmp_path / ("b" * 240)  # the staging folder's name must fit too
+    with BagWriter(long_name) as w:
+        w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
+    assert BagWriter.is_bag(long_name)
+    shutil.rmtree(long_name)
+
     with BagWriter(path, overwrite=True) as w:  # and a complete one does replace it
         w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
     with BagReader(path) as r:

@@ -694,6 +694,7 @@ def test_parameters_that_would_fail_when_applied_are_refused(direct_node, tmp_pa
 
 def test_reset_during_a_window_keeps_that_window_out_of_the_cleared_map(direct_node, frames):
     node = direct_node()
+    node._stop_worker()  # this test plays the worker
     from g2sr_ros.node import _Job
 
     for f in (frames[0], frames[-1]):
@@ -722,7 +723,25 @@ def test_pause_and_reset_count_the_frames_they_discard(direct_node, frames):
     assert node.drops["reset_discarded"] == 1
 
 
+def test_one_late_image_is_dropped_and_restarts_nothing(direct_node, frames):
+    node = direct_node()
+    for k, f in enumerate(frames):
+        stamp = 10**9 + k * 3 * 10**8
+        node._on_pose(matrix_to_pose_stamped(f.T_world_cam, stamp, "map"))
+        node._on_info(camera_info_msg(f.K, W, H, stamp, "cam"))
+        node._on_image(color_to_image_msg(f.rgb, stamp, "cam"))
+        if k == 5:  # an image 1.2 s late (more than the restart threshold), once
+            late = stamp - 12 * 10**8
+            node._on_info(camera_info_msg(f.K, W, H, late, "cam"))
+            node._on_image(color_to_image_msg(f.rgb, late, "cam"))
+    assert node.counts["time_jumps"] == 0 and len(node._poses) == len(frames)
+    assert node.drops["stamp_backwards"] == 1
+
+
 def test_poses_in_another_frame_than_world_frame_are_dropped_and_a_new_extrinsic_starts_over(direct_node, frames):
+    slash = direct_node(world_frame="/map")  # a leading slash on either side is the same frame
+    slash._on_pose(matrix_to_pose_stamped(frames[0].T_world_cam, frames[0].stamp_ns, "map"))
+    assert slash.drops["pose_wrong_frame"] == 0 and len(slash._poses) == 1
     node = direct_node()
     f = frames[0]
     node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "odom"))
@@ -731,6 +750,9 @@ def test_poses_in_another_frame_than_world_frame_are_dropped_and_a_new_extrinsic
     node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
     node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, "cam"))
     assert node.counts["keyframes"] == 1 and node._poses.latest_stamp_ns == f.stamp_ns
+    same = list(node.config.T_pose_camera)  # the value it has (a parameter file loaded again): nothing restarts
+    assert node._on_set_parameters([Parameter("T_pose_camera", value=same)]).successful
+    assert node._poses.latest_stamp_ns == f.stamp_ns and node._keyframes.last is not None
     assert node._on_set_parameters([Parameter("T_pose_camera", value=[0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0])]).successful
     # poses and keyframes made with the old extrinsic are gone: no window pairs old with new
     assert node._poses.latest_stamp_ns is None and node._keyframes.last is None
@@ -748,5 +770,7 @@ def test_a_bag_looping_in_less_than_the_pose_history_is_mapped_on_every_pass(dir
             node._on_info(camera_info_msg(f.K, W, H, stamp, "cam"))
             node._on_image(color_to_image_msg(f.rgb, stamp, "cam"))
         keyframes.append(node.counts["keyframes"])
-    assert node.counts["time_jumps"] >= 1 and node.drops["stamp_backwards"] == 0
-    assert keyframes[0] >= 2 and keyframes[1] == 2 * keyframes[0]
+    # the second pass restarts at its second image; its first image and what lacks a bracketing pose
+    # after the old timeline's poses are cleared are counted drops
+    assert node.counts["time_jumps"] == 1 and node.drops["stamp_backwards"] <= 1
+    assert keyframes[0] >= 2 and keyframes[1] - keyframes[0] >= keyframes[0] - 1

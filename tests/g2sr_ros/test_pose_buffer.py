@@ -72,15 +72,6 @@ def test_history_trim_and_time_jump_resets():
     assert len(buf) == 1 and buf.latest_stamp_ns == 0
 
 
-def test_a_jump_back_shorter_than_the_history_restarts_when_beyond_jump_s():
-    buf = PoseBuffer(history_s=10.0, jump_s=1.0)
-    for k in range(40):  # a 4-s bag
-        buf.add(k * S // 10, pose([k, 0, 0], [0, 0, 0]))
-    assert buf.add(35 * S // 10, pose([35, 0, 0], [0, 0, 0])) == "ok"  # a late pose, 0.4 s back
-    assert buf.add(0, pose([0, 0, 0], [0, 0, 0])) == "time_jump" and len(buf) == 1  # the bag looped
-    assert PoseBuffer(history_s=None, jump_s=1.0).jump_ns is None  # offline: never
-
-
 def test_an_offline_buffer_keeps_every_pose_whatever_a_wild_stamp_says():
     """history_s=None (a replay reads the whole bag first): a pose stamped 0 or far in the future in an
     epoch-stamped stream is only one more pose; the others still interpolate."""

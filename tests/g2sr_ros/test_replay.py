@@ -207,14 +207,26 @@ def test_outputs_an_earlier_run_left_are_named_stale_and_kept(bag, tmp_path, mon
         kept = r.message_count()
     second = run_replay(grid_opts(bag, out, max_windows=0))
     assert second["windows"] == 0 and second["outputs"] == [] and second["stale_outputs"] == ["splats.ply", "mesh.ply", "output"]
-    # a rerun that dies in its first window (here: out of memory) leaves the earlier run's bag as it was
-    monkeypatch.setattr(replay_module.Replay, "run_window", lambda self, frames, win: (_ for _ in ()).throw(MemoryError()))
-    with pytest.raises(MemoryError):
-        run_replay(grid_opts(bag, out))
-    with BagReader(out / "output") as r:
-        assert r.message_count() == kept > 0
-    assert sorted(p.name for p in out.iterdir()) == ["mesh.ply", "metrics.json", "output", "splats.ply"]  # no staging left
-    assert json.loads((out / "metrics.json").read_text())["stale_outputs"] == ["splats.ply", "mesh.ply", "output"]
+    # a rerun that dies (here: out of memory) in its first or a later window leaves the earlier run's bag as it was
+    run_window = replay_module.Replay.run_window
+    for dies_at in (0, 2):
+        calls = []
+
+        def dying(self, frames, win):
+            calls.append(win)
+            if len(calls) > dies_at:
+                raise MemoryError()
+            return run_window(self, frames, win)
+
+        monkeypatch.setattr(replay_module.Replay, "run_window", dying)
+        with pytest.raises(MemoryError):
+            run_replay(grid_opts(bag, out))
+        with BagReader(out / "output") as r:
+            assert r.message_count() == kept > 0
+        assert sorted(p.name for p in out.iterdir()) == ["mesh.ply", "metrics.json", "output", "splats.ply"]  # no staging left
+        # the PLYs hold what the crashed run reconstructed (written whole, as always); the bag is the earlier run's
+        stale = ["splats.ply", "mesh.ply", "output"] if dies_at == 0 else ["output"]
+        assert json.loads((out / "metrics.json").read_text())["stale_outputs"] == stale
 
 
 def test_window_stride_thins_keyframe_windows_too_and_counts_are_checked(bag, tmp_path, capsys, monkeypatch):
