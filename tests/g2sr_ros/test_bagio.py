@@ -193,34 +193,24 @@ def test_writer_replaces_a_bag_only_with_a_complete_one(tmp_path, monkeypatch):
     check_contents(path, msgs)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
 
-    w = BagWriter(path, overwrite=True)
-    w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
     real_rename = Path.rename
+    # moving the new bag in fails (after the old one was moved aside); then moving the old one back fails too
+    for failing, error in ((("bag",), "Input/output"), (("bag", "replaced"), "nor the old one back: the old bag is")):
+        w = BagWriter(path, overwrite=True)
+        w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
 
-    def rename(self, target):  # moving the new bag in fails (after the old one was moved aside)
-        if self.name == "bag" and self.parent.name.endswith(".partial"):
-            raise OSError(5, "Input/output error")
-        return real_rename(self, target)
+        def rename(self, target, failing=failing):
+            if self.name in failing and self.parent.name.endswith(".partial"):
+                raise OSError(5, "Input/output error")
+            return real_rename(self, target)
 
-    monkeypatch.setattr(Path, "rename", rename)
-    with pytest.raises(OSError, match="Input/output"):
-        w.close()
-    monkeypatch.undo()
-    check_contents(path, msgs)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
-
-    w = BagWriter(path, overwrite=True)  # moving the new bag in fails and so does moving the old one back
-    w.write("/camera/pose", matrix_to_pose_stamped(np.eye(4), 5, "map"), 5)
-
-    def both_fail(self, target):
-        if self.name in ("bag", "replaced") and self.parent.name.endswith(".partial"):
-            raise OSError(5, "Input/output error")
-        return real_rename(self, target)
-
-    monkeypatch.setattr(Path, "rename", both_fail)
-    with pytest.raises(OSError, match="nor the old one back: the old bag is"):
-        w.close()
-    monkeypatch.undo()
+        monkeypatch.setattr(Path, "rename", rename)
+        with pytest.raises(OSError, match=error):
+            w.close()
+        monkeypatch.undo()
+        if len(failing) == 1:
+            check_contents(path, msgs)
+            assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
     staging = next(tmp_path.glob(".bag.*.partial"))  # kept: it holds the old bag
     (staging / "replaced").rename(path)
     shutil.rmtree(staging)
