@@ -16,8 +16,11 @@ def small_bag(tmp_path_factory):
 
 
 def test_node_and_player_in_other_processes_deliver_every_window(small_bag):
+    # input_qos_depth 50: a reliable reader's KEEP_LAST queue overwrites, silently, what the node's executor has not
+    # taken yet; at depth 10 a full clean-clone run lost 3 of the 16 images once (session 13; not reproduced alone)
     r = run_e2e(small_bag, rate=1.0, domain_id=140 + os.getpid() % 90, at_start=True,
-                params=["image_transport:=compressed", "input_qos:=reliable", "detector:=grid", "keyframe_min_translation_m:=0.08",
+                params=["image_transport:=compressed", "input_qos:=reliable", "input_qos_depth:=50", "detector:=grid",
+                        "keyframe_min_translation_m:=0.08",
                         "mesh_period_s:=0.5", "diagnostics_period_s:=0.5"])
     assert r.play_returncode == 0, r.play_output
     assert int(r.diagnostics["images_received"]) == 16
