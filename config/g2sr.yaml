@@ -15,7 +15,8 @@ g2sr:
     # Example, body frame x-forward/z-up with the camera looking forward: [0, 0, 0, -0.5, 0.5, -0.5, 0.5]
     T_pose_camera: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     input_qos: sensor_data        # [restart] sensor_data (best effort) | reliable | system_default
-    input_qos_depth: 10           # [restart] subscription history depth
+    input_qos_depth: 10           # [restart] subscription history depth; raise it on a loaded machine: a full queue
+                                  #   overwrites frames the node has not taken yet, and DDS reports no loss
     world_frame: map              # [restart] frame of ~/splats, ~/map_splats, ~/mesh (REP 105); poses must be in it (others dropped, counted)
 
     # ---------------------------------------------------------------- synchronisation and poses
