@@ -40,7 +40,7 @@ g2sr:
     # ---------------------------------------------------------------- reconstruction (g2sr_core.pipeline)
     detector: learned             # learned (shipped weights) | grid (no weights, classical baseline)
     weights_path: ""              # detector weights; "" = the weights shipped in the package
-    block_size: 8                 # detector block size s (pixels): one set of splats per s x s block
+    block_size: 8                 # detector block size s (pixels, 2..64): one set of splats per s x s block
     splats_per_block: 4           # detector splats per block T
     flow_preset: medium           # OpenCV DIS optical-flow preset: ultrafast | fast | medium
     flow_finest_scale: -1         # DIS finest pyramid level: -1 = the preset's (medium: 1 = half resolution); 0 = full resolution, more accurate, ~3x the flow time
@@ -57,7 +57,7 @@ g2sr:
     map_period_s: 2.0             # ~/map_splats (reliable, transient_local) is republished at most this often
     mesh_enabled: true            # fuse rendered depth into a TSDF and publish ~/mesh
     mesh_period_s: 2.0            # ~/mesh (MarkerArray, reliable, transient_local) at most this often
-    mesh_block_size_m: 1.0        # one TRIANGLE_LIST marker per cube of this size; vanished cubes get DELETE
+    mesh_block_size_m: 1.0        # one TRIANGLE_LIST marker per cube of this size (>= tsdf_voxel_size_m); vanished cubes get DELETE
     max_triangles: 200000         # total triangles in ~/mesh; a bigger mesh is coarsened to fit
     tsdf_voxel_size_m: 0.02       # TSDF voxel edge (changing any tsdf_* at runtime starts a new, empty volume)
     tsdf_sdf_trunc_m: 0.08        # TSDF truncation distance (>= voxel size)

@@ -28,6 +28,8 @@ MAX_WORLD_COORDINATE_M = 1.0e4
 # is whatever the smoothness term makes of nothing, and it triangulated into a phantom surface (468 "valid"
 # surfels at 35 % AbsRel from two constant images). Its problems are skipped. Real images: std >= 0.05.
 UNIFORM_VIEW_STD = 1.0 / 255.0
+# Block size s ceiling: a block holds T splats, so s = 64 already means a splat per 1,000 pixels or fewer
+MAX_BLOCK_SIZE = 64
 
 
 @dataclass
@@ -56,8 +58,9 @@ class ReconstructorConfig:
     def validate(self) -> None:
         if self.detector not in ("learned", "grid"):
             raise ValueError(f"detector must be 'learned' or 'grid', got {self.detector!r}")
-        if self.block_size < 2 or self.splats_per_block < 1:
-            raise ValueError(f"block_size must be >= 2 and splats_per_block >= 1, got {self.block_size}, {self.splats_per_block}")
+        if not 2 <= self.block_size <= MAX_BLOCK_SIZE or self.splats_per_block < 1:
+            raise ValueError(f"block_size must be 2..{MAX_BLOCK_SIZE} and splats_per_block >= 1, "
+                             f"got {self.block_size}, {self.splats_per_block}")
         if self.three_view_mode not in THREE_VIEW_MODES:
             raise ValueError(f"three_view_mode must be one of {THREE_VIEW_MODES}, got {self.three_view_mode!r}")
         if self.fb_threshold_px <= 0:

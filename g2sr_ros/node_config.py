@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from g2sr_core.geometry import quat_to_rotmat
+from g2sr_core.pipeline import MAX_BLOCK_SIZE
 
 IMAGE_TRANSPORTS = ("raw", "compressed")
 POSE_TYPES = ("pose", "odometry")
@@ -124,6 +125,11 @@ class NodeConfig:
                 e.append(f"{n} must be >= {lo}, got {getattr(self, n)}")
         if self.flow_finest_scale < -1:
             e.append(f"flow_finest_scale must be -1 (the preset's) or >= 0, got {self.flow_finest_scale}")
+        if self.block_size > MAX_BLOCK_SIZE:  # accepted before, then every window failed
+            e.append(f"block_size must be <= {MAX_BLOCK_SIZE} px, got {self.block_size}")
+        if math.isfinite(self.mesh_block_size_m) and self.mesh_block_size_m < self.tsdf_voxel_size_m:
+            # a block smaller than a voxel holds a triangle or none: one marker per triangle
+            e.append(f"mesh_block_size_m ({self.mesh_block_size_m}) must be >= tsdf_voxel_size_m ({self.tsdf_voxel_size_m})")
         if self.tsdf_sdf_trunc_m < self.tsdf_voxel_size_m:
             e.append(f"tsdf_sdf_trunc_m ({self.tsdf_sdf_trunc_m}) must be >= tsdf_voxel_size_m ({self.tsdf_voxel_size_m})")
         if not (self.device == "cpu" or self.device.startswith("cuda")):

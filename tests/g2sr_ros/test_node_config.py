@@ -53,6 +53,10 @@ def test_from_mapping_coerces_ints_for_doubles_but_not_strings():
         ({"sync_timeout_s": float("nan")}, "sync_timeout_s must be > 0"),
         ({"border_margin_px": -1.0}, "border_margin_px must be >= 0"),
         ({"flow_finest_scale": -2}, "flow_finest_scale must be -1"),
+        ({"block_size": 100000}, "block_size must be <= 64"),
+        ({"mesh_block_size_m": 1e-9}, "mesh_block_size_m .* must be >= tsdf_voxel_size_m"),
+        ({"pose_history_s": 1e300}, "pose_history_s must be <= "),
+        ({"output_dir": "~no_such_user_g2sr/maps"}, "output_dir"),
     ],
 )
 def test_bad_values_are_refused_with_a_reason(changes, match):
