@@ -134,14 +134,15 @@ class BagWriter:
         return head.startswith(b"\x89MCAP") or head.startswith(b"SQLite format 3\x00")
 
     @classmethod
-    def check_target(cls, path: str | Path, overwrite: bool) -> None:
+    def check_target(cls, path: str | Path, overwrite: bool, overwrite_flag: str = "overwrite=True") -> None:
         """FileExistsError unless a bag may be written at path: nothing is there, or (overwrite) a bag is.
-        Only ever a bag is replaced (a rosbag2 directory or a lone bag file), never a user's other files."""
+        Only ever a bag is replaced (a rosbag2 directory or a lone bag file), never a user's other files.
+        ``overwrite_flag``: what the refusal tells the user to pass (a command line's own option)."""
         p = Path(path)
         if not (p.exists() or p.is_symlink()):
             return
         if not overwrite:
-            raise FileExistsError(f"{p} exists; pass overwrite=True to replace it")
+            raise FileExistsError(f"{p} exists; pass {overwrite_flag} to replace it")
         if not cls.is_bag(p):
             raise FileExistsError(f"{p} exists and is not a rosbag2 bag (no metadata.yaml, not an MCAP or SQLite file); "
                                   "refusing to replace it")

@@ -168,14 +168,6 @@ def read_poses(path: Path) -> list[Optional[np.ndarray]]:
     return poses
 
 
-def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
-    """K [3, 3] if it is a pinhole camera matrix the bag's readers accept (msg_adapters' check), else ValueError."""
-    problem = pinhole_problem(K)
-    if problem is not None:
-        raise ValueError(f"{where}: not a pinhole camera matrix: it {problem}")
-    return K
-
-
 def _positive_number(value, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
         raise ValueError(f"{where} must be a positive number, got {value!r}")
@@ -190,7 +182,9 @@ def load_g2sr(folder: Path) -> Source:
     K = np.loadtxt(folder / "intrinsics.txt", dtype=np.float64).reshape(-1)
     if K.size != 9:
         raise ValueError(f"{folder / 'intrinsics.txt'}: expected a 3x3 matrix, got {K.size} numbers")
-    check_intrinsics(K.reshape(3, 3), str(folder / "intrinsics.txt"))
+    problem = pinhole_problem(K.reshape(3, 3))  # the bag's readers' own check (--intrinsics are valid by construction)
+    if problem is not None:
+        raise ValueError(f"{folder / 'intrinsics.txt'}: not a pinhole camera matrix: it {problem}")
     invalid = meta.get("depth_invalid", [0])
     invalid = invalid if isinstance(invalid, list) else [invalid]
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in invalid):
@@ -417,16 +411,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             for spec, T in zip(src.frames, poses):
                 spec.T_world_cam = T
             src.color_poses = True
-        check_intrinsics(src.K, "--intrinsics")
         specs = src.frames[:: a.stride][: a.max_frames]
         fps = a.fps if a.fps is not None else src.fps / a.stride
         if not (math.isfinite(fps) and fps > 0):
             raise ValueError(f"--fps must be a positive number, got {fps}")
         if not (math.isfinite(a.t0) and a.t0 >= 0):
             raise ValueError(f"--t0 must be a time since the epoch (>= 0), got {a.t0}")
-        if a.out.exists() and not a.overwrite:  # before the work; BagWriter refuses a non-bag itself
-            raise FileExistsError(f"{a.out} exists; pass --overwrite to replace it")
-        BagWriter.check_target(a.out, a.overwrite)
+        BagWriter.check_target(a.out, a.overwrite, "--overwrite")  # before the work (the writer checks again)
         problems: Counter = Counter()
         if src.unposed_images:
             problems["skipped: colour image without a line in poses.txt"] += src.unposed_images
