@@ -177,9 +177,3 @@ class MeshBlockDiff:
     def commit(self, digests: dict) -> None:
         self.sent = digests
 
-    def update(self, blocks: dict, full: bool = False) -> tuple[dict, list[tuple[int, int, int]]]:
-        """``changes`` and ``commit`` at once: (changed blocks, removed keys)."""
-        changed, removed, digests = self.changes(blocks, full)
-        self.commit(digests)
-        return changed, removed
-

@@ -92,19 +92,26 @@ def _block(seed: int, n: int = 30):
     return verts, tris, g.uniform(0, 1, (n, 3)).astype(np.float32)
 
 
+def _publish(diff, blocks, full=False):
+    """What the node does per publish: the changes, then commit once they went out."""
+    changed, removed, digests = diff.changes(blocks, full)
+    diff.commit(digests)
+    return changed, removed
+
+
 def test_mesh_diff_sends_only_changed_blocks_and_deletes_vanished_ones():
     diff = MeshBlockDiff()
     a, b, c = _block(0), _block(1), _block(2)
-    changed, removed = diff.update({(0, 0, 0): a, (1, 0, 0): b})
+    changed, removed = _publish(diff, {(0, 0, 0): a, (1, 0, 0): b})
     assert set(changed) == {(0, 0, 0), (1, 0, 0)} and removed == []
     # marching cubes re-emits an unchanged block with its vertices in another order: not a change
     perm = np.random.default_rng(3).permutation(len(a[0]))
     inv = np.argsort(perm)
     a_shuffled = (a[0][perm], inv[a[1]].astype(np.int32), a[2][perm])
     moved = (b[0] + np.float32(0.01), b[1], b[2])
-    changed, removed = diff.update({(0, 0, 0): a_shuffled, (1, 0, 0): moved, (2, 0, 0): c})
+    changed, removed = _publish(diff, {(0, 0, 0): a_shuffled, (1, 0, 0): moved, (2, 0, 0): c})
     assert set(changed) == {(1, 0, 0), (2, 0, 0)} and removed == []
-    changed, removed = diff.update({(2, 0, 0): c})
+    changed, removed = _publish(diff, {(2, 0, 0): c})
     assert changed == {} and sorted(removed) == [(0, 0, 0), (1, 0, 0)]
-    changed, removed = diff.update({(2, 0, 0): c}, full=True)  # a subscriber joined: everything again
+    changed, removed = _publish(diff, {(2, 0, 0): c}, full=True)  # a subscriber joined: everything again
     assert set(changed) == {(2, 0, 0)} and removed == []
