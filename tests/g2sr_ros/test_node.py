@@ -377,7 +377,9 @@ def test_main_treats_the_sigint_shutdown_race_as_a_clean_stop(monkeypatch):
 
 
 def test_bad_input_is_counted_and_the_node_survives(rig_factory, frames):
-    rig = rig_factory({"sync_timeout_s": 0.3, "pose_wait_s": 0.3})
+    # sync_timeout_s 1.0: at 0.3 an image and its camera_info published back to back timed out unpaired when
+    # the suite ran this test after the e2e one (image_unpaired 1, camera_info_unpaired 1; session 13)
+    rig = rig_factory({"sync_timeout_s": 1.0, "pose_wait_s": 0.3})
     f0, f1 = frames[0], frames[-1]
     # wrong encoding
     bad_enc = color_to_image_msg(f0.rgb, f0.stamp_ns, "cam_optical")
