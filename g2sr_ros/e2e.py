@@ -71,10 +71,11 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
     env = dict(os.environ)
     if domain_id is not None:
         env["ROS_DOMAIN_ID"] = str(domain_id)
-        os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     result = E2EResult(rate)
     ctx = Context()
-    rclpy.init(args=[], context=ctx)  # not sys.argv: '-p key:=value' there would read as a remap rule
+    # not sys.argv: '-p key:=value' there would read as a remap rule. The domain goes to this context
+    # only: the caller's environment (a test process's later nodes) stays on its own domain
+    rclpy.init(args=[], context=ctx, domain_id=domain_id)
     node_cmd = [sys.executable, "-m", "g2sr_ros.node", "--ros-args", *NODE_TOPIC_REMAPS, *sum((["-p", p] for p in params), [])]
     launched = time.monotonic()
     node_proc = subprocess.Popen(node_cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

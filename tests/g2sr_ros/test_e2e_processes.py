@@ -18,11 +18,15 @@ def small_bag(tmp_path_factory):
 def test_node_and_player_in_other_processes_deliver_every_window(small_bag):
     # input_qos_depth 50: a reliable reader's KEEP_LAST queue overwrites, silently, what the node's executor has not
     # taken yet; at depth 10 a full clean-clone run lost 3 of the 16 images once (session 13; not reproduced alone)
+    domain_before = os.environ.get("ROS_DOMAIN_ID")
     r = run_e2e(small_bag, rate=1.0, domain_id=140 + os.getpid() % 90, at_start=True,
                 params=["image_transport:=compressed", "input_qos:=reliable", "input_qos_depth:=50", "detector:=grid",
                         "keyframe_min_translation_m:=0.08",
                         "mesh_period_s:=0.5", "diagnostics_period_s:=0.5"])
     assert r.play_returncode == 0, r.play_output
+    # the node's and player's domain is theirs: this process's later nodes (tests/g2sr_ros/test_node.py) stay
+    # on their own, away from the DDS state the stopped processes leave behind
+    assert os.environ.get("ROS_DOMAIN_ID") == domain_before
     assert int(r.diagnostics["images_received"]) == 16
     assert r.windows >= 3
     assert r.splats_msgs == r.windows and r.depth_msgs == r.windows
