@@ -22,12 +22,17 @@ _RAW_LAYOUTS: dict[str, tuple[int, str, str | None]] = {
     "mono8": (1, "u1", None),
     "8UC1": (1, "u1", None),
     "mono16": (1, "u2", None),
+    "rgb16": (3, "u2", "rgb"),
+    "bgr16": (3, "u2", "bgr"),
+    "rgba16": (4, "u2", "rgb"),
+    "bgra16": (4, "u2", "bgr"),
     "16UC1": (1, "u2", None),
     "8UC3": (3, "u1", "bgr"),  # OpenCV's (and cv_bridge's) default order for untyped 3-channel images
     "8UC4": (4, "u1", "bgr"),
     "32FC1": (1, "f4", None),
 }
-_COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "8UC1", "mono16", "8UC3", "8UC4")
+# 16-bit colour keeps its high byte, as mono16 (and as compressed 16-bit PNGs) do
+_COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "8UC1", "mono16", "8UC3", "8UC4", "rgb16", "bgr16", "rgba16", "bgra16")
 _DEPTH_ENCODINGS = ("16UC1", "mono16", "32FC1")
 _MM = 1e-3
 

@@ -32,6 +32,18 @@ def test_colour_encodings(encoding):
     assert np.array_equal(decode_color(raw(encoding, np.ascontiguousarray(order))), RGB)
 
 
+@pytest.mark.parametrize("encoding", ["rgb16", "bgr16", "rgba16", "bgra16"])
+@pytest.mark.parametrize("bigendian", [False, True])
+def test_16_bit_colour_encodings_keep_the_high_byte(encoding, bigendian):
+    order = RGB if encoding.startswith("rgb") else RGB[:, :, ::-1]
+    if encoding.endswith("a16"):
+        order = np.concatenate([order, np.full((6, 7, 1), 77, np.uint8)], axis=2)
+    wide = order.astype(np.uint16) * 256 + 255  # the low byte must not leak into the result
+    msg = raw(encoding, np.ascontiguousarray(wide.astype(">u2" if bigendian else "<u2")), step=7 * wide.shape[2] * 2 + 6,
+              bigendian=bigendian)
+    assert np.array_equal(decode_color(msg), RGB)
+
+
 def test_mono_encodings():
     g = RGB[:, :, 0].copy()
     assert np.array_equal(decode_color(raw("mono8", g)), np.repeat(g[:, :, None], 3, 2))
