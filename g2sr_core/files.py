@@ -1,10 +1,14 @@
 """Writing result files so that an existing good file is only ever replaced by a complete new one."""
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 from pathlib import Path
 from typing import Callable
+
+import numpy as np
 
 
 def _default_mode() -> int:
@@ -48,3 +52,22 @@ def check_result_file(path, what: str) -> Path:
 
 def write_text_atomically(path, text: str) -> Path:
     return replace_atomically(path, lambda tmp: tmp.write_text(text))
+
+
+def json_text(obj) -> str:
+    """Strict JSON (RFC 8259) of obj, indented: NaN and infinities, which it cannot hold, become null
+    (Python's json writes bare NaN, which jq and JavaScript refuse); numpy scalars become numbers."""
+    def clean(x):
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        if isinstance(x, (float, np.floating)):
+            return float(x) if math.isfinite(x) else None
+        if isinstance(x, np.integer):
+            return int(x)
+        if hasattr(x, "item") and getattr(x, "ndim", None) == 0:  # a 0-d numpy array or torch tensor
+            return clean(x.item())
+        return x
+
+    return json.dumps(clean(obj), indent=2, allow_nan=False) + "\n"

@@ -153,7 +153,8 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
     return result
 
 
-def print_result(r: E2EResult, out=sys.stdout) -> None:
+def print_result(r: E2EResult, out=None) -> None:
+    out = sys.stdout if out is None else out  # at call time: a redirected stdout is the one to use
     d = r.diagnostics
     gaps = np.array(r.receive_gaps_s) if r.receive_gaps_s else np.array([np.nan])
     rows = [

@@ -9,7 +9,6 @@ between, and writes metrics.json, splats.ply, mesh.ply and an MCAP bag of the ou
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -25,7 +24,7 @@ from tqdm import tqdm
 
 from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
-from g2sr_core.files import write_text_atomically
+from g2sr_core.files import json_text, write_text_atomically
 from g2sr_core.image import resize_and_crop
 from g2sr_core.metrics import DepthMetrics, depth_metrics, mean_metrics
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
@@ -108,7 +107,15 @@ class FrameLoader:
     def __init__(self, opts: ReplayOptions):
         self.opts = opts
         self.drops: Counter[str] = Counter()
+        self.drop_reasons: dict[str, str] = {}  # drop category -> the first message's error (what to fix)
         self.read_error: str | None = None  # why the bag could not be read to its end, if it could not
+        self.images_read = 0
+        self.has_gt = False
+
+    def _drop(self, category: str, err: Exception | None = None) -> None:
+        self.drops[category] += 1
+        if err is not None:
+            self.drop_reasons.setdefault(category, str(err) or type(err).__name__)
 
     def _check_topics(self, topics: dict[str, str]) -> bool:
         """ValueError naming a missing topic or one of the wrong type (with what the bag has); -> GT depth present."""
@@ -127,7 +134,7 @@ class FrameLoader:
     def load(self) -> list[Frame]:
         o = self.opts
         with BagReader(o.bag) as bag:
-            has_gt = self._check_topics(bag.topics())
+            has_gt = self.has_gt = self._check_topics(bag.topics())
             wanted = [o.image_topic, o.camera_info_topic, o.pose_topic] + ([o.gt_depth_topic] if has_gt else [])
             # the whole bag is buffered (a pose with a wild stamp clears nothing); max_gap_s is how far apart
             # bracketing poses may be
@@ -143,15 +150,15 @@ class FrameLoader:
                     if topic == o.pose_topic:
                         status = poses.add(stamp, pose_to_matrix(msg))
                         if status != "ok":
-                            self.drops[f"pose_{status}"] += 1
+                            self._drop(f"pose_{status}")
                     elif topic == o.camera_info_topic:
                         infos.append((stamp, *intrinsics_from_camera_info(msg)))
                     elif topic == o.image_topic:
                         images.append((stamp, msg))
                     else:
                         depths[stamp] = msg
-                except (MessageDecodeError, AttributeError, ValueError):
-                    self.drops[f"bad_{topic.strip('/').replace('/', '_')}"] += 1
+                except (MessageDecodeError, AttributeError, ValueError) as err:
+                    self._drop(f"bad_{topic.strip('/').replace('/', '_')}", err)
             self.drops["bag_decode_errors"] += bag.decode_errors
             if bag.read_error is not None:  # a damaged chunk: the rest of the bag could not be read
                 self.drops["bag_unread_messages"] += max(0, bag.message_count(wanted) - read - bag.decode_errors)
@@ -161,20 +168,26 @@ class FrameLoader:
         info_stamps = np.array([s for s, *_ in infos])
         depth_stamps = np.array(sorted(depths)) if depths else np.zeros(0, dtype=np.int64)
         frames = []
+        self.images_read = len(images)
+        previous = None
         for stamp, msg in sorted(images, key=lambda x: x[0]):
+            if stamp == previous:  # a message recorded twice, or a stuck clock: one pose for both, so one frame
+                self._drop("image_duplicate_stamp")
+                continue
+            previous = stamp
             found = poses.lookup(stamp)
             if found.status != "ok":
-                self.drops[f"no_pose_{found.status}"] += 1
+                self._drop(f"no_pose_{found.status}")
                 continue
             T = found.T_world_cam
             _, K, w, h = infos[int(np.abs(info_stamps - stamp).argmin())]
             try:
                 rgb = decode_color(msg)
-            except MessageDecodeError:
-                self.drops["bad_image"] += 1
+            except MessageDecodeError as err:
+                self._drop("bad_image", err)
                 continue
             if rgb.shape[:2] != (h, w):
-                self.drops["image_size_mismatch"] += 1
+                self._drop("image_size_mismatch", ValueError(f"image {rgb.shape[1]}x{rgb.shape[0]}, camera_info {w}x{h}"))
                 continue
             cam = Camera.from_arrays(K, T, w, h)
             gt = None
@@ -183,10 +196,10 @@ class FrameLoader:
                 if abs(int(depth_stamps[j]) - stamp) <= o.depth_tolerance_s * 1e9:
                     try:
                         gt = decode_depth(depths[int(depth_stamps[j])])
-                    except MessageDecodeError:
-                        self.drops["bad_gt_depth"] += 1
+                    except MessageDecodeError as err:
+                        self._drop("bad_gt_depth", err)
                     if gt is not None and gt.shape != (h, w):  # not registered to the colour image: cannot score
-                        self.drops["gt_depth_size_mismatch"] += 1
+                        self._drop("gt_depth_size_mismatch", ValueError(f"depth {gt.shape[1]}x{gt.shape[0]}, image {w}x{h}"))
                         gt = None
             if o.width and o.height:
                 gt = None if gt is None else resize_and_crop(gt, cam, o.width, o.height, interpolation=cv2.INTER_NEAREST)[0]
@@ -211,6 +224,7 @@ class Replay:
         self.stage_ms: dict[str, list[float]] = {}
         self.peak_mb: list[float] = []
         self.splat_counts: list[int] = []
+        self.empty_windows = 0  # reconstructed, but no surfel (zero baseline, uniform views, nothing tracked)
         self.map_parts: list[Surfels] = []
         self.failures: Counter[str] = Counter()
 
@@ -244,6 +258,7 @@ class Replay:
         for k, v in timings.items():
             self.stage_ms.setdefault(k, []).append(v)
         self.splat_counts.append(len(result))
+        self.empty_windows += len(result) == 0
         t0 = time.perf_counter()
         for ti in win.targets:
             tgt = frames[ti]
@@ -266,6 +281,7 @@ class Replay:
             "frames": frames_loaded,
             "windows": len(total),
             "windows_planned": windows_planned,
+            "windows_empty": self.empty_windows,
             "windows_scored": len(self.metrics),
             **m,
             "rps": 1e3 / median(total) if total else math.nan,
@@ -276,10 +292,12 @@ class Replay:
         }
 
 
-def print_table(summary: dict, out=sys.stdout) -> None:
+def print_table(summary: dict, out=None) -> None:
+    out = sys.stdout if out is None else out  # at call time: a redirected stdout is the one to use
     rows = [
         ("method", summary["method"]),
-        ("windows (scored targets)", f"{summary['windows']} ({summary['windows_scored']})"),
+        ("windows (scored targets)", f"{summary['windows']} ({summary['windows_scored']})"
+         + (f", {summary['windows_empty']} with no surfel" if summary.get("windows_empty") else "")),
         ("AbsDiff [m]", f"{summary['abs_diff_m']:.4f}"),
         ("AbsRel [%]", f"{100 * summary['abs_rel']:.2f}"),
         ("delta<1.25 [%]", f"{100 * summary['delta_125']:.2f}"),
@@ -290,6 +308,7 @@ def print_table(summary: dict, out=sys.stdout) -> None:
         ("per stage [ms]", ", ".join(f"{k} {v:.1f}" for k, v in summary["per_stage_ms"].items())),
         ("dropped", ", ".join(f"{k} {v}" for k, v in summary["dropped"].items() if v) or "none"),
     ]
+    rows += [(f"  first {k}", v) for k, v in summary.get("drop_reasons", {}).items()]
     width = max(len(k) for k, _ in rows)
     print("-" * 64, file=out)
     for k, v in rows:
@@ -305,11 +324,30 @@ def _check_out(opts: ReplayOptions) -> None:
     out, bag_path = opts.out, opts.out / "output"
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
+    source = opts.bag.resolve()
+    for name in (*OUTPUT_FILES, "metrics.json"):
+        target = (out / name).resolve()
+        if target == source or target in source.parents:  # e.g. a recording made with `ros2 bag record -o output`
+            raise ValueError(f"--out {out}: writing {out / name} would replace the input bag {opts.bag}; choose another --out")
     if opts.write_bag:
         try:
             BagWriter.check_target(bag_path, overwrite=True)
         except FileExistsError:
             raise ValueError(f"{bag_path} exists and is not a rosbag2 bag: not replacing it (move it, or pass --no-output-bag)") from None
+
+
+def _check_frames(opts: ReplayOptions, loader: FrameLoader, frames: list[Frame]) -> None:
+    """After loading, before any work: ValueError when no frame is usable or a stamp cannot be written."""
+    if not frames:
+        dropped = ", ".join(f"{k} {v}" for k, v in loader.drops.items() if v) or "none"
+        reasons = "".join(f"\n  {k}: {v}" for k, v in loader.drop_reasons.items())
+        raise ValueError(f"no usable image: {loader.images_read} on {opts.image_topic}, dropped: {dropped}{reasons}")
+    first = frames[0].stamp_ns  # frames are sorted by stamp
+    if opts.write_bag and first < 0:
+        raise ValueError(f"image stamps before 1970 (the first: {first} ns) cannot be an output bag's log times; "
+                         "pass --no-output-bag, or fix the camera driver's clock")
+    if not loader.has_gt:
+        print(f"g2sr-replay: {opts.gt_depth_topic} is not in the bag: no depth is scored (--gt-depth-topic)", file=sys.stderr)
 
 
 def run_replay(opts: ReplayOptions) -> dict:
@@ -320,6 +358,7 @@ def run_replay(opts: ReplayOptions) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     loader = FrameLoader(opts)
     frames = loader.load()
+    _check_frames(opts, loader, frames)
     if opts.context_gap is not None:
         windows = plan_windows(len(frames), opts.views, opts.context_gap, opts.window_stride)
     else:
@@ -328,6 +367,10 @@ def run_replay(opts: ReplayOptions) -> dict:
         windows = windows[:: opts.window_stride]
     if opts.max_windows is not None:
         windows = windows[: opts.max_windows]
+    if not windows and opts.max_windows != 0:
+        how = (f"--context-gap {opts.context_gap} needs {(opts.views - 1) * opts.context_gap + 1} frames" if opts.context_gap
+               else "the keyframe policy found too few keyframes (pass --context-gap N to choose frames by index)")
+        raise ValueError(f"{len(frames)} usable frames make no {opts.views}-view window: {how}")
     map_every = opts.map_every or opts.context_gap or 1
     replay = Replay(opts)
     if replay.reconstructor is not None and replay.reconstructor.compiles_kernels:  # before the progress bar, saying so
@@ -374,6 +417,8 @@ def run_replay(opts: ReplayOptions) -> dict:
         summary = replay.summary(len(frames), len(windows), loader.drops)
         if loader.read_error is not None:
             summary["bag_read_error"] = loader.read_error
+        if loader.drop_reasons:
+            summary["drop_reasons"] = loader.drop_reasons
         errors, written = [], []
 
         def attempt(name: str, write) -> None:
@@ -409,7 +454,7 @@ def run_replay(opts: ReplayOptions) -> dict:
             tqdm.write(f"{', '.join(stale)} in {out} are from an earlier run (this run wrote none)")
         if errors:
             summary["output_errors"] = errors
-        write_text_atomically(out / "metrics.json", json.dumps(summary, indent=2, default=float) + "\n")
+        write_text_atomically(out / "metrics.json", json_text(summary))
     return summary
 
 
@@ -425,8 +470,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--context-gap", type=at_least(2), default=None, help="frames between context views (default: keyframe policy)")
     p.add_argument("--window-stride", type=at_least(1), default=1,
                    help="first frames of consecutive windows differ by this (keyframe policy: every N-th window)")
-    p.add_argument("--width", type=int, default=None)
-    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--width", type=at_least(1), default=None)
+    p.add_argument("--height", type=at_least(1), default=None)
     p.add_argument("--device", default="cpu", help="cpu | cuda")
     p.add_argument("--max-windows", type=at_least(0), default=None)
     p.add_argument("--method", choices=("g2sr", "dense"), default="g2sr", help="dense: per-pixel DIS-flow triangulation baseline")

@@ -25,3 +25,17 @@ def test_written_files_get_the_usual_permissions(tmp_path):
     finally:
         os.umask(mask)
     assert path.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0o600: other users may read a saved map
+
+
+def test_json_text_is_strict_json():
+    import json
+    import math
+
+    import numpy as np
+    import torch
+
+    from g2sr_core.files import json_text
+
+    text = json_text({"a": math.nan, "b": [np.float32(1.5), -math.inf], "c": np.int64(3), "d": torch.tensor(2.0), "e": "x"})
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard {c}")) == {
+        "a": None, "b": [1.5, None], "c": 3, "d": 2.0, "e": "x"}

@@ -243,10 +243,104 @@ def test_window_stride_thins_keyframe_windows_too_and_counts_are_checked(bag, tm
     monkeypatch.undo()
     assert every["windows_planned"] >= 2 and thinned["windows_planned"] == (every["windows_planned"] + 1) // 2
     for flag, value in (("--window-stride", "0"), ("--window-stride", "-3"), ("--max-windows", "-1"), ("--context-gap", "1"),
-                        ("--map-every", "0")):
+                        ("--map-every", "0"), ("--width", "0")):
         with pytest.raises(SystemExit) as exit_info:
             main([str(bag), "--out", str(tmp_path / "c"), flag, value])
         assert exit_info.value.code == 2 and "expected an integer >=" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
     with pytest.raises(ValueError, match="window_stride must be >= 1"):
         run_replay(grid_opts(bag, tmp_path / "d", window_stride=0))
+
+
+def test_a_recording_at_out_output_is_refused_not_replaced(bag, tmp_path, capsys):
+    """`ros2 bag record -o output`, then `g2sr-replay output --out .`: the results bag would go where the input is."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(bag, out / "output")
+    before = sorted(p.name for p in (out / "output").iterdir())
+    for argv in ([str(out / "output"), "--out", str(out)], [str(next((out / "output").glob("*.mcap"))), "--out", str(out)]):
+        assert main([*argv, "--quiet", "--detector", "grid", "--context-gap", "4"]) == 1
+        assert "would replace the input bag" in capsys.readouterr().err
+    assert sorted(p.name for p in (out / "output").iterdir()) == before and not (out / "metrics.json").exists()
+    with BagReader(out / "output") as r:
+        assert "/camera/color/image_raw" in r.topics()
+
+
+def _rewritten(bag, path, change):
+    """A copy of bag whose messages pass through change(topic, msgtype, t, raw) -> [(topic, msgtype, raw, t), ...]."""
+    with BagReader(bag) as r, BagWriter(path) as w:
+        for topic, msgtype, t, raw in r.raw_messages():
+            for item in change(topic, msgtype, t, raw):
+                w.write_raw(*item)
+    return path
+
+
+def test_no_usable_image_is_an_error_that_says_why(sequence, tmp_path, capsys):
+    path = tmp_path / "yuv"
+    with BagWriter(path) as w:
+        for f in sequence:
+            from msg_adapters.pose import matrix_to_pose_stamped
+
+            msg = color_to_image_msg(f.rgb, f.stamp_ns, "cam")
+            msg.encoding = "yuv422"  # a valid ROS encoding that this decoder does not take
+            w.write("/camera/color/image_raw", msg, f.stamp_ns)
+            w.write("/camera/color/camera_info", camera_info_msg(f.K, W, H, f.stamp_ns, "cam"), f.stamp_ns)
+            w.write("/camera/pose", matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"), f.stamp_ns)
+    assert main([str(path), "--out", str(tmp_path / "out"), "--quiet", "--detector", "grid"]) == 1
+    err = capsys.readouterr().err
+    assert f"no usable image: {len(sequence)} on /camera/color/image_raw, dropped: bad_image {len(sequence)}" in err
+    assert "bad_image: Image.encoding 'yuv422' not supported" in err
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_too_few_frames_for_a_window_is_an_error_but_max_windows_0_is_a_choice(bag, tmp_path, capsys):
+    assert main([str(bag), "--out", str(tmp_path / "a"), "--quiet", "--detector", "grid", "--context-gap", "9"]) == 1
+    assert "9 usable frames make no 2-view window: --context-gap 9 needs 10 frames" in capsys.readouterr().err
+    assert run_replay(grid_opts(bag, tmp_path / "b", max_windows=0, write_bag=False))["windows"] == 0
+
+
+def test_stamps_before_1970_cannot_be_written_to_the_output_bag(bag, tmp_path, capsys):
+    from msg_adapters.time import stamp_to_ns
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    shift = 100 * 10**9  # the synthetic stamps are under 1 s: now they lie about 100 s before 1970
+
+    def back(topic, msgtype, t, raw):
+        msg = store.deserialize_cdr(raw, msgtype)
+        ns = stamp_to_ns(msg.header.stamp) - shift
+        msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 10**9, ns % 10**9
+        yield topic, msgtype, store.serialize_cdr(msg, msgtype), t
+
+    path = _rewritten(bag, tmp_path / "negative", back)
+    assert main([str(path), "--out", str(tmp_path / "a"), "--quiet", "--detector", "grid", "--context-gap", "4"]) == 1
+    assert "image stamps before 1970" in capsys.readouterr().err and not (tmp_path / "a").joinpath("metrics.json").exists()
+    summary = run_replay(grid_opts(path, tmp_path / "b", write_bag=False))  # without an output bag they do no harm
+    assert summary["windows"] == 5 and summary["abs_rel"] < 0.05
+
+
+def test_messages_recorded_twice_count_once(bag, tmp_path):
+    twice = _rewritten(bag, tmp_path / "twice", lambda topic, msgtype, t, raw: [(topic, msgtype, raw, t)] * 2)
+    clean = run_replay(grid_opts(bag, tmp_path / "a", write_bag=False))
+    summary = run_replay(grid_opts(twice, tmp_path / "b", write_bag=False))
+    assert summary["frames"] == clean["frames"] and summary["dropped"]["image_duplicate_stamp"] == clean["frames"]
+    assert summary["windows"] == clean["windows"] and summary["abs_rel"] == pytest.approx(clean["abs_rel"], rel=1e-6)
+
+
+def test_windows_without_a_surfel_are_counted_and_metrics_json_is_strict(sequence, tmp_path, capsys):
+    still = tmp_path / "still"  # a camera that does not move: zero baseline, nothing can triangulate
+    write_frames_to_bag([BagFrame(f.rgb, f.depth, f.K, sequence[0].T_world_cam, f.stamp_ns) for f in sequence], still)
+    out = tmp_path / "out"
+    assert main([str(still), "--out", str(out), "--quiet", "--detector", "grid", "--context-gap", "4", "--no-output-bag"]) == 0
+    assert "5 (5), 5 with no surfel" in capsys.readouterr().out
+    text = (out / "metrics.json").read_text()
+    assert "NaN" not in text
+    metrics = json.loads(text)
+    assert metrics["windows_empty"] == 5 and metrics["abs_rel"] is None and metrics["coverage"] == 0.0
+
+
+def test_a_missing_ground_truth_topic_is_said(bag, tmp_path, capsys):
+    summary = run_replay(grid_opts(bag, tmp_path / "a", write_bag=False, gt_depth_topic="/camera/depth/imag_raw"))
+    assert summary["windows"] == 5 and summary["windows_scored"] == 0
+    assert "/camera/depth/imag_raw is not in the bag: no depth is scored" in capsys.readouterr().err
