@@ -88,6 +88,8 @@ def play_bag(
         available = reader.topics()
         if topics is not None and (missing := sorted(set(topics) - set(available))):
             log.warning("topics not in %s: %s", bag, ", ".join(missing))
+        if missing := sorted(set(remap) - set(available)):  # a typo: the topic would go out under its own name
+            log.warning("remapped topics not in %s: %s", bag, ", ".join(missing))
         for topic, msgtype in available.items():
             if topics is not None and topic not in topics:
                 continue

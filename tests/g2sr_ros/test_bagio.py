@@ -334,7 +334,9 @@ def test_play_waits_for_a_subscriber_before_the_first_message(tmp_path, caplog):
         rclpy.shutdown(context=ctx)
 
 
-def test_play_loops_until_stopped(tmp_path):
+def test_play_loops_until_stopped(tmp_path, caplog):
+    import logging
+
     import rclpy
     from rclpy.context import Context
 
@@ -346,8 +348,10 @@ def test_play_loops_until_stopped(tmp_path):
     node = rclpy.create_node("play_loop_test", context=ctx)
     published = Counter()
     try:
-        play_bag(node, tmp_path / "bag", rate=50.0, loop=True, topics=["/camera/pose"], qos="sensor",
-                 should_stop=lambda: published["/camera/pose"] >= 5, published=published)
+        with caplog.at_level(logging.WARNING, logger="g2sr-play"):
+            play_bag(node, tmp_path / "bag", rate=50.0, loop=True, topics=["/camera/pose"], qos="sensor",
+                     remap={"/camera/poses": "/pose"}, should_stop=lambda: published["/camera/pose"] >= 5, published=published)
+        assert "remapped topics not in" in caplog.text and "/camera/poses" in caplog.text  # a typo'd FROM is said
         with pytest.raises(ValueError, match="rate"):
             play_bag(node, tmp_path / "bag", rate=0.0)
     finally:
