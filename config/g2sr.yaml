@@ -15,7 +15,7 @@ g2sr:
     # Example, body frame x-forward/z-up with the camera looking forward: [0, 0, 0, -0.5, 0.5, -0.5, 0.5]
     T_pose_camera: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     input_qos: sensor_data        # [restart] sensor_data (best effort) | reliable | system_default
-    input_qos_depth: 10           # [restart] subscription history depth; raise it on a loaded machine: a full queue
+    input_qos_depth: 10           # [restart] subscription history depth (1..10000); raise it on a loaded machine: a full queue
                                   #   overwrites frames the node has not taken yet, and DDS reports no loss
     world_frame: map              # [restart] frame of ~/splats, ~/map_splats, ~/mesh (REP 105); poses must be in it (others dropped, counted)
 
@@ -41,7 +41,7 @@ g2sr:
     detector: learned             # learned (shipped weights) | grid (no weights, classical baseline)
     weights_path: ""              # detector weights; "" = the weights shipped in the package
     block_size: 8                 # detector block size s (pixels, 2..64): one set of splats per s x s block
-    splats_per_block: 4           # detector splats per block T
+    splats_per_block: 4           # detector splats per block T (1..s², a splat per pixel at most)
     flow_preset: medium           # OpenCV DIS optical-flow preset: ultrafast | fast | medium
     flow_finest_scale: -1         # DIS finest pyramid level: -1 = the preset's (medium: 1 = half resolution); 0 = full resolution, more accurate, ~3x the flow time
     fb_threshold_px: 3.0          # forward-backward flow check: tracks returning farther than this are rejected

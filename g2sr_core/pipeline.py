@@ -58,9 +58,9 @@ class ReconstructorConfig:
     def validate(self) -> None:
         if self.detector not in ("learned", "grid"):
             raise ValueError(f"detector must be 'learned' or 'grid', got {self.detector!r}")
-        if not 2 <= self.block_size <= MAX_BLOCK_SIZE or self.splats_per_block < 1:
-            raise ValueError(f"block_size must be 2..{MAX_BLOCK_SIZE} and splats_per_block >= 1, "
-                             f"got {self.block_size}, {self.splats_per_block}")
+        if not 2 <= self.block_size <= MAX_BLOCK_SIZE or not 1 <= self.splats_per_block <= self.block_size ** 2:
+            raise ValueError(f"block_size must be 2..{MAX_BLOCK_SIZE} and splats_per_block 1..block_size² (a splat per "
+                             f"pixel at most), got {self.block_size}, {self.splats_per_block}")
         if self.three_view_mode not in THREE_VIEW_MODES:
             raise ValueError(f"three_view_mode must be one of {THREE_VIEW_MODES}, got {self.three_view_mode!r}")
         if self.fb_threshold_px <= 0:

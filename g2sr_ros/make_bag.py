@@ -276,10 +276,9 @@ def color_pose(src: Source, T: np.ndarray) -> np.ndarray:
 
 
 def _check_principal_point(K: np.ndarray, size: tuple[int, int]) -> tuple[int, int]:
-    cx, cy = K[0, 2], K[1, 2]
-    if not (0 <= cx <= size[0] and 0 <= cy <= size[1]):
-        raise ValueError(f"the principal point ({cx:g}, {cy:g}) lies outside the {size[0]}x{size[1]} colour images: "
-                         "the intrinsics are for another image size")
+    problem = pinhole_problem(K, *size)  # what the bag's readers will check
+    if problem is not None:
+        raise ValueError(f"the colour intrinsics {problem}")
     return size
 
 

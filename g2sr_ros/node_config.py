@@ -28,6 +28,8 @@ MAP_DROP_POLICIES = ("oldest", "farthest")
 MAX_DURATION_S = 3.2e7
 
 # Parameters that shape subscriptions, threads or devices: changing them needs a restart.
+# Messages a subscription may hold: 10,000 VGA images are 9 GB already
+MAX_INPUT_QOS_DEPTH = 10_000
 READ_ONLY = frozenset({"image_transport", "pose_type", "input_qos", "input_qos_depth", "queue_size", "device", "world_frame"})
 
 
@@ -127,6 +129,10 @@ class NodeConfig:
             e.append(f"flow_finest_scale must be -1 (the preset's) or >= 0, got {self.flow_finest_scale}")
         if self.block_size > MAX_BLOCK_SIZE:  # accepted before, then every window failed
             e.append(f"block_size must be <= {MAX_BLOCK_SIZE} px, got {self.block_size}")
+        if self.splats_per_block > self.block_size ** 2:  # 10,000 made a million splats and 4 GB from a 128x96 window
+            e.append(f"splats_per_block must be <= block_size² = {self.block_size ** 2} (a splat per pixel), got {self.splats_per_block}")
+        if self.input_qos_depth > MAX_INPUT_QOS_DEPTH:  # 2^31 failed inside rclpy with a TypeError at start
+            e.append(f"input_qos_depth must be <= {MAX_INPUT_QOS_DEPTH}, got {self.input_qos_depth}")
         if math.isfinite(self.mesh_block_size_m) and self.mesh_block_size_m < self.tsdf_voxel_size_m:
             # a block smaller than a voxel holds a triangle or none: one marker per triangle
             e.append(f"mesh_block_size_m ({self.mesh_block_size_m}) must be >= tsdf_voxel_size_m ({self.tsdf_voxel_size_m})")

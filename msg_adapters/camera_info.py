@@ -21,9 +21,11 @@ def _field(msg, *names):
     raise MessageDecodeError(f"CameraInfo: no field {'/'.join(names)}")
 
 
-def pinhole_problem(K: np.ndarray) -> str | None:
+def pinhole_problem(K: np.ndarray, width: int | None = None, height: int | None = None) -> str | None:
     """What makes K [3, 3] no pinhole camera matrix (finite, fx and fy > 0, zero below the diagonal,
-    K[2, 2] = 1), or None. One check for what is read (CameraInfo) and what is written (g2sr-make-bag)."""
+    K[2, 2] = 1) or, given the image size, none of that image (the principal point outside it: the
+    intrinsics of another resolution, e.g. a binned driver's), or None. One check for what is read
+    (CameraInfo) and what is written (g2sr-make-bag)."""
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         return f"is not a 3x3 matrix (shape {K.shape})"
@@ -35,6 +37,9 @@ def pinhole_problem(K: np.ndarray) -> str | None:
         return f"has non-positive focal lengths fx={K[0, 0]}, fy={K[1, 1]}"
     if abs(K[2, 2] - 1.0) > 1e-6 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
         return f"is not an upper-triangular pinhole matrix with k[8] = 1: {K.reshape(-1).tolist()}"
+    if width is not None and height is not None and not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height):
+        return (f"puts the principal point ({K[0, 2]:g}, {K[1, 2]:g}) outside the {width}x{height} image: "
+                "the intrinsics are for another image size")
     return None
 
 
@@ -54,7 +59,7 @@ def intrinsics_from_camera_info(msg) -> tuple[np.ndarray, int, int]:
         if k.size != 9:
             raise MessageDecodeError(f"CameraInfo.k has {k.size} values, expected 9")
         K, name = k.reshape(3, 3), "CameraInfo.k"
-    problem = pinhole_problem(K)
+    problem = pinhole_problem(K, width, height)
     if problem is not None:
         raise MessageDecodeError(f"{name} {problem}")
     return K.copy(), width, height

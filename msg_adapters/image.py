@@ -181,7 +181,7 @@ def color_to_image_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str, encoding: 
     h, w = rgb.shape[:2]
     return Image(
         header=_header(stamp_ns, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
-        step=out.strides[0], data=out.tobytes(),
+        step=out[0].nbytes, data=out.tobytes(),  # not strides[0]: a one-row view is "contiguous" at any stride
     )
 
 
@@ -221,5 +221,5 @@ def depth_to_image_msg(depth_m: np.ndarray, stamp_ns: int, frame_id: str, encodi
     h, w = depth_m.shape
     return Image(
         header=_header(stamp_ns, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
-        step=out.strides[0], data=out.tobytes(),
+        step=out[0].nbytes, data=out.tobytes(),
     )

@@ -175,6 +175,7 @@ def test_a_window_where_nothing_tracks_gives_no_surfels_and_no_error(frames, rec
         ({"border_margin_px": -1.0}, "border_margin_px"),
         ({"block_size": 1}, "block_size"),
         ({"block_size": 100000}, "block_size must be 2..64"),
+        ({"block_size": 8, "splats_per_block": 65}, "splats_per_block 1..block_size"),
         ({"flow_finest_scale": -1}, "flow_finest_scale"),
     ],
 )

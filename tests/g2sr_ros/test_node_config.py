@@ -54,6 +54,8 @@ def test_from_mapping_coerces_ints_for_doubles_but_not_strings():
         ({"border_margin_px": -1.0}, "border_margin_px must be >= 0"),
         ({"flow_finest_scale": -2}, "flow_finest_scale must be -1"),
         ({"block_size": 100000}, "block_size must be <= 64"),
+        ({"splats_per_block": 10000}, "splats_per_block must be <= block_size² = 64"),
+        ({"input_qos_depth": 2**31}, "input_qos_depth must be <= 10000"),
         ({"mesh_block_size_m": 1e-9}, "mesh_block_size_m .* must be >= tsdf_voxel_size_m"),
         ({"pose_history_s": 1e300}, "pose_history_s must be <= "),
         ({"output_dir": "~no_such_user_g2sr/maps"}, "output_dir"),

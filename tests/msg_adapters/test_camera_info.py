@@ -22,7 +22,7 @@ def test_distortion_is_accepted_and_ros1_spelling_works():
     msg = camera_info_msg(K, 640, 480, 0, "cam")
     msg.d = [0.1, -0.2, 0.0, 0.0, 0.01]
     np.testing.assert_array_equal(intrinsics_from_camera_info(msg)[0], K)
-    ros1 = SimpleNamespace(width=4, height=3, K=list(K.reshape(-1)))
+    ros1 = SimpleNamespace(width=640, height=480, K=list(K.reshape(-1)))
     np.testing.assert_array_equal(intrinsics_from_camera_info(ros1)[0], K)
 
 
@@ -35,6 +35,9 @@ def test_distortion_is_accepted_and_ros1_spelling_works():
         (K.reshape(-1), (0, 480), "empty"),
         (K.reshape(-1)[:6], (640, 480), "expected 9"),
         (np.r_[K.reshape(-1)[:8], 2.0], (640, 480), "k\\[8\\] = 1"),
+        # a K for another resolution (a binned or rescaled driver): the principal point lies outside the image
+        (K.reshape(-1), (160, 120), "principal point \\(319.5, 239.5\\) outside the 160x120 image"),
+        (np.r_[K.reshape(-1)[:2], -3.0, K.reshape(-1)[3:]], (640, 480), "principal point"),
     ],
 )
 def test_bad_camera_info(k, size, match):

@@ -133,3 +133,16 @@ def test_compressed_depth_formats():
     ok, png16 = cv2.imencode(".png", mm)
     plain = decode_depth(SimpleNamespace(format="png", data=png16.tobytes()))
     np.testing.assert_array_equal(plain, expect)
+
+
+def test_one_row_views_get_the_step_of_their_own_row():
+    """numpy calls a one-row slice contiguous whatever its row stride, so strides[0] was the parent's row."""
+    rgb = RNG.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    depth = RNG.uniform(0.5, 4.0, (64, 64)).astype(np.float32)  # 32FC1 then takes the view as it is
+    for view in (rgb[:1, :10], rgb[:1, :1]):
+        msg = color_to_image_msg(view, 0, "cam")
+        assert msg.step == view.shape[1] * 3 and np.array_equal(decode_color(msg), view)
+    for encoding in ("32FC1", "16UC1"):
+        msg = depth_to_image_msg(depth[:1, :5], 0, "cam", encoding)
+        assert msg.step == 5 * (4 if encoding == "32FC1" else 2)
+        np.testing.assert_allclose(decode_depth(msg), depth[:1, :5], atol=1e-3)
