@@ -17,11 +17,16 @@ from g2sr_core.types import Camera
 _INT_FULL_SCALE = {torch.uint8: 255.0, torch.uint16: 65535.0}
 
 
+# Float images above this are not [0, 1] images with some overshoot (clamped) but another range
+FLOAT_IMAGE_MAX = 2.0
+
+
 def to_rgb_float(image: np.ndarray | Tensor, device=None) -> Tensor:
     """Camera image -> [3, H, W] float32 RGB in [0, 1] on ``device`` (default: the input's device).
 
     Accepts channel-last HxW (grey), HxWx1, HxWx3 (RGB) and HxWx4 (RGBA, alpha dropped) arrays or
-    tensors of dtype uint8, uint16 or float (floats are taken as [0, 1] and clamped). A tensor that is
+    tensors of dtype uint8, uint16 or float (floats are taken as [0, 1] and clamped; one above
+    FLOAT_IMAGE_MAX is refused as another range). A tensor that is
     already channel-first [1|3, H, W] is accepted too. Non-finite values, other dtypes, other ranks
     or channel counts raise ValueError.
     """
@@ -69,6 +74,10 @@ def to_rgb_float(image: np.ndarray | Tensor, device=None) -> Tensor:
     if full is None:
         if not torch.isfinite(t).all():
             raise ValueError("to_rgb_float: image contains NaN or inf")
+        top = float(t.max())
+        if top > FLOAT_IMAGE_MAX:  # clamped, a 0..255 float image was white: 430 surfels at 33 % AbsRel, silently
+            raise ValueError(f"to_rgb_float: a float image must be in [0, 1], this one reaches {top:g} "
+                             "(0..255 values? pass it as uint8 or divide by 255)")
         t = t.clamp(0.0, 1.0)
     else:
         t = t.div_(full)  # an integer image: the float conversion was a copy, so in place is safe
@@ -99,6 +108,9 @@ def fit_to_multiple(image: Tensor, cam: Camera, multiple: int) -> tuple[Tensor, 
     return image[:, top : top + H2, left : left + W2], cam.cropped(left, top, W2, H2)
 
 
+RESIZABLE_DTYPES = tuple(np.dtype(d) for d in (np.uint8, np.uint16, np.float32, np.float64))
+
+
 def resize_and_crop(
     image: np.ndarray, cam: Camera, width: int, height: int, interpolation: int | None = None
 ) -> tuple[np.ndarray, Camera]:
@@ -108,10 +120,15 @@ def resize_and_crop(
     Default INTER_AREA when shrinking (no aliasing), INTER_LINEAR when enlarging; depth maps pass
     ``cv2.INTER_NEAREST`` so no depth is blended across an edge (or with NaN).
     """
-    if width < 1 or height < 1:
-        raise ValueError(f"resize_and_crop: target size must be positive, got {width}x{height}")
-    if image.ndim not in (2, 3) or image.shape[0] == 0 or image.shape[1] == 0:
-        raise ValueError(f"resize_and_crop: expected a non-empty HxW or HxWxC image, got shape {image.shape}")
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"resize_and_crop: expected a numpy image, got {type(image).__name__}")
+    if int(width) != width or int(height) != height or width < 1 or height < 1:
+        raise ValueError(f"resize_and_crop: target size must be positive integers, got {width}x{height}")
+    width, height = int(width), int(height)
+    if image.ndim not in (2, 3) or image.shape[0] == 0 or image.shape[1] == 0 or (image.ndim == 3 and not 1 <= image.shape[2] <= 4):
+        raise ValueError(f"resize_and_crop: expected a non-empty HxW or HxWxC image (C 1..4), got shape {image.shape}")
+    if image.dtype not in RESIZABLE_DTYPES:  # what cv2.resize takes; others raised a bare cv2.error
+        raise ValueError(f"resize_and_crop: image dtype {image.dtype} not supported ({', '.join(str(d) for d in RESIZABLE_DTYPES)})")
     H, W = image.shape[:2]
     _check_camera_matches(cam, W, H, "resize_and_crop")
     s = max(width / W, height / H)

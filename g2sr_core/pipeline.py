@@ -17,7 +17,7 @@ from g2sr_core.image import fit_to_multiple, to_rgb_float
 from g2sr_core.render import render_surfels
 from g2sr_core.track import BORDER_MARGIN_PX, track_splats
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
-from g2sr_core.types import Camera, Splats2D, Surfels, as_index
+from g2sr_core.types import Camera, Splats2D, Surfels, as_index, camera_problem
 
 THREE_VIEW_MODES = ("joint", "pairs")
 # Camera centres farther than this from the world origin are refused: cameras, 2D splats and surfels are
@@ -215,11 +215,9 @@ class Reconstructor:
             h, w = int(img.shape[0]), int(img.shape[1])
             if (w, h) != (cam.width, cam.height):
                 raise ValueError(f"view {i}: image is {w}x{h} but its camera is {cam.width}x{cam.height}")
-            if not (torch.isfinite(cam.K).all() and torch.isfinite(cam.T_world_cam).all()):
-                raise ValueError(f"view {i}: camera has non-finite intrinsics or pose")
-            fx, fy = float(cam.K[0, 0]), float(cam.K[1, 1])
-            if not (fx > 0 and fy > 0):
-                raise ValueError(f"view {i}: focal lengths must be positive, got fx {fx:g}, fy {fy:g}")
+            problem = camera_problem(cam)
+            if problem is not None:
+                raise ValueError(f"view {i}: {problem}")
             far = float(cam.T_world_cam[:3, 3].abs().max())
             if far > MAX_WORLD_COORDINATE_M:
                 raise ValueError(f"view {i}: camera is {far:.6g} m from the world origin (limit {MAX_WORLD_COORDINATE_M:g} m): "

@@ -64,19 +64,21 @@ def gs_records_to_surfels(records: np.ndarray) -> Surfels:
     def col(*fields: str) -> torch.Tensor:
         return torch.from_numpy(np.stack([np.asarray(records[f], dtype=np.float64) for f in fields], axis=-1))
 
-    means = col("x", "y", "z")
+    f = torch.float32
+    # in float64, then cast: a row is valid where it is finite *as float32* (a log-scale of 100 or a double
+    # x of 1e39 overflows only in the cast)
+    means = col("x", "y", "z").to(f)
     quats = col("rot_0", "rot_1", "rot_2", "rot_3")
     norm = quats.norm(dim=-1, keepdim=True)
-    quats = quats / norm.clamp_min(1e-12)
-    scales = col("scale_0", "scale_1").exp()
-    colors = (col("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5).clamp(0.0, 1.0)
-    opacities = torch.sigmoid(col("opacity")[:, 0])
+    quats = (quats / norm.clamp_min(1e-12)).to(f)
+    scales = col("scale_0", "scale_1").exp().to(f)
+    colors = (col("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5).clamp(0.0, 1.0).to(f)
+    opacities = torch.sigmoid(col("opacity")[:, 0]).to(f)
     valid = (
         torch.isfinite(means).all(-1) & torch.isfinite(quats).all(-1) & (norm[:, 0] > 1e-12)
         & torch.isfinite(scales).all(-1) & torch.isfinite(colors).all(-1) & torch.isfinite(opacities)
     )
-    f = torch.float32
-    z = lambda t: torch.where(valid.view(-1, *([1] * (t.dim() - 1))), t, torch.zeros_like(t)).to(f)  # noqa: E731
+    z = lambda t: torch.where(valid.view(-1, *([1] * (t.dim() - 1))), t, torch.zeros_like(t))  # noqa: E731
     return Surfels(z(means), z(quats), z(scales), z(colors), z(opacities), valid, None)
 
 

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from g2sr_core.compiled import Kernels
 from g2sr_core.geometry import project_surfels, quat_to_rotmat
-from g2sr_core.types import Camera, Surfels
+from g2sr_core.types import Camera, Surfels, camera_problem
 
 
 @dataclass
@@ -58,8 +58,11 @@ class _Projected:
 
 def render_surfels(cam: Camera, surfels: Surfels, config: RenderConfig = RenderConfig()) -> RenderOutput:
     """Render ``surfels`` at ``cam``; CPU or CUDA, following the device and float dtype of ``surfels.means``."""
-    if cam.width <= 0 or cam.height <= 0:
-        raise ValueError(f"camera size must be positive, got {cam.width}x{cam.height}")
+    problem = camera_problem(cam)
+    if problem is not None:
+        raise ValueError(f"render_surfels: {problem}")
+    if not (surfels.means.dtype in (torch.float32, torch.float64) or not surfels.means.dtype.is_floating_point):
+        raise ValueError(f"render_surfels: surfels must be float32 or float64, got {surfels.means.dtype}")
     if config.sigma_cutoff <= 0 or min(config.tile, config.chunk_pairs, config.chunk_pairs_cuda, config.group_pairs) <= 0:
         raise ValueError("RenderConfig needs sigma_cutoff > 0 and tile, chunk_pairs(_cuda), group_pairs > 0")
     if not 0 < config.min_alpha <= config.max_alpha < 1:

@@ -64,11 +64,15 @@ class TsdfMap:
 
     def integrate(self, depth_m: np.ndarray, rgb: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> None:
         """depth_m [H, W] float metres (NaN/<=0 = none), rgb [H, W, 3] uint8, K [3, 3], T_world_cam [4, 4]."""
+        if not np.issubdtype(np.asarray(depth_m).dtype, np.floating):  # 16UC1 millimetres read as metres fused nothing
+            raise ValueError(f"depth must be float metres, got {np.asarray(depth_m).dtype} (16UC1 millimetres? divide by 1000)")
         depth = np.asarray(depth_m, dtype=np.float32)
         if depth.ndim != 2:
             raise ValueError(f"depth must be [H, W], got shape {depth.shape}")
         if rgb.shape != depth.shape + (3,):
             raise ValueError(f"rgb must be {depth.shape + (3,)} to match the depth, got {rgb.shape}")
+        if rgb.dtype != np.uint8:  # a float [0, 1] image (a render's colour) made a black mesh
+            raise ValueError(f"rgb must be uint8, got {rgb.dtype} (a float image in [0, 1]: (rgb * 255).round().astype(np.uint8))")
         K = np.asarray(K, dtype=np.float64)
         T = np.asarray(T_world_cam, dtype=np.float64)
         if K.shape != (3, 3) or T.shape != (4, 4) or not (np.isfinite(K).all() and np.isfinite(T).all()):
@@ -142,6 +146,9 @@ class TsdfMap:
         if len(tris) == 0:
             return {}
         keys = np.floor(verts[tris].mean(axis=1) / block_size_m).astype(np.int64)  # [F, 3]
+        if np.abs(keys).max() >= _KEY_OFFSET:  # would carry into the next axis's bits
+            raise ValueError(f"the mesh reaches {np.abs(keys).max()} blocks of {block_size_m} m from the origin: more than "
+                             f"{_KEY_OFFSET - 1}; use larger blocks or a map frame near the robot")
         # one int64 per key (21 bits per axis, offset to non-negative): a 1-D unique is ~10x faster than axis=0
         packed = ((keys[:, 0] + _KEY_OFFSET) << 42) | ((keys[:, 1] + _KEY_OFFSET) << 21) | (keys[:, 2] + _KEY_OFFSET)
         uniq, block_of_tri = np.unique(packed, return_inverse=True)

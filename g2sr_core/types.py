@@ -1,6 +1,7 @@
 """Plain dataclasses of tensors, batched over splats and movable between devices."""
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, fields, replace
 from typing import Optional
 
@@ -73,10 +74,44 @@ class Camera:
         return Camera(K, self.T_world_cam, width, height)
 
 
+# |R^T R - I| and |bottom row - (0, 0, 0, 1)| beyond this: not a rigid pose (float32 round-off is ~1e-7)
+RIGID_TOLERANCE = 1e-3
+
+
+def camera_problem(cam: Camera) -> str | None:
+    """What makes ``cam`` no pinhole camera with a rigid pose, or None: K [3, 3] finite with fx, fy > 0,
+    K[1, 0] = 0 and last row (0, 0, 1); T_world_cam [4, 4] finite with bottom row (0, 0, 0, 1) and a
+    right-handed rotation; width and height positive integers. A transposed K or pose, a scaled K or a
+    mirrored rotation otherwise reconstruct silently wrong (at 64-109 % AbsRel)."""
+    K, T = cam.K, cam.T_world_cam
+    if not (isinstance(K, Tensor) and isinstance(T, Tensor)):
+        return f"K and T_world_cam must be tensors (Camera.from_arrays converts arrays), got {type(K).__name__}, {type(T).__name__}"
+    if tuple(K.shape) != (3, 3) or tuple(T.shape) != (4, 4):
+        return f"K must be [3, 3] and T_world_cam [4, 4], got {tuple(K.shape)}, {tuple(T.shape)}"
+    if not all(isinstance(n, numbers.Integral) and not isinstance(n, bool) and n > 0 for n in (cam.width, cam.height)):
+        return f"width and height must be positive integers, got {cam.width!r} x {cam.height!r}"
+    K64, T64 = K.detach().to("cpu", torch.float64), T.detach().to("cpu", torch.float64)
+    if not (torch.isfinite(K64).all() and torch.isfinite(T64).all()):
+        return "non-finite intrinsics or pose"
+    if not (K64[0, 0] > 0 and K64[1, 1] > 0):
+        return f"focal lengths must be positive, got fx {float(K64[0, 0]):g}, fy {float(K64[1, 1]):g}"
+    if K64[1, 0] != 0 or (K64[2] - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).abs().max() > 1e-6:
+        return f"K is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (transposed?): {K64.tolist()}"
+    R = T64[:3, :3]
+    bottom = (T64[3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).abs().max()
+    if bottom > RIGID_TOLERANCE or (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max() > RIGID_TOLERANCE:
+        return f"T_world_cam is not a rigid transform [[R, t], [0, 0, 0, 1]] (transposed?): {T64.tolist()}"
+    if torch.linalg.det(R) < 0:
+        return "T_world_cam's rotation is a reflection (det -1): a left-handed frame"
+    return None
+
+
 def as_index(mask: Tensor) -> Tensor:
     """A selection as indices: bool [N] -> the indices where True (searched once, where indexing each
     field with the mask would search it per field); integer indices pass through."""
     if mask.dtype != torch.bool:
+        if mask.is_floating_point():
+            raise ValueError(f"a selection must be a bool mask or integer indices, got {mask.dtype}")
         return mask
     if mask.ndim != 1:
         raise ValueError(f"a selection mask must be [N], got shape {tuple(mask.shape)}")
@@ -140,7 +175,8 @@ class Surfels:
         )
 
     def only_valid(self) -> "Surfels":
-        return self if self.valid is None else self.select(self.valid)
+        # valid is a mask: an integer 0/1 one must not be read as row indices
+        return self if self.valid is None else self.select(self.valid.to(torch.bool))
 
     @staticmethod
     def cat(parts: list["Surfels"]) -> "Surfels":

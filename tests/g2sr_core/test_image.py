@@ -70,6 +70,13 @@ def test_bad_images_raise(bad):
         to_rgb_float(bad)
 
 
+def test_a_float_image_of_0_to_255_values_is_refused_not_clamped_white():
+    with pytest.raises(ValueError, match="must be in \\[0, 1\\], this one reaches 255 .*uint8 or divide by 255"):
+        to_rgb_float(np.full((4, 4, 3), 255.0, np.float32))
+    with pytest.raises(ValueError, match="reaches 200"):
+        to_rgb_float(torch.full((3, 4, 4), 200.0))
+
+
 # ---------------------------------------------------------------- fit_to_multiple
 
 
@@ -150,6 +157,13 @@ def test_resize_and_crop_grey_keeps_rank_and_rejects_bad_input():
         resize_and_crop(grey, _camera(41, 30), 20, 20)
     with pytest.raises(ValueError):
         resize_and_crop(grey, cam, 0, 20)
+    # what cv2.resize cannot take: a clear error, not a bare cv2.error
+    for bad, match in ((grey.astype(bool), "dtype bool"), (grey.astype(np.int64), "dtype int64"), (grey.astype(np.float16), "dtype float16"),
+                       (np.zeros((30, 40, 5), np.uint8), "C 1..4"), (torch.zeros(30, 40, 3), "numpy image")):
+        with pytest.raises(ValueError, match=match):
+            resize_and_crop(bad, cam, 20, 20)
+    with pytest.raises(ValueError, match="positive integers"):
+        resize_and_crop(grey, cam, 20.5, 20)
 
 
 def test_resize_and_crop_nearest_keeps_depth_values_unblended():

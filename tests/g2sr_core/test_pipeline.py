@@ -91,6 +91,11 @@ def test_bad_windows_raise_clear_errors(frames, reconstructor):
     K[0, 0], K[1, 1] = -K[0, 0], -K[1, 1]  # a mirrored camera: every depth would come out wrong
     with pytest.raises(ValueError, match="view 1: focal lengths must be positive"):
         reconstructor.reconstruct([f0.rgb, f1.rgb], [cams[0], Camera(K, cams[1].T_world_cam, W, H)])
+    # a column-major K and a transposed pose reconstructed silently wrong (109 % AbsRel) or empty
+    with pytest.raises(ValueError, match="view 1: K is not a pinhole matrix"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb], [cams[0], Camera(cams[1].K.T.contiguous(), cams[1].T_world_cam, W, H)])
+    with pytest.raises(ValueError, match="view 0: T_world_cam is not a rigid transform"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb], [Camera(cams[0].K, cams[0].T_world_cam.T.contiguous(), W, H), cams[1]])
     with pytest.raises(ValueError, match="DIS flow cannot work on 8x8 images"):  # cropped to the 8-px block
         reconstructor.reconstruct([f0.rgb[:15, :15], f1.rgb[:15, :15]],
                                   [Camera(c.K, c.T_world_cam, 15, 15) for c in cams])

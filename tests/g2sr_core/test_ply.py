@@ -89,6 +89,16 @@ def test_foreign_ply_with_extra_properties_and_non_finite_row(tmp_path):
     assert torch.isfinite(s.means).all()  # invalid rows get finite placeholders
 
 
+def test_rows_that_overflow_float32_are_invalid():
+    rec = surfels_to_gs_records(make_surfels(4))  # its three valid rows
+    rec = rec.astype([(n, "<f8") for n in rec.dtype.names])  # a double-precision file
+    rec["x"][0] = 1e39  # finite as a double, inf as a float
+    rec["scale_0"][1] = 100.0  # exp(100) overflows float32 only
+    s = gs_records_to_surfels(rec)
+    assert s.valid.tolist() == [False, False, True]
+    assert torch.isfinite(s.means).all() and torch.isfinite(s.scales).all()
+
+
 @pytest.mark.parametrize(
     "content, match",
     [

@@ -139,6 +139,16 @@ def test_empty_input(device):
     assert out.depth.device.type == device
 
 
+def test_bad_cameras_and_half_precision_surfels_are_refused():
+    cam, disc = _camera(), _disc([0.0, 0.0, 2.0], torch.eye(3), 0.2, [0.0, 1.0, 0.0], 0.9)
+    with pytest.raises(ValueError, match="render_surfels: T_world_cam is not a rigid transform"):
+        render_surfels(Camera(cam.K, cam.T_world_cam * 2, W, H), disc)
+    with pytest.raises(ValueError, match="render_surfels: width and height must be positive integers"):
+        render_surfels(Camera(cam.K, cam.T_world_cam, float(W), H), disc)
+    with pytest.raises(ValueError, match="float32 or float64, got torch.float16"):
+        render_surfels(cam, disc.to(dtype=torch.float16))
+
+
 def test_surfels_behind_camera_and_invalid_are_ignored():
     cam = _camera()
     behind = _disc([0.0, 0.0, -1.0], torch.eye(3), 0.3, [1.0, 0.0, 0.0], 0.9)

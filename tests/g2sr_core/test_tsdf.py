@@ -93,6 +93,11 @@ def test_reset_and_bad_input():
         m.integrate(np.ones((H, W), np.float32), np.zeros((H, W, 3), np.uint8), K, np.full((4, 4), np.nan))
     m.integrate(np.full((H, W), np.nan, np.float32), np.zeros((H, W, 3), np.uint8), K, T)  # all holes: nothing fused
     assert m.num_blocks == 0
+    # a render's float colour in [0, 1] made a black mesh; 16UC1 millimetres fused nothing (all "beyond" max depth)
+    with pytest.raises(ValueError, match="rgb must be uint8, got float32"):
+        m.integrate(plane_depth(T, -2.0), np.full((H, W, 3), 0.5, np.float32), K, T)
+    with pytest.raises(ValueError, match="depth must be float metres, got uint16 .*millimetres"):
+        m.integrate(np.full((H, W), 2000, np.uint16), np.zeros((H, W, 3), np.uint8), K, T)
     with pytest.raises(ValueError, match="sdf_trunc"):
         TsdfMap(TsdfConfig(voxel_size=0.05, sdf_trunc=0.01))
 
@@ -134,3 +139,14 @@ def test_depth_all_beyond_the_range_integrates_nothing_and_raises_nothing():
     radius = TsdfMap(TsdfConfig(voxel_size=0.04, sdf_trunc=0.16, clear_radius_m=1.0))
     radius.integrate(np.full((H, W), 3.0, np.float32), np.full((H, W, 3), 200, np.uint8), K, cam_at(0.0))
     assert radius.num_blocks == 0
+
+
+def test_mesh_blocks_beyond_the_key_range_are_refused():
+    """Keys pack 21 bits per axis: 2,000 km out in 1-m blocks they carried into each other's bits."""
+    m = TsdfMap(TsdfConfig(voxel_size=0.05, sdf_trunc=0.2))
+    T = cam_at(2.0e6)
+    m.integrate(plane_depth(T, -2.0 + N @ T[:3, 3]), np.full((H, W, 3), 200, np.uint8), K, T)
+    assert len(m.extract_mesh().triangles) > 0
+    with pytest.raises(ValueError, match="blocks of 1.0 m from the origin"):
+        m.mesh_blocks(1.0)
+    assert len(m.mesh_blocks(10.0)) > 0  # larger blocks fit
