@@ -6,7 +6,7 @@ import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -39,14 +39,27 @@ def replace_atomically(path, write: Callable[[Path], None], suffix: str = ".tmp"
     return path
 
 
-def check_result_file(path, what: str) -> Path:
-    """ValueError unless a result file can be written at path: not a folder, in a folder that exists.
-    For command lines, before their work rather than after it (a 20-minute run ending in a traceback)."""
+def check_result_file(path, what: str, protect: Sequence = (), json_file: bool = False) -> Path:
+    """ValueError unless a result file can be written at path: not a folder, in a folder that exists,
+    none of the ``protect`` paths (the command's inputs and other outputs) nor inside one of them (a bag
+    folder), and with ``json_file`` no existing file but a JSON one (an earlier result, not a user's
+    file or a bag's metadata.yaml). For command lines, before their work rather than after it (a
+    20-minute run ending in a traceback, or in a destroyed input)."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{what} {path} is a folder; name a file")
     if not path.parent.is_dir():
         raise ValueError(f"{what} {path}: no folder {path.parent}")
+    target = path.resolve()
+    for other in protect:
+        other = Path(other).resolve()
+        if target == other or other in target.parents:
+            raise ValueError(f"{what} {path} would write over {other}; name another file")
+    if json_file and path.is_file():
+        try:
+            json.loads(path.read_text())
+        except (ValueError, OSError):
+            raise ValueError(f"{what} {path} exists and is not a JSON file: not replacing it") from None
     return path
 
 

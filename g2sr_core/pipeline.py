@@ -56,6 +56,12 @@ class ReconstructorConfig:
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
 
     def validate(self) -> None:
+        try:
+            kind = torch.device(self.device).type
+        except (RuntimeError, TypeError):
+            kind = None
+        if kind not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if self.detector not in ("learned", "grid"):
             raise ValueError(f"detector must be 'learned' or 'grid', got {self.detector!r}")
         if not 2 <= self.block_size <= MAX_BLOCK_SIZE or not 1 <= self.splats_per_block <= self.block_size ** 2:

@@ -33,7 +33,7 @@ from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_conf
 from g2sr_core.profiling import PeakMemory, median
 from g2sr_core.render import render_surfels
 from g2sr_core.types import Camera
-from g2sr_ros.cli_args import at_least
+from g2sr_ros.cli_args import at_least, image_side
 from g2sr_ros.demo import DEMO_BAG, ensure_demo_bag
 from g2sr_ros.window_plan import Frame, plan_windows
 
@@ -190,8 +190,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     source.add_argument("--synthetic", action="store_true",
                         help="the demo bag's frames rendered in memory (no bag reader, ROS messages or Open3D needed)")
     p.add_argument("--views", type=int, choices=(2, 3), default=2)
-    p.add_argument("--width", type=int, default=512)
-    p.add_argument("--height", type=int, default=384)
+    p.add_argument("--width", type=image_side(), default=512)
+    p.add_argument("--height", type=image_side(), default=384)
     p.add_argument("--device", default="cpu")
     p.add_argument("--windows", type=at_least(1), default=20, help="timed windows (after warm-up)")
     p.add_argument("--warmup", type=at_least(0), default=3, help="untimed windows first")
@@ -209,17 +209,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     try:
         if a.json is not None:
-            check_result_file(a.json, "--json")
+            check_result_file(a.json, "--json", protect=[a.bag] if a.bag is not None else [], json_file=True)
     except ValueError as exc:
         print(f"g2sr-bench: {exc}", file=sys.stderr)
         return 2
-    if a.synthetic:
-        bag = None
-    elif a.bag is not None:
-        bag = a.bag
-    else:
-        bag = ensure_demo_bag()
     try:
+        bag = None if a.synthetic else a.bag if a.bag is not None else ensure_demo_bag()
         r = run_bench(bag, a.views, a.width, a.height, a.device, a.windows, a.warmup, a.context_gap, a.detector,
                       a.three_view_mode, a.flow_finest_scale, a.set, a.sliding)
     except (ValueError, OSError) as exc:  # bad settings, too few frames, a bag that is missing or no bag

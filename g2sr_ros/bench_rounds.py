@@ -131,15 +131,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--config", action="append", default=[], metavar="LABEL=ARGS",
                    help="a configuration: its label and its g2sr-bench arguments (repeatable; default: "
                         + "; ".join(f"{k}={v}" for k, v in DEFAULT_CONFIGS.items()) + ")")
+    p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in --out")
     a = p.parse_args(argv)
     if a.rounds < 1:
         p.error(f"--rounds must be >= 1, got {a.rounds}")
     if a.out.exists() and not a.out.is_dir():
         p.error(f"--out {a.out} is a file; name a folder")
+    earlier = sorted(a.out.glob("round*_*.json")) + [f for f in (a.out / "rounds.md",) if f.exists()] if a.out.is_dir() else []
+    if earlier and not a.overwrite:  # a rerun (even a failing one) replaced them, or mixed its reports with them
+        p.error(f"--out {a.out} holds an earlier run's results ({len(earlier)} files); pass --overwrite to replace them")
     try:
         configs = parse_configs(a.config) if a.config else {k: shlex.split(v) for k, v in DEFAULT_CONFIGS.items()}
     except ValueError as exc:
         p.error(str(exc))
+    for f in earlier:  # --overwrite: this run's reports only, never mixed with the earlier ones
+        f.unlink()
     status = 0
     try:
         reports = run_rounds(configs, a.rounds, a.out, common)

@@ -22,6 +22,7 @@ import numpy as np
 from g2sr_core.files import check_result_file, write_text_atomically
 from g2sr_core.flow import FlowConfig, build_flow
 from g2sr_core.pose_check import flow_pose_consistency
+from g2sr_ros.cli_args import image_side
 from g2sr_ros.replay import FrameLoader, ReplayOptions
 
 
@@ -52,8 +53,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("bag", type=Path)
     p.add_argument("--gap", type=int, default=20, help="frames between the two frames of a pair")
     p.add_argument("--every", type=int, default=20, help="first frames of consecutive pairs differ by this")
-    p.add_argument("--width", type=int, default=None)
-    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--width", type=image_side(), default=None)
+    p.add_argument("--height", type=image_side(), default=None)
     p.add_argument("--image-topic", default="/camera/color/image_raw")
     p.add_argument("--camera-info-topic", default="/camera/color/camera_info")
     p.add_argument("--pose-topic", default="/camera/pose")
@@ -67,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                          pose_topic=a.pose_topic, gt_depth_topic=a.depth_topic, width=a.width, height=a.height, progress=False)
     try:
         if a.json is not None:
-            check_result_file(a.json, "--json")  # before the work, not after it
+            check_result_file(a.json, "--json", protect=[a.bag], json_file=True)  # before the work, not after it
     except ValueError as err:
         print(f"g2sr-check-poses: {err}", file=sys.stderr)
         return 2

@@ -5,17 +5,27 @@ import argparse
 from typing import Callable
 
 
-def at_least(minimum: int) -> Callable[[str], int]:
-    """An argparse type: an integer >= minimum (e.g. ``type=at_least(1)`` for a count of windows)."""
+# Image sides beyond this are a typo, not a camera (100000 x 100000 ended in a MemoryError traceback)
+MAX_IMAGE_SIDE = 16384
+
+
+def at_least(minimum: int, maximum: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer >= minimum (and <= maximum), e.g. ``type=at_least(1)`` for a count of windows."""
 
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        if value < minimum or (maximum is not None and value > maximum):
+            bounds = f">= {minimum}" if maximum is None else f"in {minimum}..{maximum}"
+            raise argparse.ArgumentTypeError(f"expected an integer {bounds}, got {value}")
         return value
 
-    parse.__name__ = f"integer >= {minimum}"  # argparse names the type in its messages
+    parse.__name__ = f"integer >= {minimum}" if maximum is None else f"integer in {minimum}..{maximum}"  # argparse names the type
     return parse
+
+
+def image_side(minimum: int = 1) -> Callable[[str], int]:
+    """An argparse type for --width / --height: an integer in minimum..MAX_IMAGE_SIDE."""
+    return at_least(minimum, MAX_IMAGE_SIDE)

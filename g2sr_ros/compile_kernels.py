@@ -23,7 +23,7 @@ def load_node_parameters(path: Path, node_name: str = "g2sr") -> dict[str, Any]:
     the ``/**`` wildcard's ``ros__parameters``, then the node's own section's over them."""
     try:
         data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as err:
+    except (yaml.YAMLError, UnicodeDecodeError) as err:  # a binary file: the decode error named no file
         raise ValueError(f"{path}: not valid YAML: {err}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: not a ROS 2 parameters file (a mapping of node names)")

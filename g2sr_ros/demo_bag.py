@@ -21,6 +21,7 @@ from typing import Iterable, Optional, Sequence
 import numpy as np
 
 from g2sr_ros.bagio import BagWriter
+from g2sr_ros.cli_args import at_least, image_side
 from msg_adapters.camera_info import camera_info_msg
 from msg_adapters.image import color_to_compressed_msg, color_to_image_msg, depth_to_image_msg
 from msg_adapters.pose import matrix_to_pose_stamped
@@ -100,14 +101,15 @@ def write_demo_bag(
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m g2sr_ros.demo_bag", description=__doc__.splitlines()[0])
     p.add_argument("out", type=Path, help="output rosbag2 directory")
-    p.add_argument("--frames", type=int, default=40)
-    p.add_argument("--width", type=int, default=512)
-    p.add_argument("--height", type=int, default=384)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=at_least(1), default=40)
+    p.add_argument("--width", type=image_side(8), default=512)
+    p.add_argument("--height", type=image_side(8), default=384)
+    p.add_argument("--seed", type=at_least(0), default=0)
     p.add_argument("--raw", action="store_true", help="colour as raw rgb8 sensor_msgs/Image (about 6x larger)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
     a = p.parse_args(argv)
     try:
+        BagWriter.check_target(a.out, a.overwrite, "--overwrite")  # before the rendering, naming this command's flag
         path = write_demo_bag(a.out, a.frames, a.width, a.height, a.seed, a.overwrite, compressed=not a.raw)
     except (FileExistsError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -48,6 +48,8 @@ from msg_adapters.camera_info import pinhole_problem
 from msg_adapters.pose import ROTATION_TOL, quat_xyzw_to_rotmat
 
 DEFAULT_T0_S = 1_700_000_000.0  # a fixed epoch keeps the output deterministic
+MAX_T0_S = float(2**31 - 1)  # builtin_interfaces/Time.sec is an int32 (2038)
+MIN_FPS, MAX_FPS = 1e-3, 1e6  # stamps at least a microsecond and at most 1,000 s apart
 TUM_DEPTH_SCALE = 5000.0
 TUM_MAX_DT_S = 0.02  # association window (TUM's associate.py default)
 # TUM RGB-D colour calibrations (fx, fy, cx, cy); "ros" is the default TUM documents for unknown sets.
@@ -157,14 +159,26 @@ def _first_existing(*paths: Path) -> Optional[Path]:
 
 
 def read_poses(path: Path) -> list[Optional[np.ndarray]]:
-    """g2sr poses.txt: line i = frame i's camera-to-world 4x4, row-major; an unparsable line -> None."""
+    """g2sr poses.txt: line i = frame i's camera-to-world 4x4, row-major, or a word marking a frame without
+    a pose (e.g. nan); '#' comment lines and trailing blank lines are no frame. ValueError for a line of
+    another count of numbers: it would shift every later frame's pose (a header line once did)."""
+    lines = path.read_text().splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
     poses = []
-    for line in path.read_text().splitlines():
+    for n, line in enumerate(lines, 1):
+        if line.lstrip().startswith("#"):
+            continue
+        words = line.split()
         try:
-            vals = np.array([float(v) for v in line.split()], dtype=np.float64)
+            vals = np.array([float(v) for v in words], dtype=np.float64)
         except ValueError:
-            vals = np.zeros(0)
-        poses.append(vals.reshape(4, 4) if vals.size == 16 else None)
+            vals = None
+        if vals is not None and vals.size not in (0, 16):
+            raise ValueError(f"{path}:{n}: expected 16 numbers (a row-major 4x4 pose), got {vals.size}")
+        if vals is None and len(words) > 1:  # a header or a note, not one word marking a missing pose
+            raise ValueError(f"{path}:{n}: not a pose line ({line.strip()[:40]!r}); mark comments with '#'")
+        poses.append(vals.reshape(4, 4) if vals is not None and vals.size == 16 else None)
     return poses
 
 
@@ -176,7 +190,10 @@ def _positive_number(value, where: str) -> float:
 
 def load_g2sr(folder: Path) -> Source:
     meta_path = folder / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    try:
+        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    except (ValueError, UnicodeDecodeError) as err:  # the bare decode error named no file
+        raise ValueError(f"{meta_path}: not valid JSON: {err}") from None
     if not isinstance(meta, dict):
         raise ValueError(f"{meta_path}: expected a JSON object (depth_scale, depth_invalid, fps), got {type(meta).__name__}")
     K = np.loadtxt(folder / "intrinsics.txt", dtype=np.float64).reshape(-1)
@@ -195,6 +212,8 @@ def load_g2sr(folder: Path) -> Source:
     size = None
     if "width" in meta or "height" in meta:
         size = tuple(int(_positive_number(meta.get(k), f"{meta_path}: {k}")) for k in ("width", "height"))
+        if size != (meta.get("width"), meta.get("height")):  # 32.9 was read as 32
+            raise ValueError(f"{meta_path}: width and height must be whole numbers, got {meta.get('width')!r}, {meta.get('height')!r}")
     frames = []
     poses = read_poses(folder / "poses.txt")
     unposed = sum(1 for f in (folder / "color").glob("*") if f.suffix in (".jpg", ".png") and f.stem.isdigit() and int(f.stem) >= len(poses))
@@ -278,7 +297,7 @@ def color_pose(src: Source, T: np.ndarray) -> np.ndarray:
 def _check_principal_point(K: np.ndarray, size: tuple[int, int]) -> tuple[int, int]:
     problem = pinhole_problem(K, *size)  # what the bag's readers will check
     if problem is not None:
-        raise ValueError(f"the colour intrinsics {problem}")
+        raise ValueError(f"the colour camera's K {problem}")
     return size
 
 
@@ -307,6 +326,8 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
         depth = None
         raw = cv2.imread(str(spec.depth), cv2.IMREAD_UNCHANGED) if spec.depth is not None else None
         if raw is not None and raw.ndim == 2 and raw.dtype == np.uint16:
+            if src.depth_K is not None and (problem := pinhole_problem(src.depth_K, raw.shape[1], raw.shape[0])):
+                raise ValueError(f"the depth camera's K {problem}")  # else every depth pixel lands outside the colour image
             invalid = src.depth_invalid
             if src.T_color_depth is not None:
                 depth_K = src.depth_K if src.depth_K is not None else src.K
@@ -412,10 +433,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             src.color_poses = True
         specs = src.frames[:: a.stride][: a.max_frames]
         fps = a.fps if a.fps is not None else src.fps / a.stride
-        if not (math.isfinite(fps) and fps > 0):
-            raise ValueError(f"--fps must be a positive number, got {fps}")
-        if not (math.isfinite(a.t0) and a.t0 >= 0):
-            raise ValueError(f"--t0 must be a time since the epoch (>= 0), got {a.t0}")
+        if not (math.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):  # 1e12 gave every frame one stamp; 1e-300 overflowed
+            raise ValueError(f"--fps (or the source fps / --stride) must be in {MIN_FPS:g}..{MAX_FPS:g}, got {fps}")
+        if not (math.isfinite(a.t0) and 0 <= a.t0 <= MAX_T0_S):
+            raise ValueError(f"--t0 must be a time since the epoch, 0..{MAX_T0_S:g} s, got {a.t0}")
+        last_s = a.t0 + max(0, len(specs) - 1) / fps
+        if last_s > MAX_T0_S:
+            raise ValueError(f"the last frame's stamp would be {last_s:.6g} s, past {MAX_T0_S:g} s: raise --fps or lower --t0")
         BagWriter.check_target(a.out, a.overwrite, "--overwrite")  # before the work (the writer checks again)
         problems: Counter = Counter()
         if src.unposed_images:

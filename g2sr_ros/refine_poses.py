@@ -71,6 +71,26 @@ class SfmResult:
     points: int  # 3D points in the model
 
 
+WORKDIR_MARK = ".g2sr-refine-poses"  # in a --workdir this tool made: its database and model may be replaced
+
+
+def check_workdir(workdir: Path) -> None:
+    """ValueError when workdir holds a COLMAP database or model this tool did not make: a reused
+    workdir's database was deleted, whoever had made it."""
+    if not (workdir / WORKDIR_MARK).exists():
+        foreign = [name for name in ("database.db", "sparse") if (workdir / name).exists()]
+        if foreign:
+            raise ValueError(f"--workdir {workdir} holds {' and '.join(foreign)} that this tool did not make; "
+                             "give --workdir a folder of its own")
+
+
+def claim_workdir(workdir: Path) -> None:
+    """check_workdir, then mark workdir as this tool's."""
+    check_workdir(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / WORKDIR_MARK).touch()
+
+
 def run_sfm(images: Sequence[Path], K: np.ndarray, workdir: Path, overlap: int, refine_focal: bool = False,
             threads: int = -1, verbose: bool = False) -> SfmResult:
     """Incremental SfM of ``images`` with one pinhole camera K held fixed; with ``refine_focal`` a final
@@ -78,6 +98,7 @@ def run_sfm(images: Sequence[Path], K: np.ndarray, workdir: Path, overlap: int, 
     pycolmap = _import_pycolmap()
     if not verbose:  # COLMAP logs every image and bundle adjustment at INFO
         pycolmap.logging.minloglevel = pycolmap.logging.WARNING
+    claim_workdir(workdir)
     image_dir = workdir / "images"
     image_dir.mkdir(parents=True, exist_ok=True)
     names = []
@@ -209,9 +230,11 @@ def check_outputs(a: argparse.Namespace) -> None:
     """Before the ~20-minute SfM: OUT and --json can be written, and OUT replaces nothing it should not
     (an existing file only with --overwrite; the folder's own poses, which OUT is refined from, never)."""
     check_result_file(a.out, "OUT")
-    if a.json is not None:
-        check_result_file(a.json, "--json")
     sources = {(a.folder / name).resolve() for name in ("poses.txt", "groundtruth.txt")}
+    if a.json is not None:
+        check_result_file(a.json, "--json", protect=[a.out, *sources], json_file=True)
+    if a.workdir is not None:
+        check_workdir(a.workdir)  # before the work too
     if a.out.resolve() in sources:
         raise ValueError(f"OUT {a.out} is the folder's own poses; write the refined poses elsewhere")
     if a.out.exists() and not a.overwrite:

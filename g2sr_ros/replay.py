@@ -34,7 +34,7 @@ from g2sr_core.render import RenderConfig, render_surfels
 from g2sr_core.tsdf import TsdfConfig, TsdfMap, write_mesh_ply
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.bagio import BagReader, BagWriter
-from g2sr_ros.cli_args import at_least
+from g2sr_ros.cli_args import at_least, image_side
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.node_config import NodeConfig
 from g2sr_ros.pose_buffer import PoseBuffer
@@ -470,8 +470,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--context-gap", type=at_least(2), default=None, help="frames between context views (default: keyframe policy)")
     p.add_argument("--window-stride", type=at_least(1), default=1,
                    help="first frames of consecutive windows differ by this (keyframe policy: every N-th window)")
-    p.add_argument("--width", type=at_least(1), default=None)
-    p.add_argument("--height", type=at_least(1), default=None)
+    p.add_argument("--width", type=image_side(), default=None)
+    p.add_argument("--height", type=image_side(), default=None)
     p.add_argument("--device", default="cpu", help="cpu | cuda")
     p.add_argument("--max-windows", type=at_least(0), default=None)
     p.add_argument("--method", choices=("g2sr", "dense"), default="g2sr", help="dense: per-pixel DIS-flow triangulation baseline")

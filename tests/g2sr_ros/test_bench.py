@@ -78,3 +78,20 @@ def test_bench_refuses_a_missing_bag_and_zero_windows(tmp_path, capsys):
     assert "no folder" in capsys.readouterr().err
     assert main(["--synthetic", "--json", str(tmp_path)]) == 2
     assert "is a folder" in capsys.readouterr().err
+
+
+def test_bench_refuses_bad_devices_sizes_and_json_targets_before_running(tmp_path, capsys):
+    bag = ensure_demo_bag()
+    assert main(["--bag", str(bag), "--device", "bogus", "--windows", "1"]) == 2
+    assert "device must be 'cpu' or 'cuda[:N]', got 'bogus'" in capsys.readouterr().err
+    for flag in ("--width", "--height"):
+        with pytest.raises(SystemExit) as exit_info:  # 0 was ignored: the bag's own size, reported as 0x48
+            main(["--bag", str(bag), flag, "0"])
+        assert exit_info.value.code == 2 and "expected an integer in 1..16384" in capsys.readouterr().err
+    # --json inside the input bag (its metadata.yaml was replaced), or over a file that is not an earlier result
+    assert main(["--bag", str(bag), "--json", str(bag / "metadata.yaml")]) == 2
+    assert "would write over" in capsys.readouterr().err
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    assert main(["--bag", str(bag), "--json", str(notes)]) == 2
+    assert "is not a JSON file: not replacing it" in capsys.readouterr().err and notes.read_text() == "mine"

@@ -51,3 +51,13 @@ def test_a_bag_too_short_for_the_gap_is_an_error_not_nan(tmp_path, sequence, cap
     assert "no folder" in capsys.readouterr().err
     assert main([str(tmp_path / "bag"), "--gap", "1", "--json", str(tmp_path)]) == 2  # a folder: refused before the work
     assert "is a folder" in capsys.readouterr().err
+
+
+def test_json_inside_the_bag_and_size_0_are_refused(tmp_path, sequence, capsys):
+    write_frames_to_bag(sequence[:3], tmp_path / "bag")
+    before = (tmp_path / "bag" / "metadata.yaml").read_text()
+    assert main([str(tmp_path / "bag"), "--gap", "1", "--json", str(tmp_path / "bag" / "metadata.yaml")]) == 2
+    assert "would write over" in capsys.readouterr().err and (tmp_path / "bag" / "metadata.yaml").read_text() == before
+    with pytest.raises(SystemExit) as exit_info:  # it ran at the bag's own size before
+        main([str(tmp_path / "bag"), "--width", "0", "--height", "48"])
+    assert exit_info.value.code == 2

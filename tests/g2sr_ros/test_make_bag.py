@@ -385,8 +385,21 @@ def test_intrinsics_flags_refuse_what_is_no_camera(g2sr_folder, tmp_path, capsys
 
 @pytest.mark.parametrize("change, args, message", [
     (None, ["--t0", "-1"], "--t0 must be"),
-    (None, ["--fps", "inf"], "--fps must be a positive number"),
+    # a depth camera whose principal point lies outside its images: every depth pixel was lost, silently
+    (None, ["--depth-intrinsics=30,31,1000,1000"], "the depth camera's K puts the principal point"),
+    (None, ["--fps", "inf"], "--fps (or the source fps / --stride) must be in"),
+    (None, ["--fps", "1e12"], "must be in 0.001..1e+06"),  # every frame had one stamp
+    (None, ["--fps", "1e-300"], "must be in 0.001..1e+06"),  # a traceback (OverflowError)
+    ({"meta.json": json.dumps({"fps": 1e-300})}, [], "must be in 0.001..1e+06"),
+    (None, ["--t0", "1e300"], "--t0 must be a time since the epoch"),
+    (None, ["--t0", "2147483646", "--fps", "1"], "the last frame's stamp would be"),
+    # a header line shifted every pose by one frame, silently
+    ({"poses.txt": "# 4x4 camera-to-world\n"}, [], None),
+    ({"poses.txt": "frame pose matrix\n"}, [], "not a pose line"),
+    ({"poses.txt": "1 0 0 0\n"}, [], "expected 16 numbers"),
     ({"meta.json": "[]"}, [], "expected a JSON object"),
+    ({"meta.json": "{width: 4"}, [], "meta.json: not valid JSON"),
+    ({"meta.json": json.dumps({"width": 32.9, "height": 24})}, [], "must be whole numbers"),
     ({"meta.json": json.dumps({"depth_scale": 0})}, [], "depth_scale must be a positive number"),
     ({"meta.json": json.dumps({"depth_invalid": {}})}, [], "depth_invalid must be an integer or a list"),
     ({"intrinsics.txt": "0 0 0\n0 0 0\n0 0 0\n"}, [], "not a pinhole camera matrix"),
@@ -395,7 +408,13 @@ def test_intrinsics_flags_refuse_what_is_no_camera(g2sr_folder, tmp_path, capsys
 ])
 def test_inputs_that_would_make_garbage_are_refused(g2sr_folder, tmp_path, capsys, change, args, message):
     for name, text in (change or {}).items():
+        if name == "poses.txt":  # a line put before the poses
+            text += (g2sr_folder / name).read_text()
         (g2sr_folder / name).write_text(text)
+    if message is None:  # a '#' comment: no frame, no shift
+        assert main([str(g2sr_folder), str(tmp_path / "bag"), *args]) == 0
+        np.testing.assert_allclose(pose_to_matrix(read_bag(tmp_path / "bag")["/camera/pose"][0][1]), pose(0), atol=1e-9)
+        return
     assert main([str(g2sr_folder), str(tmp_path / "bag"), *args]) == 2
     assert message in capsys.readouterr().err and not (tmp_path / "bag").exists()
 

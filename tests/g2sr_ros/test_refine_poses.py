@@ -105,6 +105,20 @@ def test_outputs_are_checked_before_the_sfm(perturbed_folder, tmp_path, capsys):
     assert "no folder" in capsys.readouterr().err
     assert main([str(root), str(tmp_path), "--json", str(tmp_path / "r.json")]) == 2
     assert "is a folder" in capsys.readouterr().err and not (tmp_path / "r.json").exists()
+    # --json over OUT or the source poses (the summary replaced them after the SfM), or over a file that is no JSON
+    for target in (tmp_path / "p.txt", root / "poses.txt"):
+        assert main([str(root), str(tmp_path / "p.txt"), "--json", str(target)]) == 2
+        assert "would write over" in capsys.readouterr().err
+    assert main([str(root), str(tmp_path / "p.txt"), "--json", str(kept)]) == 2
+    assert "is not a JSON file: not replacing it" in capsys.readouterr().err and kept.read_text() == "mine"
+    assert (root / "poses.txt").read_text() == source
+    # a --workdir with a COLMAP database this tool did not make: it was deleted
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "database.db").write_bytes(b"someone's database")
+    assert main([str(root), str(tmp_path / "p.txt"), "--workdir", str(work)]) == 2
+    assert "holds database.db that this tool did not make" in capsys.readouterr().err
+    assert (work / "database.db").read_bytes() == b"someone's database"
 
 
 def test_a_reused_workdir_links_this_runs_images(tmp_path, monkeypatch):
