@@ -106,6 +106,12 @@ class Rig:
         with self._lock:
             self.got[key].append(msg)
 
+    def state(self) -> str:
+        """What the node has received, paired and dropped: the message of a failed wait."""
+        n = self.node
+        return (f"counts {dict(n.counts)}, drops {dict(n.drops)}, sync drops {dict(n._sync.drops)}, "
+                f"sync waiting (images, infos) {n._sync.waiting}, awaiting a pose {len(n._pending)}")
+
     def wait(self, cond, timeout: float) -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
@@ -377,22 +383,24 @@ def test_main_treats_the_sigint_shutdown_race_as_a_clean_stop(monkeypatch):
 
 
 def test_bad_input_is_counted_and_the_node_survives(rig_factory, frames):
-    # sync_timeout_s 1.0: at 0.3 an image and its camera_info published back to back timed out unpaired when
-    # the suite ran this test after the e2e one (image_unpaired 1, camera_info_unpaired 1; session 13)
-    rig = rig_factory({"sync_timeout_s": 1.0, "pose_wait_s": 0.3})
+    # sync_timeout_s 5.0: at 0.3 (session 13) and 1.0 (session 14) an image and its camera_info published back to
+    # back timed out unpaired, now and then, in full runs of the suite on a loaded box (image_unpaired 1,
+    # camera_info_unpaired 1): one of them reached the node seconds late. Suspected: a reliable sample lost
+    # in the transport waits for the writer's next heartbeat (3 s in Fast DDS) to be sent again
+    rig = rig_factory({"sync_timeout_s": 5.0, "pose_wait_s": 0.3})
     f0, f1 = frames[0], frames[-1]
     # wrong encoding
     bad_enc = color_to_image_msg(f0.rgb, f0.stamp_ns, "cam_optical")
     bad_enc.encoding = "yuv422_yuy2"
     rig.send(f0, image=bad_enc)
-    assert rig.wait(lambda: rig.node.drops["image_decode"] == 1, 5.0)
+    assert rig.wait(lambda: rig.node.drops["image_decode"] == 1, 10.0), rig.state()
     # image of the wrong size for its camera_info
     rig.send(f0, info=camera_info_msg(f0.K, W * 2, H, f0.stamp_ns, "cam_optical"))
-    assert rig.wait(lambda: rig.node.drops["size_mismatch"] == 1, 5.0)
+    assert rig.wait(lambda: rig.node.drops["size_mismatch"] == 1, 10.0), rig.state()
     # missing camera_info: the image times out unpaired
     rig.pub_pose.publish(matrix_to_pose_stamped(f0.T_world_cam, f0.stamp_ns + 1000, "map"))
     rig.pub_image.publish(color_to_image_msg(f0.rgb, f0.stamp_ns + 1000, "cam_optical"))
-    assert rig.wait(lambda: rig.node._sync.drops["image_unpaired"] >= 1, 5.0)
+    assert rig.wait(lambda: rig.node._sync.drops["image_unpaired"] >= 1, 15.0), rig.state()
     # NaN and non-unit quaternions
     nan_pose = matrix_to_pose_stamped(f0.T_world_cam, f0.stamp_ns, "map")
     nan_pose.pose.orientation.x = float("nan")
