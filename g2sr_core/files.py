@@ -55,7 +55,7 @@ def check_result_file(path, what: str, protect: Sequence = (), json_file: bool =
         other = Path(other).resolve()
         if target == other or other in target.parents:
             raise ValueError(f"{what} {path} would write over {other}; name another file")
-    if json_file and path.is_file():
+    if json_file and path.is_file() and path.stat().st_size > 0:  # an empty file (mktemp) holds nothing to keep
         try:
             json.loads(path.read_text())
         except (ValueError, OSError):

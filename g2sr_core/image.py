@@ -108,7 +108,8 @@ def fit_to_multiple(image: Tensor, cam: Camera, multiple: int) -> tuple[Tensor, 
     return image[:, top : top + H2, left : left + W2], cam.cropped(left, top, W2, H2)
 
 
-RESIZABLE_DTYPES = tuple(np.dtype(d) for d in (np.uint8, np.uint16, np.float32, np.float64))
+# what cv2.resize takes in every interpolation mode (int8, int32, float16, bool only with nearest)
+RESIZABLE_DTYPES = tuple(np.dtype(d) for d in (np.uint8, np.uint16, np.int16, np.float32, np.float64))
 
 
 def resize_and_crop(
@@ -127,7 +128,7 @@ def resize_and_crop(
     width, height = int(width), int(height)
     if image.ndim not in (2, 3) or image.shape[0] == 0 or image.shape[1] == 0 or (image.ndim == 3 and not 1 <= image.shape[2] <= 4):
         raise ValueError(f"resize_and_crop: expected a non-empty HxW or HxWxC image (C 1..4), got shape {image.shape}")
-    if image.dtype not in RESIZABLE_DTYPES:  # what cv2.resize takes; others raised a bare cv2.error
+    if image.dtype not in RESIZABLE_DTYPES:  # others raised a bare cv2.error
         raise ValueError(f"resize_and_crop: image dtype {image.dtype} not supported ({', '.join(str(d) for d in RESIZABLE_DTYPES)})")
     H, W = image.shape[:2]
     _check_camera_matches(cam, W, H, "resize_and_crop")

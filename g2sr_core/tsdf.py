@@ -17,7 +17,8 @@ import open3d.core as o3c
 from g2sr_core.files import replace_atomically
 
 BLOCK_RESOLUTION = 8  # voxels per block edge (Open3D's default)
-_KEY_OFFSET, _KEY_MASK = 1 << 20, (1 << 21) - 1  # mesh-block keys packed 21 bits per axis: |key| < 2^20 blocks
+MESH_BLOCK_KEY_LIMIT = 1 << 20  # mesh_blocks packs keys in 21 bits per axis: |key| < 2^20 blocks
+_KEY_OFFSET, _KEY_MASK = MESH_BLOCK_KEY_LIMIT, (1 << 21) - 1
 
 
 @dataclass

@@ -209,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     try:
         if a.json is not None:
-            check_result_file(a.json, "--json", protect=[a.bag] if a.bag is not None else [], json_file=True)
+            check_result_file(a.json, "--json", protect=[] if a.synthetic else [a.bag or DEMO_BAG], json_file=True)
     except ValueError as exc:
         print(f"g2sr-bench: {exc}", file=sys.stderr)
         return 2

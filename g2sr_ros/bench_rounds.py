@@ -1,6 +1,6 @@
 """g2sr-bench-rounds: several g2sr-bench configurations in turn, for several rounds, and one table.
 
-    g2sr-bench-rounds [--rounds 6] [--out DIR] [--config LABEL=ARGS ...] [-- BENCH_ARGS ...]
+    g2sr-bench-rounds [--rounds 6] [--out DIR] [--overwrite] [--config LABEL=ARGS ...] [-- BENCH_ARGS ...]
 
 A box whose speed drifts (this project's 2-core CPU box: up to 1.5x within minutes) cannot be
 measured by one run per configuration one after the other: the configurations are run in turn, each
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shlex
 import subprocess
 import sys
@@ -119,6 +120,9 @@ def parse_configs(items: Sequence[str]) -> dict[str, list[str]]:
     return configs
 
 
+REPORT_NAME = re.compile(r"round\d+_\d+\.json")  # one run's report (run_rounds), not a user's roundtrip.json
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     common: list[str] = []
@@ -137,7 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--rounds must be >= 1, got {a.rounds}")
     if a.out.exists() and not a.out.is_dir():
         p.error(f"--out {a.out} is a file; name a folder")
-    earlier = sorted(a.out.glob("round*_*.json")) + [f for f in (a.out / "rounds.md",) if f.exists()] if a.out.is_dir() else []
+    earlier = sorted(f for f in a.out.glob("round*_*.json") if REPORT_NAME.fullmatch(f.name)) if a.out.is_dir() else []
+    earlier += [f for f in (a.out / "rounds.md",) if f.exists()]
     if earlier and not a.overwrite:  # a rerun (even a failing one) replaced them, or mixed its reports with them
         p.error(f"--out {a.out} holds an earlier run's results ({len(earlier)} files); pass --overwrite to replace them")
     try:

@@ -159,9 +159,10 @@ def _first_existing(*paths: Path) -> Optional[Path]:
 
 
 def read_poses(path: Path) -> list[Optional[np.ndarray]]:
-    """g2sr poses.txt: line i = frame i's camera-to-world 4x4, row-major, or a word marking a frame without
-    a pose (e.g. nan); '#' comment lines and trailing blank lines are no frame. ValueError for a line of
-    another count of numbers: it would shift every later frame's pose (a header line once did)."""
+    """g2sr poses.txt: line i = frame i's camera-to-world 4x4, row-major; a frame without a pose is a
+    blank line, one word, or NaNs only (e.g. nan); '#' comment lines and trailing blank lines are no
+    frame. ValueError for a line of another count of numbers, or of several words: it would shift every
+    later frame's pose (a header line once did)."""
     lines = path.read_text().splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
@@ -174,7 +175,7 @@ def read_poses(path: Path) -> list[Optional[np.ndarray]]:
             vals = np.array([float(v) for v in words], dtype=np.float64)
         except ValueError:
             vals = None
-        if vals is not None and vals.size not in (0, 16):
+        if vals is not None and vals.size not in (0, 16) and not np.isnan(vals).all():
             raise ValueError(f"{path}:{n}: expected 16 numbers (a row-major 4x4 pose), got {vals.size}")
         if vals is None and len(words) > 1:  # a header or a note, not one word marking a missing pose
             raise ValueError(f"{path}:{n}: not a pose line ({line.strip()[:40]!r}); mark comments with '#'")

@@ -15,7 +15,8 @@ import numpy as np
 import torch
 
 from g2sr_core.geometry import quat_to_rotmat
-from g2sr_core.pipeline import MAX_BLOCK_SIZE
+from g2sr_core.pipeline import MAX_BLOCK_SIZE, MAX_WORLD_COORDINATE_M
+from g2sr_core.tsdf import MESH_BLOCK_KEY_LIMIT
 
 IMAGE_TRANSPORTS = ("raw", "compressed")
 POSE_TYPES = ("pose", "odometry")
@@ -28,6 +29,8 @@ MAP_DROP_POLICIES = ("oldest", "farthest")
 MAX_DURATION_S = 3.2e7
 
 # Parameters that shape subscriptions, threads or devices: changing them needs a restart.
+# Smallest mesh block whose keys hold a map twice the cameras' reach from the origin (mesh_blocks' packing)
+MIN_MESH_BLOCK_M = 2 * MAX_WORLD_COORDINATE_M / MESH_BLOCK_KEY_LIMIT
 # Messages a subscription may hold: 10,000 VGA images are 9 GB already
 MAX_INPUT_QOS_DEPTH = 10_000
 READ_ONLY = frozenset({"image_transport", "pose_type", "input_qos", "input_qos_depth", "queue_size", "device", "world_frame"})
@@ -133,7 +136,9 @@ class NodeConfig:
             e.append(f"splats_per_block must be <= block_size² = {self.block_size ** 2} (a splat per pixel), got {self.splats_per_block}")
         if self.input_qos_depth > MAX_INPUT_QOS_DEPTH:  # 2^31 failed inside rclpy with a TypeError at start
             e.append(f"input_qos_depth must be <= {MAX_INPUT_QOS_DEPTH}, got {self.input_qos_depth}")
-        if math.isfinite(self.mesh_block_size_m) and self.mesh_block_size_m < self.tsdf_voxel_size_m:
+        if self.mesh_block_size_m < MIN_MESH_BLOCK_M:  # a map within the world's bounds must fit the block keys
+            e.append(f"mesh_block_size_m must be >= {MIN_MESH_BLOCK_M:.3g} m, got {self.mesh_block_size_m}")
+        elif math.isfinite(self.mesh_block_size_m) and self.mesh_block_size_m < self.tsdf_voxel_size_m:
             # a block smaller than a voxel holds a triangle or none: one marker per triangle
             e.append(f"mesh_block_size_m ({self.mesh_block_size_m}) must be >= tsdf_voxel_size_m ({self.tsdf_voxel_size_m})")
         if self.tsdf_sdf_trunc_m < self.tsdf_voxel_size_m:

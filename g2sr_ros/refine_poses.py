@@ -80,8 +80,8 @@ def check_workdir(workdir: Path) -> None:
     if not (workdir / WORKDIR_MARK).exists():
         foreign = [name for name in ("database.db", "sparse") if (workdir / name).exists()]
         if foreign:
-            raise ValueError(f"--workdir {workdir} holds {' and '.join(foreign)} that this tool did not make; "
-                             "give --workdir a folder of its own")
+            raise ValueError(f"--workdir {workdir} holds {' and '.join(foreign)} that this tool did not make (or a version "
+                             f"before the {WORKDIR_MARK} mark did: remove them); give --workdir a folder of its own")
 
 
 def claim_workdir(workdir: Path) -> None:
@@ -232,7 +232,7 @@ def check_outputs(a: argparse.Namespace) -> None:
     check_result_file(a.out, "OUT")
     sources = {(a.folder / name).resolve() for name in ("poses.txt", "groundtruth.txt")}
     if a.json is not None:
-        check_result_file(a.json, "--json", protect=[a.out, *sources], json_file=True)
+        check_result_file(a.json, "--json", protect=[a.out, *sources, a.folder / "meta.json"], json_file=True)
     if a.workdir is not None:
         check_workdir(a.workdir)  # before the work too
     if a.out.resolve() in sources:

@@ -181,7 +181,8 @@ def color_to_image_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str, encoding: 
     h, w = rgb.shape[:2]
     return Image(
         header=_header(stamp_ns, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
-        step=out[0].nbytes, data=out.tobytes(),  # not strides[0]: a one-row view is "contiguous" at any stride
+        step=w * out.itemsize * (out.shape[2] if out.ndim == 3 else 1), data=out.tobytes(),  # not strides[0]: a one-row
+        # view is "contiguous" at any stride
     )
 
 
@@ -221,5 +222,5 @@ def depth_to_image_msg(depth_m: np.ndarray, stamp_ns: int, frame_id: str, encodi
     h, w = depth_m.shape
     return Image(
         header=_header(stamp_ns, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
-        step=out[0].nbytes, data=out.tobytes(),
+        step=w * out.itemsize, data=out.tobytes(),
     )

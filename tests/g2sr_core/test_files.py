@@ -27,6 +27,24 @@ def test_written_files_get_the_usual_permissions(tmp_path):
     assert path.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0o600: other users may read a saved map
 
 
+def test_a_result_file_replaces_only_an_earlier_result(tmp_path):
+    from g2sr_core.files import check_result_file
+
+    (tmp_path / "r.json").write_text('{"rps": 1}')
+    (tmp_path / "empty.json").write_text("")  # mktemp's
+    (tmp_path / "notes.txt").write_text("mine")
+    assert check_result_file(tmp_path / "r.json", "--json", json_file=True) == tmp_path / "r.json"
+    assert check_result_file(tmp_path / "empty.json", "--json", json_file=True)
+    with pytest.raises(ValueError, match="is not a JSON file"):
+        check_result_file(tmp_path / "notes.txt", "--json", json_file=True)
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    for inside in (bag, bag / "metadata.yaml", bag / "sub" / "x.json"):
+        (bag / "sub").mkdir(exist_ok=True)
+        with pytest.raises(ValueError, match="would write over|is a folder"):
+            check_result_file(inside, "--json", protect=[bag])
+
+
 def test_json_text_is_strict_json():
     import json
     import math

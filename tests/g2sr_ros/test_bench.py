@@ -89,8 +89,9 @@ def test_bench_refuses_bad_devices_sizes_and_json_targets_before_running(tmp_pat
             main(["--bag", str(bag), flag, "0"])
         assert exit_info.value.code == 2 and "expected an integer in 1..16384" in capsys.readouterr().err
     # --json inside the input bag (its metadata.yaml was replaced), or over a file that is not an earlier result
-    assert main(["--bag", str(bag), "--json", str(bag / "metadata.yaml")]) == 2
-    assert "would write over" in capsys.readouterr().err
+    for args in (["--bag", str(bag)], []):  # the demo bag is the input without --bag
+        assert main([*args, "--json", str(bag / "metadata.yaml")]) == 2
+        assert "would write over" in capsys.readouterr().err
     notes = tmp_path / "notes.txt"
     notes.write_text("mine")
     assert main(["--bag", str(bag), "--json", str(notes)]) == 2

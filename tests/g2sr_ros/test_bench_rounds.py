@@ -64,9 +64,12 @@ def test_a_failing_run_stops_the_rounds_and_keeps_what_ran(tmp_path, capsys):
     assert [p.name for p in out.glob("round*_*.json")] == ["round1_0.json"]
     assert "| RPS, each run |" in (out / "rounds.md").read_text()
     kept = (out / "rounds.md").read_text()
+    (out / "roundtrip_notes.json").write_text("{}")  # a user's file: not one of the reports
     with pytest.raises(SystemExit) as exit_info:  # a rerun into the folder must not replace (or mix with) these results
         main(["--rounds", "1", "--out", str(out), "--config", "bad=--set nope=1"])
     assert exit_info.value.code == 2 and "pass --overwrite" in capsys.readouterr().err
-    assert (out / "rounds.md").read_text() == kept and [p.name for p in out.glob("round*_*.json")] == ["round1_0.json"]
+    assert (out / "rounds.md").read_text() == kept
+    assert sorted(p.name for p in out.glob("round*_*.json")) == ["round1_0.json", "roundtrip_notes.json"]
     assert main(["--rounds", "1", "--out", str(out), "--overwrite", "--config", "bad=--set nope=1", "--", *_TINY]) == 1
-    assert not list(out.glob("round*_*.json")) and (out / "rounds.md").read_text() == "no completed runs\n"
+    assert [p.name for p in out.glob("round*_*.json")] == ["roundtrip_notes.json"]  # only this run's reports went
+    assert (out / "rounds.md").read_text() == "no completed runs\n"

@@ -60,4 +60,4 @@ def test_json_inside_the_bag_and_size_0_are_refused(tmp_path, sequence, capsys):
     assert "would write over" in capsys.readouterr().err and (tmp_path / "bag" / "metadata.yaml").read_text() == before
     with pytest.raises(SystemExit) as exit_info:  # it ran at the bag's own size before
         main([str(tmp_path / "bag"), "--width", "0", "--height", "48"])
-    assert exit_info.value.code == 2
+    assert exit_info.value.code == 2 and "expected an integer in 1..16384" in capsys.readouterr().err

@@ -397,6 +397,7 @@ def test_intrinsics_flags_refuse_what_is_no_camera(g2sr_folder, tmp_path, capsys
     ({"poses.txt": "# 4x4 camera-to-world\n"}, [], None),
     ({"poses.txt": "frame pose matrix\n"}, [], "not a pose line"),
     ({"poses.txt": "1 0 0 0\n"}, [], "expected 16 numbers"),
+    ({"poses.txt": "nan\n"}, [], "frame 0 without a pose"),  # a frame without a pose: no error, the rest shift by it
     ({"meta.json": "[]"}, [], "expected a JSON object"),
     ({"meta.json": "{width: 4"}, [], "meta.json: not valid JSON"),
     ({"meta.json": json.dumps({"width": 32.9, "height": 24})}, [], "must be whole numbers"),
@@ -412,6 +413,10 @@ def test_inputs_that_would_make_garbage_are_refused(g2sr_folder, tmp_path, capsy
             text += (g2sr_folder / name).read_text()
         (g2sr_folder / name).write_text(text)
     if message is None:  # a '#' comment: no frame, no shift
+        assert main([str(g2sr_folder), str(tmp_path / "bag"), *args]) == 0
+        np.testing.assert_allclose(pose_to_matrix(read_bag(tmp_path / "bag")["/camera/pose"][0][1]), pose(0), atol=1e-9)
+        return
+    if message == "frame 0 without a pose":  # 'nan' marks frame 0 poseless: image i now has line i's pose
         assert main([str(g2sr_folder), str(tmp_path / "bag"), *args]) == 0
         np.testing.assert_allclose(pose_to_matrix(read_bag(tmp_path / "bag")["/camera/pose"][0][1]), pose(0), atol=1e-9)
         return

@@ -109,6 +109,10 @@ def test_outputs_are_checked_before_the_sfm(perturbed_folder, tmp_path, capsys):
     for target in (tmp_path / "p.txt", root / "poses.txt"):
         assert main([str(root), str(tmp_path / "p.txt"), "--json", str(target)]) == 2
         assert "would write over" in capsys.readouterr().err
+    (root / "meta.json").write_text("{}") if not (root / "meta.json").exists() else None
+    meta = (root / "meta.json").read_text()
+    assert main([str(root), str(tmp_path / "p.txt"), "--json", str(root / "meta.json")]) == 2  # JSON, but an input
+    assert "would write over" in capsys.readouterr().err and (root / "meta.json").read_text() == meta
     assert main([str(root), str(tmp_path / "p.txt"), "--json", str(kept)]) == 2
     assert "is not a JSON file: not replacing it" in capsys.readouterr().err and kept.read_text() == "mine"
     assert (root / "poses.txt").read_text() == source
