@@ -61,7 +61,7 @@ def render_surfels(cam: Camera, surfels: Surfels, config: RenderConfig = RenderC
     problem = camera_problem(cam)
     if problem is not None:
         raise ValueError(f"render_surfels: {problem}")
-    if not (surfels.means.dtype in (torch.float32, torch.float64) or not surfels.means.dtype.is_floating_point):
+    if surfels.means.dtype.is_floating_point and surfels.means.dtype not in (torch.float32, torch.float64):
         raise ValueError(f"render_surfels: surfels must be float32 or float64, got {surfels.means.dtype}")
     if config.sigma_cutoff <= 0 or min(config.tile, config.chunk_pairs, config.chunk_pairs_cuda, config.group_pairs) <= 0:
         raise ValueError("RenderConfig needs sigma_cutoff > 0 and tile, chunk_pairs(_cuda), group_pairs > 0")

@@ -28,11 +28,12 @@ MAP_DROP_POLICIES = ("oldest", "farthest")
 # Longest duration parameter (a year): durations become integer nanoseconds, where 1e300 s overflowed.
 MAX_DURATION_S = 3.2e7
 
-# Parameters that shape subscriptions, threads or devices: changing them needs a restart.
 # Smallest mesh block whose keys hold a map twice the cameras' reach from the origin (mesh_blocks' packing)
 MIN_MESH_BLOCK_M = 2 * MAX_WORLD_COORDINATE_M / MESH_BLOCK_KEY_LIMIT
 # Messages a subscription may hold: 10,000 VGA images are 9 GB already
 MAX_INPUT_QOS_DEPTH = 10_000
+
+# Parameters that shape subscriptions, threads or devices: changing them needs a restart.
 READ_ONLY = frozenset({"image_transport", "pose_type", "input_qos", "input_qos_depth", "queue_size", "device", "world_frame"})
 
 

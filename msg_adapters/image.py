@@ -179,10 +179,10 @@ def color_to_image_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str, encoding: 
         raise ValueError(f"color_to_image_msg: encoding {encoding!r} not supported (rgb8, bgr8, mono8)")
     out = np.ascontiguousarray(out)
     h, w = rgb.shape[:2]
+    # the step from the width, not strides[0]: numpy calls a one-row view "contiguous" at any row stride
     return Image(
         header=_header(stamp_ns, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
-        step=w * out.itemsize * (out.shape[2] if out.ndim == 3 else 1), data=out.tobytes(),  # not strides[0]: a one-row
-        # view is "contiguous" at any stride
+        step=w * out.itemsize * (out.shape[2] if out.ndim == 3 else 1), data=out.tobytes(),
     )
 
 

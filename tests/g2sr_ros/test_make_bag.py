@@ -394,10 +394,8 @@ def test_intrinsics_flags_refuse_what_is_no_camera(g2sr_folder, tmp_path, capsys
     (None, ["--t0", "1e300"], "--t0 must be a time since the epoch"),
     (None, ["--t0", "2147483646", "--fps", "1"], "the last frame's stamp would be"),
     # a header line shifted every pose by one frame, silently
-    ({"poses.txt": "# 4x4 camera-to-world\n"}, [], None),
     ({"poses.txt": "frame pose matrix\n"}, [], "not a pose line"),
     ({"poses.txt": "1 0 0 0\n"}, [], "expected 16 numbers"),
-    ({"poses.txt": "nan\n"}, [], "frame 0 without a pose"),  # a frame without a pose: no error, the rest shift by it
     ({"meta.json": "[]"}, [], "expected a JSON object"),
     ({"meta.json": "{width: 4"}, [], "meta.json: not valid JSON"),
     ({"meta.json": json.dumps({"width": 32.9, "height": 24})}, [], "must be whole numbers"),
@@ -412,16 +410,18 @@ def test_inputs_that_would_make_garbage_are_refused(g2sr_folder, tmp_path, capsy
         if name == "poses.txt":  # a line put before the poses
             text += (g2sr_folder / name).read_text()
         (g2sr_folder / name).write_text(text)
-    if message is None:  # a '#' comment: no frame, no shift
-        assert main([str(g2sr_folder), str(tmp_path / "bag"), *args]) == 0
-        np.testing.assert_allclose(pose_to_matrix(read_bag(tmp_path / "bag")["/camera/pose"][0][1]), pose(0), atol=1e-9)
-        return
-    if message == "frame 0 without a pose":  # 'nan' marks frame 0 poseless: image i now has line i's pose
-        assert main([str(g2sr_folder), str(tmp_path / "bag"), *args]) == 0
-        np.testing.assert_allclose(pose_to_matrix(read_bag(tmp_path / "bag")["/camera/pose"][0][1]), pose(0), atol=1e-9)
-        return
     assert main([str(g2sr_folder), str(tmp_path / "bag"), *args]) == 2
     assert message in capsys.readouterr().err and not (tmp_path / "bag").exists()
+
+
+@pytest.mark.parametrize("first_line", [
+    "# 4x4 camera-to-world\n",  # a comment: no frame, so no shift
+    "nan\n",  # a frame without a pose: frame 0 is skipped, image i keeps line i's pose
+])
+def test_poses_txt_comments_and_poseless_frames_are_accepted(g2sr_folder, tmp_path, first_line):
+    (g2sr_folder / "poses.txt").write_text(first_line + (g2sr_folder / "poses.txt").read_text())
+    assert main([str(g2sr_folder), str(tmp_path / "bag")]) == 0
+    np.testing.assert_allclose(pose_to_matrix(read_bag(tmp_path / "bag")["/camera/pose"][0][1]), pose(0), atol=1e-9)
 
 
 def test_colour_images_of_another_size_and_images_without_a_pose_are_counted(g2sr_folder, tmp_path, capsys):
