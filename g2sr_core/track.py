@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from g2sr_core.types import Splats2D, as_index
+from g2sr_core.types import Splats2D, as_index, take_rows
 
 # Half the footprint of DIS "medium"'s patch (8 px at its finest scale, half resolution): a sigma point
 # this far inside has a whole patch around it. 0 keeps every sigma point that is inside the images.
@@ -36,7 +36,7 @@ class TrackResult:
     def select(self, mask: Tensor) -> "TrackResult":
         """The tracks where mask [N] (bool or indices) selects."""
         idx = as_index(mask)
-        return TrackResult(self.splats.select(idx), self.affines[idx], self.valid[idx])
+        return TrackResult(self.splats.select(idx), take_rows(self.affines, idx), take_rows(self.valid, idx))
 
 
 def _check_flow(flow: Tensor, name: str) -> None:

@@ -33,7 +33,7 @@ from torch import Tensor
 from g2sr_core.geometry import rotmat_to_quat
 from g2sr_core.compiled import Kernels
 from g2sr_core.lm_kernels import lm_iteration, normal_equations
-from g2sr_core.types import Camera, Surfels
+from g2sr_core.types import Camera, Surfels, put_rows, take_rows
 
 _F64 = torch.float64
 PRECISIONS = {"float32": torch.float32, "float64": torch.float64}
@@ -359,7 +359,7 @@ def _levenberg_marquardt(kernels: Kernels, obs: Tensor, usedf: Tensor, cams: tup
     z, uv, S_hat = (torch.zeros(N, K, *d, dtype=mu.dtype, device=dev) for d in ((), (2,), (3,)))
     idx = active.nonzero()[:, 0]
     v_obs, v_used = obs[..., idx], usedf[:, idx]
-    state = (mu[idx], R[idx], log_s[idx])
+    state = (take_rows(mu, idx), take_rows(R, idx), take_rows(log_s, idx))
     H, g, cost, w_z, w_uv, w_Sh = kernels.run(normal_equations, idx.numel(), v_obs, v_used, *cams, *state)
     lam = torch.full_like(cost, cfg.damping)
     # below ~1e3 ulp² the surrogate cost is rounding noise (float32: ~1e-11): trial steps would only chase it
@@ -371,8 +371,8 @@ def _levenberg_marquardt(kernels: Kernels, obs: Tensor, usedf: Tensor, cams: tup
     limits = (cfg.step_size, cfg.damping, cfg.ftol, cost_tol, cfg.max_damping, cfg.min_depth)
 
     def write_back(st):
-        mu[idx], R[idx], log_s[idx] = st[0], st[1], st[2]
-        z[idx], uv[idx], S_hat[idx], converged[idx] = st[7], st[8], st[9], st[11]
+        for dst, src in zip((mu, R, log_s, z, uv, S_hat, converged), (st[0], st[1], st[2], st[7], st[8], st[9], st[11])):
+            put_rows(dst, idx, src)
 
     n_stragglers = int(cfg.straggler_fraction * idx.numel())
     moving = int(act.sum())
@@ -388,8 +388,8 @@ def _levenberg_marquardt(kernels: Kernels, obs: Tensor, usedf: Tensor, cams: tup
         if moving < 0.9 * idx.numel():  # shrink the working set to the splats still moving
             write_back(state)
             keep = act.nonzero()[:, 0]
-            idx, v_obs, v_used = idx[keep], v_obs[..., keep], v_used[:, keep]
-            state = tuple(t[keep] for t in state)
+            idx, v_obs, v_used = take_rows(idx, keep), v_obs[..., keep], v_used[:, keep]
+            state = tuple(take_rows(t, keep) for t in state)
     write_back(state)
     return mu, R, log_s, converged, z, uv, S_hat
 

@@ -106,12 +106,27 @@ def camera_problem(cam: Camera) -> str | None:
     return None
 
 
+def take_rows(t: Tensor, idx: Tensor) -> Tensor:
+    """t[idx] for non-negative integer indices idx [M] into dim 0 -> [M, ...]. index_select copies whole
+    rows: on CPU 2-3x faster than advanced indexing of an [N, ...] tensor (README Performance, session 15)."""
+    return t.index_select(0, idx.to(t.device))
+
+
+def put_rows(t: Tensor, idx: Tensor, rows: Tensor) -> None:
+    """t[idx] = rows in place, for distinct non-negative int64 indices idx [M] (index_copy_: ~1.7x faster on CPU)."""
+    t.index_copy_(0, idx, rows)
+
+
 def as_index(mask: Tensor) -> Tensor:
-    """A selection as indices: bool [N] -> the indices where True (searched once, where indexing each
-    field with the mask would search it per field); integer indices pass through."""
+    """A selection as indices for ``take_rows``: bool [N] -> the indices where True (searched once, where
+    indexing each field with the mask would search it per field); integer indices [M] pass through."""
     if mask.dtype != torch.bool:
-        if mask.is_floating_point():
+        if mask.is_floating_point() or mask.is_complex():
             raise ValueError(f"a selection must be a bool mask or integer indices, got {mask.dtype}")
+        if mask.ndim != 1:
+            raise ValueError(f"selection indices must be [M], got shape {tuple(mask.shape)}")
+        if mask.numel() and int(mask.min()) < 0:
+            raise ValueError("selection indices must be >= 0 (no counting from the end)")
         return mask
     if mask.ndim != 1:
         raise ValueError(f"a selection mask must be [N], got shape {tuple(mask.shape)}")
@@ -136,7 +151,7 @@ class Splats2D:
     def select(self, mask: Tensor) -> "Splats2D":
         """The splats where mask [N] (bool or indices) selects."""
         idx = as_index(mask)
-        return Splats2D(self.means[idx], self.covs[idx], self.colors[idx], self.opacities[idx])
+        return Splats2D(*(take_rows(t, idx) for t in (self.means, self.covs, self.colors, self.opacities)))
 
 
 @dataclass
@@ -165,13 +180,9 @@ class Surfels:
         """The surfels where mask [N] (bool or indices) selects."""
         idx = as_index(mask)
         return Surfels(
-            self.means[idx],
-            self.quats[idx],
-            self.scales[idx],
-            self.colors[idx],
-            self.opacities[idx],
-            None if self.valid is None else self.valid[idx],
-            None if self.residual is None else self.residual[idx],
+            *(take_rows(t, idx) for t in (self.means, self.quats, self.scales, self.colors, self.opacities)),
+            None if self.valid is None else take_rows(self.valid, idx),
+            None if self.residual is None else take_rows(self.residual, idx),
         )
 
     def only_valid(self) -> "Surfels":

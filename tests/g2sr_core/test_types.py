@@ -54,3 +54,29 @@ def test_an_integer_valid_mask_is_a_mask_not_indices():
     assert as_index(torch.tensor([2, 0])).tolist() == [2, 0]  # integer indices pass through
     with pytest.raises(ValueError, match="bool mask or integer indices"):
         as_index(torch.tensor([1.0, 0.0]))
+
+
+def test_selections_by_mask_and_by_indices_agree_and_bad_indices_are_refused():
+    n = 7
+    s = Surfels(torch.randn(n, 3), torch.randn(n, 4), torch.rand(n, 2), torch.rand(n, 3), torch.rand(n),
+                valid=torch.rand(n) > 0.5, residual=torch.rand(n))
+    mask = torch.tensor([True, False, True, True, False, False, True])
+    by_mask, by_index = s.select(mask), s.select(torch.tensor([0, 2, 3, 6]))
+    for name in ("means", "quats", "scales", "colors", "opacities", "valid", "residual"):
+        assert torch.equal(getattr(by_mask, name), getattr(s, name)[mask]), name
+        assert torch.equal(getattr(by_index, name), getattr(s, name)[mask]), name
+    assert len(s.select(torch.zeros(n, dtype=torch.bool))) == 0
+    with pytest.raises(ValueError, match=">= 0"):
+        s.select(torch.tensor([0, -1]))  # advanced indexing would count from the end
+    with pytest.raises(ValueError, match=r"must be \[M\]"):
+        s.select(torch.tensor([[0, 1]]))
+
+
+def test_put_rows_writes_the_rows_it_is_given():
+    from g2sr_core.types import put_rows, take_rows
+
+    t = torch.zeros(5, 2, 2)
+    idx = torch.tensor([4, 1])
+    put_rows(t, idx, torch.ones(2, 2, 2) * torch.tensor([2.0, 3.0]).view(2, 1, 1))
+    assert t[:, 0, 0].tolist() == [0.0, 3.0, 0.0, 0.0, 2.0]
+    assert torch.equal(take_rows(t, idx), t[idx])
