@@ -139,6 +139,8 @@ class Reconstruction:
     # the surfels of this call's own triangulation problems, without those reused from the cache
     # (``keys``): what a map should add, where ``surfels`` is the whole window
     new_surfels: Surfels | None = None
+    # views whose pixels all but agree (std < UNIFORM_VIEW_STD): their problems gave no surfel
+    uniform_views: tuple[int, ...] = ()
 
 
 class _StageTimer:
@@ -310,4 +312,4 @@ class Reconstructor:
                 new = out
             else:
                 new = Surfels.cat(new_parts) if new_parts else out.select(torch.zeros(len(out), dtype=torch.bool, device=out.means.device))
-        return Reconstruction(out, timer.ms, n_det, n_trk, cams, new)
+        return Reconstruction(out, timer.ms, n_det, n_trk, cams, new, tuple(i for i, u in enumerate(uniform) if u))

@@ -57,7 +57,8 @@ LATENCY_HISTORY = 200  # windows kept for the latency percentiles
 
 class ReconstructorLike(Protocol):
     def reconstruct(self, images: Sequence[np.ndarray], cameras: Sequence[Camera], keys: Sequence[Any] | None = None) -> Any:
-        """-> an object with ``surfels`` (the window) and ``new_surfels`` (without reused problems)."""
+        """-> an object with ``surfels`` (the window), ``new_surfels`` (without reused problems) and optionally
+        ``uniform_views`` (indices of views too uniform to reconstruct, as g2sr_core's Reconstruction)."""
         ...
 
     def clear_cache(self) -> None: ...
@@ -450,6 +451,12 @@ class G2srNode(Node):
             return
         on_device: Surfels = recon.surfels.only_valid()
         new_on_device: Surfels = recon.new_surfels.only_valid()  # the map must not get a reused pair twice
+        uniform = getattr(recon, "uniform_views", ())
+        if uniform:
+            self.get_logger().warning(
+                f"window at {window[0].stamp_ns} ns: keyframe(s) {', '.join(str(window[i].stamp_ns) for i in uniform)} ns "
+                "nearly uniform (pixel std < 1/255), no surfels from them: a covered lens, a black frame, or 10/12-bit "
+                "data in a 16-bit image encoding (read as a fraction of 65535)", throttle_duration_sec=5.0)
         depth = render_surfels(cams[0], on_device).depth.cpu().numpy().astype(np.float32)  # [H, W] NaN where empty
         surfels = on_device.to("cpu")
         ref, cfg = window[0], self.config
@@ -478,6 +485,8 @@ class G2srNode(Node):
         done = time.monotonic()
         with self._lock:
             self.counts["windows"] += 1
+            self.counts["windows_empty"] += len(surfels) == 0
+            self.counts["windows_uniform_view"] += bool(uniform)
             self._last_processing_ms = 1e3 * (done - t0)
             self._latencies_ms.append(1e3 * (done - job.enqueued_s))
             self._last_window_splats = len(surfels)
@@ -597,7 +606,8 @@ class G2srNode(Node):
                 "images_received": self.counts["image"], "camera_infos_received": self.counts["camera_info"],
                 "poses_received": self.counts["pose"], "frames_synced": self.counts["synced"],
                 "frames_no_motion": self.counts["no_motion"], "keyframes": self.counts["keyframes"],
-                "windows_reconstructed": self.counts["windows"],
+                "windows_reconstructed": self.counts["windows"], "windows_empty": self.counts["windows_empty"],
+                "windows_uniform_view": self.counts["windows_uniform_view"],
                 "image_rate_hz": f"{(self.counts['image'] - img_prev) / dt:.2f}",
                 "window_rate_hz": f"{(self.counts['windows'] - win_prev) / dt:.2f}",
                 "queue_depth": len(self._queue), "queue_size": self.config.queue_size, "worker_busy": self._busy,

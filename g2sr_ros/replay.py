@@ -225,6 +225,7 @@ class Replay:
         self.peak_mb: list[float] = []
         self.splat_counts: list[int] = []
         self.empty_windows = 0  # reconstructed, but no surfel (zero baseline, uniform views, nothing tracked)
+        self.uniform_view_windows = 0  # with a view whose pixels all but agree (its problems give no surfel)
         self.map_parts: list[Surfels] = []
         self.failures: Counter[str] = Counter()
 
@@ -232,6 +233,7 @@ class Replay:
         imgs, cams = [f.rgb for f in frames], [f.camera for f in frames]
         if self.reconstructor is not None:
             rec = self.reconstructor.reconstruct(imgs, cams)
+            self.uniform_view_windows += bool(rec.uniform_views)
             return rec.surfels, rec.timings_ms
         parts, timings = [], Counter()
         t0 = time.perf_counter()
@@ -282,6 +284,7 @@ class Replay:
             "windows": len(total),
             "windows_planned": windows_planned,
             "windows_empty": self.empty_windows,
+            "windows_uniform_view": self.uniform_view_windows,
             "windows_scored": len(self.metrics),
             **m,
             "rps": 1e3 / median(total) if total else math.nan,
@@ -297,7 +300,9 @@ def print_table(summary: dict, out=None) -> None:
     rows = [
         ("method", summary["method"]),
         ("windows (scored targets)", f"{summary['windows']} ({summary['windows_scored']})"
-         + (f", {summary['windows_empty']} with no surfel" if summary.get("windows_empty") else "")),
+         + (f", {summary['windows_empty']} with no surfel" if summary.get("windows_empty") else "")
+         + (f", {summary['windows_uniform_view']} with a uniform view (blank frames, or 10/12-bit data in a 16-bit encoding?)"
+            if summary.get("windows_uniform_view") else "")),
         ("AbsDiff [m]", f"{summary['abs_diff_m']:.4f}"),
         ("AbsRel [%]", f"{100 * summary['abs_rel']:.2f}"),
         ("delta<1.25 [%]", f"{100 * summary['delta_125']:.2f}"),

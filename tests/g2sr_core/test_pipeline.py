@@ -107,9 +107,12 @@ def test_a_uniform_view_gives_no_surfels(frames, reconstructor):
     f0, f1 = frames[0], frames[GAP]
     for value in (0, 128):
         flat = np.full_like(f1.rgb, value)
-        assert len(reconstructor.reconstruct([f0.rgb, flat], [_camera(f0), _camera(f1)]).surfels) == 0
-        assert len(reconstructor.reconstruct([flat, flat.copy()], [_camera(f0), _camera(f1)]).surfels) == 0
-    assert len(reconstructor.reconstruct([f0.rgb, f1.rgb], [_camera(f0), _camera(f1)]).surfels) > 1000
+        out = reconstructor.reconstruct([f0.rgb, flat], [_camera(f0), _camera(f1)])
+        assert len(out.surfels) == 0 and out.uniform_views == (1,)  # named, so callers can say why the window is empty
+        out = reconstructor.reconstruct([flat, flat.copy()], [_camera(f0), _camera(f1)])
+        assert len(out.surfels) == 0 and out.uniform_views == (0, 1)
+    out = reconstructor.reconstruct([f0.rgb, f1.rgb], [_camera(f0), _camera(f1)])
+    assert len(out.surfels) > 1000 and out.uniform_views == ()
 
 
 def test_zero_baseline_gives_no_surfels_and_no_error(frames, reconstructor):

@@ -249,6 +249,7 @@ def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
     d = rig.diag(lambda d: int(d["windows_reconstructed"]) == n_windows)
     assert int(d["windows_reconstructed"]) == n_windows and int(d["keyframes"]) == len(kfs)
     assert float(d["latency_ms_p50"]) > 0 and d["drops_total"] == "0"
+    assert d["windows_empty"] == "0" and d["windows_uniform_view"] == "0"
     assert d["warming_up"] == "False" and rig.got["diag"][-1].status[0].message == "mapping"
 
     # services: save writes both PLYs and names them; pause stops intake; reset empties the map
@@ -423,6 +424,23 @@ def test_bad_input_is_counted_and_the_node_survives(rig_factory, frames):
     d = rig.diag(lambda d: d.get("drop_stamp_backwards") == "1")
     assert int(d["drops_total"]) >= 6 and d["drop_pose_invalid"] == "2"
     assert rig.node._worker.is_alive()
+
+
+def test_a_black_keyframe_is_named_and_counted(rig_factory, frames):
+    """A uniform view gives no surfel (g2sr_core): the node says which keyframe and what it may be."""
+    rig = rig_factory({})
+    logs: list[str] = []
+    rig.peer.create_subscription(Log, "/rosout", lambda m: logs.append(m.msg),
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    kfs = keyframe_subset(frames, FAST["keyframe_min_translation_m"])
+    black = kfs[1]
+    for f in frames:
+        rig.send(Frame(np.zeros_like(f.rgb), f.depth, f.K, f.T_world_cam, f.stamp_ns) if f is black else f)
+        time.sleep(0.02)
+    assert rig.wait(lambda: rig.node.counts["windows"] >= len(kfs) - 1, 90.0), rig.state()
+    assert rig.wait(lambda: any("nearly uniform" in m and f"{black.stamp_ns}" in m for m in logs), 10.0), logs
+    d = rig.diag(lambda d: int(d["windows_reconstructed"]) == len(kfs) - 1)
+    assert d["windows_uniform_view"] == "2" and d["windows_empty"] == "2"  # the two windows with that keyframe
 
 
 def test_stalled_sync_warns_naming_topics_and_counts(rig_factory, frames):

@@ -338,6 +338,21 @@ def test_windows_without_a_surfel_are_counted_and_metrics_json_is_strict(sequenc
     assert "NaN" not in text
     metrics = json.loads(text)
     assert metrics["windows_empty"] == 5 and metrics["abs_rel"] is None and metrics["coverage"] == 0.0
+    assert metrics["windows_uniform_view"] == 0  # a still camera is not a blank one
+
+
+def test_windows_with_a_uniform_view_are_named(sequence, tmp_path, capsys):
+    # frames 2, 3, 6, 7, ... one grey level (a black frame; 12-bit data in a 16-bit encoding reads as nearly
+    # black too): with context gap 2, every window (i, i + 2) has one
+    dark = [BagFrame(np.full_like(f.rgb, 3) if i % 4 >= 2 else f.rgb, f.depth, f.K, f.T_world_cam, f.stamp_ns)
+            for i, f in enumerate(sequence)]
+    path = tmp_path / "dark"
+    write_frames_to_bag(dark, path)
+    out = tmp_path / "out"
+    assert main([str(path), "--out", str(out), "--quiet", "--detector", "grid", "--context-gap", "2", "--no-output-bag"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["windows"] >= 5 and metrics["windows_uniform_view"] == metrics["windows"] == metrics["windows_empty"]
+    assert "with a uniform view" in capsys.readouterr().out
 
 
 def test_a_missing_ground_truth_topic_is_said(bag, tmp_path, capsys):
