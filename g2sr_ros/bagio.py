@@ -6,6 +6,7 @@ directories with MCAP storage from rclpy message objects.
 from __future__ import annotations
 
 import logging
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -18,6 +19,17 @@ from rosbags.typesys import Stores, get_typestore
 log = logging.getLogger(__name__)
 
 _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+# A fully qualified ROS 2 topic name: '/'-separated tokens of letters, digits and underscores, none empty or
+# starting with a digit (ros2 bag play and rclpy refuse others)
+_TOPIC_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")
+
+
+def topic_name_problem(name: str) -> str | None:
+    """Why ``name`` is not a fully qualified ROS 2 topic name, or None."""
+    if _TOPIC_NAME.fullmatch(name):
+        return None if "__" not in name else f"topic name {name!r} has a double underscore (reserved in ROS 2)"
+    return (f"topic name {name!r} is not a fully qualified ROS 2 name: '/'-separated tokens of letters, digits and "
+            "underscores, none empty or starting with a digit (e.g. /camera/color/image_raw)")
 
 
 def msgtype_of(msg) -> str:
@@ -204,6 +216,9 @@ class BagWriter:
     def _connection(self, topic: str, msgtype: str):
         conn = self._connections.get(topic)
         if conn is None:
+            problem = topic_name_problem(topic)
+            if problem is not None:
+                raise ValueError(f"cannot record it: {problem}")
             if msgtype not in _TYPESTORE.fielddefs:
                 raise ValueError(f"message type {msgtype} is not in the Jazzy typestore; cannot record it")
             conn = self._writer.add_connection(topic, msgtype, typestore=_TYPESTORE)

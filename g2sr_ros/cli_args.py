@@ -29,3 +29,13 @@ def at_least(minimum: int, maximum: int | None = None) -> Callable[[str], int]:
 def image_side(minimum: int = 1) -> Callable[[str], int]:
     """An argparse type for --width / --height: an integer in minimum..MAX_IMAGE_SIDE."""
     return at_least(minimum, MAX_IMAGE_SIDE)
+
+
+def topic_name(text: str) -> str:
+    """An argparse type: a fully qualified ROS 2 topic name (``g2sr_ros.bagio.topic_name_problem``)."""
+    from g2sr_ros.bagio import topic_name_problem
+
+    problem = topic_name_problem(text)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(problem)
+    return text

@@ -42,7 +42,7 @@ import numpy as np
 from tqdm import tqdm
 
 from g2sr_ros.bagio import BagWriter
-from g2sr_ros.cli_args import at_least
+from g2sr_ros.cli_args import at_least, topic_name
 from g2sr_ros.demo_bag import COLOR_TOPIC, BagFrame, write_frames_to_bag
 from msg_adapters.camera_info import pinhole_problem
 from msg_adapters.pose import ROTATION_TOL, quat_xyzw_to_rotmat
@@ -387,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("folder", type=Path, help="posed RGB-D folder")
     p.add_argument("out", type=Path, help="output rosbag2 directory")
     p.add_argument("--compressed", action="store_true", help="colour as JPEG sensor_msgs/CompressedImage")
-    p.add_argument("--image-topic", default=COLOR_TOPIC, help=f"colour topic (default {COLOR_TOPIC})")
+    p.add_argument("--image-topic", type=topic_name, default=COLOR_TOPIC, help=f"colour topic (default {COLOR_TOPIC})")
     p.add_argument("--jpeg-quality", type=int, default=90)
     p.add_argument("--max-frames", type=at_least(1), default=None, help="keep at most N frames (after --stride)")
     p.add_argument("--stride", type=at_least(1), default=1, help="keep every K-th source frame")

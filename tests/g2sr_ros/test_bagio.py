@@ -174,6 +174,18 @@ def test_writer_never_destroys_user_data(tmp_path):
             w.write("/x", camera_info_msg(K, 6, 8, 0, "cam"), 1)
 
 
+@pytest.mark.parametrize("topic", ["", "camera/image", "/camera//image", "/camera/image/", "/camera/2d", "/cam era",
+                                   "/camera/__image", "/~/image"])
+def test_writer_refuses_topic_names_ros_would_refuse(tmp_path, topic):
+    with pytest.raises(ValueError, match="not a fully qualified ROS 2 name|double underscore"):
+        with BagWriter(tmp_path / "bag") as w:
+            w.write(topic, matrix_to_pose_stamped(np.eye(4), 0, "map"), 0)
+    assert not (tmp_path / "bag").exists()
+    with BagWriter(tmp_path / "ok") as w:  # the names the tools write
+        for name in ("/camera/color/image_raw", "/g2sr/depth/camera_info", "/a_1/B2"):
+            w.write(name, matrix_to_pose_stamped(np.eye(4), 0, "map"), 0)
+
+
 def test_writer_replaces_a_bag_only_with_a_complete_one(tmp_path, monkeypatch):
     """The new bag is written beside the old one and moved in by close(); a write that raises, is
     discarded or fails to move in leaves the old bag readable, and no staging folder behind."""

@@ -359,6 +359,12 @@ def test_depth_extrinsic_with_a_coarser_depth_camera_fills_the_sampling_holes(g2
     assert both.mean() > 0.95 and np.abs(a[both] - b[both]).max() < 1e-6
 
 
+def test_a_bad_image_topic_is_refused_before_any_work(g2sr_folder, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main([str(g2sr_folder), str(tmp_path / "bag"), "--image-topic", "camera/image"])
+    assert "not a fully qualified ROS 2 name" in capsys.readouterr().err and not (tmp_path / "bag").exists()
+
+
 def test_a_failed_run_leaves_the_bag_at_out_as_it_was(g2sr_folder, tmp_path, capsys):
     out = tmp_path / "bag"
     assert main([str(g2sr_folder), str(out)]) == 0
