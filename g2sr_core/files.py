@@ -11,11 +11,24 @@ from typing import Callable, Sequence
 import numpy as np
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where the kernel reports it (Linux >= 4.7): setting it
+    to 0 and back, process-wide, made files other threads created meanwhile world-writable."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o077)  # elsewhere: the briefest change, and to the stricter mask
+    os.umask(mask)
+    return mask
+
+
 def _default_mode() -> int:
     """What open() would give a new file: 0o666 less the process umask (mkstemp's files are 0o600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
+    return 0o666 & ~_umask()
 
 
 def replace_atomically(path, write: Callable[[Path], None], suffix: str = ".tmp") -> Path:

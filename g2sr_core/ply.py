@@ -86,8 +86,10 @@ def write_splat_ply(path, surfels: Surfels) -> Path:
     """Write a 3DGS PLY atomically (temp file in the same folder, then rename). Returns the path."""
     path = Path(path)
     records = surfels_to_gs_records(surfels)
-    header = "ply\nformat binary_little_endian 1.0\ncomment written by g2sr_core.ply\n"
-    header += f"element vertex {records.shape[0]}\n" + "".join(f"property float {f}\n" for f in GS_FIELDS) + "end_header\n"
+    # "element vertex N" must be the third line: the 3DGS reference viewer (SIBR) and its forks read the count
+    # from there without parsing the header (a comment there made them load 0 splats); comments go last
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {records.shape[0]}\n"
+    header += "".join(f"property float {f}\n" for f in GS_FIELDS) + "comment written by g2sr_core.ply\nend_header\n"
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:

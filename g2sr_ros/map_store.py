@@ -22,6 +22,7 @@ class MapStore:
         self.max_splats = max_splats
         self.drop_policy = drop_policy
         self._map: Surfels | None = None
+        self._camera_center: Tensor | None = None  # the latest window's, for "farthest"
         self.windows_added = 0
         self.dropped_total = 0
 
@@ -30,6 +31,7 @@ class MapStore:
 
     def reset(self) -> None:
         self._map = None
+        self._camera_center = None
         self.windows_added = 0
 
     def surfels(self) -> Surfels:
@@ -40,14 +42,20 @@ class MapStore:
         part = Surfels(surfels.means, surfels.quats, surfels.scales, surfels.colors, surfels.opacities)  # map keeps geometry only
         self.windows_added += 1
         self._map = part if self._map is None else Surfels.cat([self._map, part.to(self._map.device)])
-        excess = len(self._map) - self.max_splats
+        self._camera_center = camera_center
+        return self.trim()
+
+    def trim(self) -> int:
+        """Drop splats beyond max_splats by the drop policy (after add, or when the cap was lowered). Returns
+        splats dropped."""
+        excess = len(self) - self.max_splats
         if excess <= 0:
             return 0
         if self.drop_policy == "oldest":
             # windows are appended in order and selections keep that order: the oldest are at the head
             keep = torch.arange(excess, len(self._map), device=self._map.device)
         else:
-            dist = (self._map.means - camera_center.to(self._map.means)).norm(dim=-1)  # [N]
+            dist = (self._map.means - self._camera_center.to(self._map.means)).norm(dim=-1)  # [N]
             keep = torch.topk(dist, self.max_splats, largest=False).indices.sort().values
         self._map = self._map.select(keep)
         self.dropped_total += excess

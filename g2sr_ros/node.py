@@ -238,8 +238,14 @@ class G2srNode(Node):
             if reconstructor is not None:
                 self._reconstructor = reconstructor
             self._map.max_splats, self._map.drop_policy = new.max_map_splats, new.map_drop_policy
+            if self._map.trim():  # a lowered cap holds now, not only from the next window on
+                self._map_dirty = True
             if TSDF_FIELDS & set(changed):
                 self._tsdf = TsdfMap(new.tsdf_config())  # a new voxel grid: the old mesh is gone
+                self._mesh_dirty = True
+            elif "mesh_enabled" in changed:
+                # off: the latched mesh is taken down (DELETEs) and ~/save writes none; on: it grows from the next window
+                self._tsdf.reset()
                 self._mesh_dirty = True
         self.get_logger().info(f"parameters updated: {', '.join(sorted(changed))}")
 
@@ -460,20 +466,19 @@ class G2srNode(Node):
         depth = render_surfels(cams[0], on_device).depth.cpu().numpy().astype(np.float32)  # [H, W] NaN where empty
         surfels = on_device.to("cpu")
         ref, cfg = window[0], self.config
-        if job.epoch != self._epoch:  # ~/reset came meanwhile: nothing of this window goes out (checked again below)
-            reconstructor.clear_cache()
-            self._count_drop("reset_discarded")
-            return
-        self.pub_splats.publish(surfels_to_pointcloud2(surfels, ref.stamp_ns, cfg.world_frame))
-        if cfg.publish_depth:
-            h, w = depth.shape
-            self.pub_depth.publish(depth_to_image_msg(depth, ref.stamp_ns, ref.frame_id, "32FC1"))
-            self.pub_depth_info.publish(camera_info_msg(ref.K, w, h, ref.stamp_ns, ref.frame_id))
+        splats_msg = surfels_to_pointcloud2(surfels, ref.stamp_ns, cfg.world_frame)
         with self._map_lock:
-            stale = job.epoch != self._epoch  # ~/reset came while this window was being reconstructed
+            # ~/reset came while this window was being reconstructed: nothing of it goes out. Checked and published
+            # under the map lock, which the reset takes after the epoch: its cleared map always comes after this
+            stale = job.epoch != self._epoch
             if stale:
                 reconstructor.clear_cache()  # its problems were cached after the reset cleared the cache
             else:
+                self.pub_splats.publish(splats_msg)
+                if cfg.publish_depth:
+                    h, w = depth.shape
+                    self.pub_depth.publish(depth_to_image_msg(depth, ref.stamp_ns, ref.frame_id, "32FC1"))
+                    self.pub_depth_info.publish(camera_info_msg(ref.K, w, h, ref.stamp_ns, ref.frame_id))
                 self._map.add(new_on_device.to("cpu"), cams[-1].center)
                 self._map_dirty = True
                 if cfg.mesh_enabled:
@@ -520,6 +525,9 @@ class G2srNode(Node):
             with self._map_lock:
                 surfels = self._map.surfels()
                 mesh = self._tsdf.extract_mesh()
+            if len(surfels) == 0:  # an empty file would pass for a saved map
+                response.success, response.message = False, "nothing saved: the map is empty (no window since the start or ~/reset)"
+                return response
             splat_path = write_splat_ply(out / f"g2sr_splats_{tag}.ply", surfels)
             mesh_path = write_mesh_ply(out / f"g2sr_mesh_{tag}.ply", mesh)  # checked: a full disk cannot cut it short
         except (OSError, RuntimeError) as err:

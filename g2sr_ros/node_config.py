@@ -148,6 +148,8 @@ class NodeConfig:
             e.append(f"device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if not self.world_frame:
             e.append("world_frame must not be empty")
+        elif self.world_frame.startswith("/"):  # tf2 refuses such frame ids: no output could be placed
+            e.append(f"world_frame must not start with '/' (tf2 frame ids do not), got {self.world_frame!r}")
         if not self.output_dir:
             e.append("output_dir must not be empty")
         else:

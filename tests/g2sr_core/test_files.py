@@ -27,6 +27,15 @@ def test_written_files_get_the_usual_permissions(tmp_path):
     assert path.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0o600: other users may read a saved map
 
 
+def test_writing_never_changes_the_process_umask(tmp_path, monkeypatch):
+    """Another thread creating a file meanwhile (the node's kernel store) would get the mask written then."""
+    seen = []
+    real = os.umask
+    monkeypatch.setattr(os, "umask", lambda m: seen.append(m) or real(m))
+    write_text_atomically(tmp_path / "a.txt", "x")
+    assert seen == []  # read from /proc/self/status (Linux)
+
+
 def test_a_result_file_replaces_only_an_earlier_result(tmp_path):
     from g2sr_core.files import check_result_file
 

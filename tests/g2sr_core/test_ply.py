@@ -29,7 +29,8 @@ def test_write_read_round_trip(tmp_path):
     header = raw[: raw.index(b"end_header\n") + len(b"end_header\n")].decode()
     assert "format binary_little_endian 1.0" in header
     n = int(s.valid.sum())
-    assert f"element vertex {n}\n" in header
+    # the third line: the 3DGS reference viewer (SIBR) reads the count there without parsing the header
+    assert header.splitlines()[:3] == ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     assert [l.split()[2] for l in header.splitlines() if l.startswith("property")] == HEADER_ORDER
     assert all(l.split()[1] == "float" for l in header.splitlines() if l.startswith("property"))
     assert len(raw) == len(header) + n * 17 * 4

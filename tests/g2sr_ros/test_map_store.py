@@ -39,6 +39,16 @@ def test_a_window_larger_than_the_cap_and_reset():
     assert len(m) == 0 and len(m.surfels()) == 0
 
 
+@pytest.mark.parametrize("policy,kept", [("oldest", [11, 12]), ("farthest", [10, 11])])
+def test_a_lowered_cap_applies_at_once_by_the_policy(policy, kept):
+    m = MapStore(max_splats=10, drop_policy=policy)
+    m.add(splats([0, 1, 2]), torch.zeros(3))
+    m.add(splats([10, 11, 12]), torch.tensor([10.0, 0, 0]))
+    m.max_splats = 2  # a parameter change: no window has to come first
+    assert m.trim() == 4 and sorted(m.surfels().means[:, 0].tolist()) == kept and m.dropped_total == 4
+    assert m.trim() == 0
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError, match="max_splats"):
         MapStore(0)

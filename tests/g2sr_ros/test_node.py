@@ -10,6 +10,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 import pytest
 
 os.environ["ROS_DOMAIN_ID"] = str(101 + os.getpid() % 100)  # no cross-talk with other test runs
@@ -661,11 +662,90 @@ def test_save_without_a_mesh_saves_the_splats_and_says_so(ctx, tmp_path):
                                                                              "output_dir": str(tmp_path)}.items()])
     try:
         response = node._on_save(Trigger.Request(), Trigger.Response())
+        assert not response.success and "the map is empty" in response.message  # an empty file is no saved map
+        assert not list(tmp_path.glob("g2sr_*"))
+        with node._map_lock:
+            node._map.add(_plane_surfels(5), torch.zeros(3))
+        response = node._on_save(Trigger.Request(), Trigger.Response())
         assert response.success, response.message
         assert "no mesh yet (nothing fused): not written" in response.message
         assert len(list(tmp_path.glob("g2sr_splats_*.ply"))) == 1 and not list(tmp_path.glob("g2sr_mesh_*"))
     finally:
         node.destroy_node()
+
+
+def _plane_surfels(n: int) -> "Surfels":
+    from g2sr_core.types import Surfels
+
+    means = torch.stack([torch.linspace(-0.5, 0.5, n), torch.zeros(n), torch.full((n,), 2.0)], -1)
+    return Surfels(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.full((n, 2), 0.05), torch.full((n, 3), 0.5),
+                   torch.full((n,), 0.9), torch.ones(n, dtype=torch.bool))
+
+
+def _capture(node: G2srNode) -> dict[str, list]:
+    """What the node publishes, in order: (topic key, message)."""
+    got: dict[str, list] = {"order": []}
+    for key, pub in (("splats", node.pub_splats), ("depth", node.pub_depth), ("map", node.pub_map), ("mesh", node.pub_mesh)):
+        got[key] = []
+        pub.publish = lambda m, k=key: (got[k].append(m), got["order"].append(k))
+    return got
+
+
+def test_turning_the_mesh_off_takes_it_down_and_a_lowered_map_cap_holds_at_once(ctx):
+    class NoReconstructor:
+        compiles_kernels = False
+
+        def clear_cache(self):
+            pass
+
+    node = G2srNode(context=ctx, reconstructor_factory=lambda c: NoReconstructor(),
+                    parameter_overrides=[Parameter("map_period_s", value=0.01), Parameter("mesh_period_s", value=0.01)])
+    try:
+        got = _capture(node)
+        K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+        with node._map_lock:
+            node._tsdf.integrate(np.full((48, 64), 2.0, np.float32), np.full((48, 64, 3), 128, np.uint8), K, np.eye(4))
+            node._map.add(_plane_surfels(40), torch.zeros(3))
+            node._mesh_dirty = node._map_dirty = True
+        node._publish_maps_if_due(force=True)
+        assert node._mesh_diff.sent and len(got["map"]) == 1 and got["map"][-1].width == 40
+        assert node._on_set_parameters([Parameter("mesh_enabled", value=False)]).successful
+        node._publish_maps_if_due(force=True)
+        assert not node._mesh_diff.sent and got["mesh"], "the latched mesh stayed up"  # its blocks were DELETEd
+        assert node._on_set_parameters([Parameter("max_map_splats", value=10)]).successful
+        assert len(node._map) == 10  # before any window
+        node._publish_maps_if_due(force=True)
+        assert got["map"][-1].width == 10
+    finally:
+        node.destroy_node()
+
+
+def test_a_window_reset_in_flight_publishes_nothing(direct_node, frames, monkeypatch):
+    """~/reset while the worker packs a window's splats: neither they nor its depth may follow the cleared map
+    (subscribers would hold a pre-reset window; the map itself was kept clean already)."""
+    import g2sr_ros.node as node_module
+
+    node = direct_node()
+    node._stop_worker()
+    for f in (frames[0], frames[-1]):
+        node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
+        node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
+        node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, "cam"))
+    job = node._queue.popleft()
+    got = _capture(node)
+    pack = node_module.surfels_to_pointcloud2
+
+    def reset_meanwhile(*args):  # ~/reset arrives from the executor while the worker packs the splats
+        monkeypatch.setattr(node_module, "surfels_to_pointcloud2", pack)  # once (the reset packs its cleared map)
+        done = threading.Thread(target=node._on_reset, args=(Trigger.Request(), Trigger.Response()))
+        done.start()
+        done.join(timeout=30.0)
+        assert not done.is_alive()
+        return pack(*args)
+
+    monkeypatch.setattr(node_module, "surfels_to_pointcloud2", reset_meanwhile)
+    node._run_window(job, node._reconstructor)
+    assert "splats" not in got["order"] and "depth" not in got["order"] and len(node._map) == 0, got["order"]
 
 
 @pytest.fixture
@@ -767,8 +847,8 @@ def test_one_late_image_is_dropped_and_restarts_nothing(direct_node, frames):
 
 
 def test_poses_in_another_frame_than_world_frame_are_dropped_and_a_new_extrinsic_starts_over(direct_node, frames):
-    slash = direct_node(world_frame="/map")  # a leading slash on either side is the same frame
-    slash._on_pose(matrix_to_pose_stamped(frames[0].T_world_cam, frames[0].stamp_ns, "map"))
+    slash = direct_node()  # world_frame "/map" is refused (NodeConfig): every output would carry a frame tf2 refuses
+    slash._on_pose(matrix_to_pose_stamped(frames[0].T_world_cam, frames[0].stamp_ns, "/map"))  # a ROS 1 habit: the same frame
     assert slash.drops["pose_wrong_frame"] == 0 and len(slash._poses) == 1
     node = direct_node()
     f = frames[0]
