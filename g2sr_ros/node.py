@@ -519,8 +519,10 @@ class G2srNode(Node):
         from g2sr_core.tsdf import write_mesh_ply
 
         tag = datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+        splat_path = None
         try:
-            out = Path(self.config.output_dir).expanduser()  # RuntimeError for "~user/..." of an unknown user
+            # absolute: the answer names files the caller can find (the default output_dir is relative to the node's cwd)
+            out = Path(self.config.output_dir).expanduser().absolute()  # RuntimeError for "~user/..." of an unknown user
             out.mkdir(parents=True, exist_ok=True)
             with self._map_lock:
                 surfels = self._map.surfels()
@@ -531,7 +533,8 @@ class G2srNode(Node):
             splat_path = write_splat_ply(out / f"g2sr_splats_{tag}.ply", surfels)
             mesh_path = write_mesh_ply(out / f"g2sr_mesh_{tag}.ply", mesh)  # checked: a full disk cannot cut it short
         except (OSError, RuntimeError) as err:
-            response.success, response.message = False, f"save failed: {err}"
+            saved = f" (the splats were saved: {splat_path})" if splat_path else ""
+            response.success, response.message = False, f"save failed: {err}{saved}"
             return response
         response.success = True
         mesh_note = f"{mesh_path} ({len(mesh.triangles)} triangles)" if mesh_path else "no mesh yet (nothing fused): not written"

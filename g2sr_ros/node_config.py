@@ -17,6 +17,7 @@ import torch
 from g2sr_core.geometry import quat_to_rotmat
 from g2sr_core.pipeline import MAX_BLOCK_SIZE, MAX_WORLD_COORDINATE_M
 from g2sr_core.tsdf import MESH_BLOCK_KEY_LIMIT
+from msg_adapters.pointcloud import MAX_SPLAT_POINTS
 
 IMAGE_TRANSPORTS = ("raw", "compressed")
 POSE_TYPES = ("pose", "odometry")
@@ -135,6 +136,8 @@ class NodeConfig:
             e.append(f"block_size must be <= {MAX_BLOCK_SIZE} px, got {self.block_size}")
         if self.splats_per_block > self.block_size ** 2:  # 10,000 made a million splats and 4 GB from a 128x96 window
             e.append(f"splats_per_block must be <= block_size² = {self.block_size ** 2} (a splat per pixel), got {self.splats_per_block}")
+        if self.max_map_splats > MAX_SPLAT_POINTS:  # the map goes out as one PointCloud2: every publish would fail
+            e.append(f"max_map_splats must be <= {MAX_SPLAT_POINTS} (one PointCloud2's 32-bit row_step), got {self.max_map_splats}")
         if self.input_qos_depth > MAX_INPUT_QOS_DEPTH:  # 2^31 failed inside rclpy with a TypeError at start
             e.append(f"input_qos_depth must be <= {MAX_INPUT_QOS_DEPTH}, got {self.input_qos_depth}")
         if self.mesh_block_size_m < MIN_MESH_BLOCK_M:  # a map within the world's bounds must fit the block keys

@@ -16,6 +16,8 @@ from msg_adapters.errors import MessageDecodeError
 from msg_adapters.time import make_header
 
 SPLAT_FIELDS: list[str] = [*GS_FIELDS, "rgb"]
+# row_step is a uint32: a splat cloud holds at most this many 72-byte points
+MAX_SPLAT_POINTS = (2**32 - 1) // (4 * len(SPLAT_FIELDS))
 
 _DATATYPES = {  # sensor_msgs/PointField datatype -> numpy kind
     PointField.INT8: "i1", PointField.UINT8: "u1", PointField.INT16: "i2", PointField.UINT16: "u2",
@@ -46,6 +48,8 @@ def surfels_to_pointcloud2(surfels: Surfels, stamp_ns: int, frame_id: str) -> Po
     points["rgb"] = pack_rgb(dc * SH_C0 + 0.5)
     fields = [PointField(name=name, offset=dtype.fields[name][1], datatype=PointField.FLOAT32, count=1) for name in SPLAT_FIELDS]
     n = points.shape[0]
+    if n > MAX_SPLAT_POINTS:
+        raise ValueError(f"{n} splats do not fit one PointCloud2 (row_step is 32-bit: at most {MAX_SPLAT_POINTS})")
     # is_dense promises no invalid (non-finite) point; the rgb field is a bit pattern, not a number
     dense = all(bool(np.isfinite(points[name]).all()) for name in SPLAT_FIELDS if name != "rgb")
     return PointCloud2(

@@ -674,6 +674,25 @@ def test_save_without_a_mesh_saves_the_splats_and_says_so(ctx, tmp_path):
         node.destroy_node()
 
 
+def test_save_names_absolute_paths_and_what_a_failed_save_kept(direct_node, tmp_path, monkeypatch):
+    import g2sr_core.tsdf
+
+    monkeypatch.chdir(tmp_path)
+    node = direct_node(output_dir="maps")  # relative, as the default
+    node._map.add(_plane_surfels(5), torch.zeros(3))
+    response = node._on_save(Trigger.Request(), Trigger.Response())
+    assert response.success and f"{tmp_path / 'maps'}/g2sr_splats_" in response.message, response.message
+
+    def full_disk(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(g2sr_core.tsdf, "write_mesh_ply", full_disk)
+    response = node._on_save(Trigger.Request(), Trigger.Response())
+    assert not response.success and "No space left" in response.message
+    kept = sorted((tmp_path / "maps").glob("g2sr_splats_*.ply"))[-1]
+    assert f"the splats were saved: {kept}" in response.message, response.message
+
+
 def _plane_surfels(n: int) -> "Surfels":
     from g2sr_core.types import Surfels
 

@@ -60,7 +60,8 @@ def test_from_mapping_coerces_ints_for_doubles_but_not_strings():
         ({"mesh_block_size_m": 0.03, "tsdf_voxel_size_m": 0.05}, "mesh_block_size_m .* must be >= tsdf_voxel_size_m"),
         ({"pose_history_s": 1e300}, "pose_history_s must be <= "),
         ({"output_dir": "~no_such_user_g2sr/maps"}, "output_dir"),
-        ({"world_frame": "/map"}, "world_frame must not start with '/'"),  # tf2 could place no output
+        ({"world_frame": "/map"}, "world_frame must not start with '/'"),
+        ({"max_map_splats": 60_000_000}, "max_map_splats must be <= 59652323"),  # tf2 could place no output
     ],
 )
 def test_bad_values_are_refused_with_a_reason(changes, match):

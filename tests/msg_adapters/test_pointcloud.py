@@ -118,3 +118,13 @@ def test_a_cloud_with_a_non_finite_surfel_does_not_claim_to_be_dense():
 def test_empty_cloud():
     msg = surfels_to_pointcloud2(Surfels.empty(), 0, "map")
     assert msg.width == 0 and len(pointcloud2_to_surfels(msg)) == 0
+
+
+def test_a_cloud_too_large_for_its_32_bit_row_step_is_refused(monkeypatch):
+    import msg_adapters.pointcloud as pointcloud
+
+    assert pointcloud.MAX_SPLAT_POINTS * 72 <= 2**32 - 1 < (pointcloud.MAX_SPLAT_POINTS + 1) * 72
+    monkeypatch.setattr(pointcloud, "MAX_SPLAT_POINTS", 10)  # 60 M splats would need 4 GB here
+    assert pointcloud.surfels_to_pointcloud2(make_surfels(10).only_valid(), 0, "map").width == 8
+    with pytest.raises(ValueError, match="row_step is 32-bit"):
+        pointcloud.surfels_to_pointcloud2(make_surfels(20).only_valid(), 0, "map")
