@@ -137,7 +137,7 @@ class G2srNode(Node):
         self._pending: list[tuple[Pair, float]] = []  # paired frames waiting for a pose
         self._queue: deque[_Job] = deque()
         self._mesh_diff = MeshBlockDiff()  # mesh updates carry only the blocks that changed
-        self._mesh_subscribers = 0
+        self._mesh_subscribers: frozenset[tuple[int, ...]] = frozenset()  # their endpoint ids
         self._mesh_dirty = self._map_dirty = False
         self._last_mesh_s = self._last_map_s = 0.0
         self._build_state(self.config)
@@ -503,8 +503,10 @@ class G2srNode(Node):
             if self._map_dirty and (force or now - self._last_map_s >= cfg.map_period_s):
                 self.pub_map.publish(surfels_to_pointcloud2(self._map.surfels(), stamp, cfg.world_frame))
                 self._map_dirty, self._last_map_s = False, now
-            subscribers = self.pub_mesh.get_subscription_count()
-            joined, self._mesh_subscribers = subscribers > self._mesh_subscribers, subscribers
+            # by identity, not count: one subscriber leaving as another joins must still send the newcomer every block
+            # (the latched topic keeps only the last update)
+            subscribers = frozenset(tuple(i.endpoint_gid) for i in self.get_subscriptions_info_by_topic(self.pub_mesh.topic_name))
+            joined, self._mesh_subscribers = bool(subscribers - self._mesh_subscribers), subscribers
             if (self._mesh_dirty or joined) and (force or joined or now - self._last_mesh_s >= cfg.mesh_period_s):
                 blocks = self._tsdf.mesh_blocks(cfg.mesh_block_size_m, cfg.max_triangles) if cfg.mesh_enabled else {}
                 changed, removed, digests = self._mesh_diff.changes(blocks, full=joined)

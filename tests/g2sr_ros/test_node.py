@@ -739,6 +739,52 @@ def test_turning_the_mesh_off_takes_it_down_and_a_lowered_map_cap_holds_at_once(
         node.destroy_node()
 
 
+def test_a_mesh_subscriber_replacing_another_gets_every_block(ctx):
+    """One subscriber leaves as another joins between two mesh ticks: the count stays 1, yet the newcomer must
+    get every block (the latched topic keeps only the last update, which carries only what changed)."""
+    from rclpy.serialization import deserialize_message
+
+    class NoReconstructor:
+        compiles_kernels = False
+
+        def clear_cache(self):
+            pass
+
+    node = G2srNode(context=ctx, reconstructor_factory=lambda c: NoReconstructor(),
+                    parameter_overrides=[Parameter("mesh_period_s", value=0.01)])
+    peer = Node("g2sr_mesh_peer", context=ctx)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    try:
+        got = _capture(node)
+        adds = lambda: {m.id for m in deserialize_message(got["mesh"][-1], MarkerArray).markers if m.action == Marker.ADD}  # noqa: E731
+        gids = lambda: {tuple(i.endpoint_gid) for i in node.get_subscriptions_info_by_topic("/g2sr/mesh")}  # noqa: E731
+        K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+        with node._map_lock:
+            node._tsdf.integrate(np.full((48, 64), 2.0, np.float32), np.full((48, 64, 3), 128, np.uint8), K, np.eye(4))
+            node._mesh_dirty = True
+        first = peer.create_subscription(MarkerArray, "/g2sr/mesh", lambda m: None, latched)
+        deadline = time.monotonic() + 10.0
+        while len(gids()) != 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        node._publish_maps_if_due(force=True)
+        every_block = adds()
+        assert every_block and len(got["mesh"]) == 1
+        node._publish_maps_if_due(force=True)
+        assert len(got["mesh"]) == 1  # nothing changed, nobody new: nothing sent
+        old = gids()
+        peer.destroy_subscription(first)
+        peer.create_subscription(MarkerArray, "/g2sr/mesh", lambda m: None, latched)
+        deadline = time.monotonic() + 10.0
+        while (len(gids()) != 1 or gids() == old) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(gids()) == 1 and gids() != old
+        node._publish_maps_if_due()
+        assert len(got["mesh"]) == 2 and adds() == every_block
+    finally:
+        peer.destroy_node()
+        node.destroy_node()
+
+
 def test_a_window_reset_in_flight_publishes_nothing(direct_node, frames, monkeypatch):
     """~/reset while the worker packs a window's splats: neither they nor its depth may follow the cleared map
     (subscribers would hold a pre-reset window; the map itself was kept clean already)."""
