@@ -711,6 +711,8 @@ def _capture(node: G2srNode) -> dict[str, list]:
 
 
 def test_turning_the_mesh_off_takes_it_down_and_a_lowered_map_cap_holds_at_once(ctx):
+    from rclpy.serialization import deserialize_message
+
     class NoReconstructor:
         compiles_kernels = False
 
@@ -727,10 +729,13 @@ def test_turning_the_mesh_off_takes_it_down_and_a_lowered_map_cap_holds_at_once(
             node._map.add(_plane_surfels(40), torch.zeros(3))
             node._mesh_dirty = node._map_dirty = True
         node._publish_maps_if_due(force=True)
-        assert node._mesh_diff.sent and len(got["map"]) == 1 and got["map"][-1].width == 40
+        sent = {block_marker_id(k) for k in node._mesh_diff.sent}
+        assert sent and len(got["mesh"]) == 1 and len(got["map"]) == 1 and got["map"][-1].width == 40
         assert node._on_set_parameters([Parameter("mesh_enabled", value=False)]).successful
         node._publish_maps_if_due(force=True)
-        assert not node._mesh_diff.sent and got["mesh"], "the latched mesh stayed up"  # its blocks were DELETEd
+        assert len(got["mesh"]) == 2, "the latched mesh stayed up"
+        markers = deserialize_message(got["mesh"][-1], MarkerArray).markers
+        assert {m.id for m in markers if m.action == Marker.DELETE} == sent and not node._mesh_diff.sent
         assert node._on_set_parameters([Parameter("max_map_splats", value=10)]).successful
         assert len(node._map) == 10  # before any window
         node._publish_maps_if_due(force=True)
