@@ -525,13 +525,13 @@ class G2srNode(Node):
         try:
             # absolute: the answer names files the caller can find (the default output_dir is relative to the node's cwd)
             out = Path(self.config.output_dir).expanduser().absolute()  # RuntimeError for "~user/..." of an unknown user
-            out.mkdir(parents=True, exist_ok=True)
             with self._map_lock:
                 surfels = self._map.surfels()
                 mesh = self._tsdf.extract_mesh()
             if len(surfels) == 0:  # an empty file would pass for a saved map
                 response.success, response.message = False, "nothing saved: the map is empty (no window since the start or ~/reset)"
                 return response
+            out.mkdir(parents=True, exist_ok=True)
             splat_path = write_splat_ply(out / f"g2sr_splats_{tag}.ply", surfels)
             mesh_path = write_mesh_ply(out / f"g2sr_mesh_{tag}.ply", mesh)  # checked: a full disk cannot cut it short
         except (OSError, RuntimeError) as err:

@@ -679,6 +679,7 @@ def test_save_names_absolute_paths_and_what_a_failed_save_kept(direct_node, tmp_
 
     monkeypatch.chdir(tmp_path)
     node = direct_node(output_dir="maps")  # relative, as the default
+    assert not node._on_save(Trigger.Request(), Trigger.Response()).success and not (tmp_path / "maps").exists()
     node._map.add(_plane_surfels(5), torch.zeros(3))
     response = node._on_save(Trigger.Request(), Trigger.Response())
     assert response.success and f"{tmp_path / 'maps'}/g2sr_splats_" in response.message, response.message
