@@ -28,6 +28,8 @@ MAX_WORLD_COORDINATE_M = 1.0e4
 # is whatever the smoothness term makes of nothing, and it triangulated into a phantom surface (468 "valid"
 # surfels at 35 % AbsRel from two constant images). Its problems are skipped. Real images: std >= 0.05.
 UNIFORM_VIEW_STD = 1.0 / 255.0
+# what such a view usually is, for the messages that name one (node, replay)
+UNIFORM_VIEW_CAUSES = "a black frame, a covered lens, or 10/12-bit data in a 16-bit encoding (read as a fraction of 65535)"
 # Block size s ceiling: a block holds T splats, so s = 64 already means a splat per 1,000 pixels or fewer
 MAX_BLOCK_SIZE = 64
 

@@ -36,6 +36,7 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
 from g2sr_core.compiled import Kernels, eager_kernels, kernel_store_dir, use_persistent_compile_cache
+from g2sr_core.pipeline import UNIFORM_VIEW_CAUSES  # already loaded through node_config
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.map_store import MapStore
@@ -461,8 +462,7 @@ class G2srNode(Node):
         if uniform:
             self.get_logger().warning(
                 f"window at {window[0].stamp_ns} ns: keyframe(s) {', '.join(str(window[i].stamp_ns) for i in uniform)} ns "
-                "nearly uniform (pixel std < 1/255), no surfels from them: a covered lens, a black frame, or 10/12-bit "
-                "data in a 16-bit image encoding (read as a fraction of 65535)", throttle_duration_sec=5.0)
+                f"nearly uniform (pixel std < 1/255), no surfels from them: {UNIFORM_VIEW_CAUSES}", throttle_duration_sec=5.0)
         depth = render_surfels(cams[0], on_device).depth.cpu().numpy().astype(np.float32)  # [H, W] NaN where empty
         surfels = on_device.to("cpu")
         ref, cfg = window[0], self.config

@@ -27,7 +27,7 @@ from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
 from g2sr_core.files import json_text, write_text_atomically
 from g2sr_core.image import resize_and_crop
 from g2sr_core.metrics import DepthMetrics, depth_metrics, mean_metrics
-from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
+from g2sr_core.pipeline import UNIFORM_VIEW_CAUSES, Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.ply import write_splat_ply
 from g2sr_core.profiling import PeakMemory, median
 from g2sr_core.render import RenderConfig, render_surfels
@@ -301,7 +301,7 @@ def print_table(summary: dict, out=None) -> None:
         ("method", summary["method"]),
         ("windows (scored targets)", f"{summary['windows']} ({summary['windows_scored']})"
          + (f", {summary['windows_empty']} with no surfel" if summary.get("windows_empty") else "")
-         + (f", {summary['windows_uniform_view']} with a uniform view (blank frames, or 10/12-bit data in a 16-bit encoding?)"
+         + (f", {summary['windows_uniform_view']} with a uniform view ({UNIFORM_VIEW_CAUSES}?)"
             if summary.get("windows_uniform_view") else "")),
         ("AbsDiff [m]", f"{summary['abs_diff_m']:.4f}"),
         ("AbsRel [%]", f"{100 * summary['abs_rel']:.2f}"),

@@ -74,6 +74,16 @@ def ctx():
     rclpy.shutdown(context=context)
 
 
+def wait_until(cond, timeout: float) -> bool:
+    """Poll cond every 50 ms until it holds or timeout seconds pass -> whether it holds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return cond()
+
+
 class Rig:
     """The node under test plus a peer node that feeds it and records what it publishes."""
 
@@ -114,12 +124,7 @@ class Rig:
                 f"sync waiting (images, infos) {n._sync.waiting}, awaiting a pose {len(n._pending)}")
 
     def wait(self, cond, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if cond():
-                return True
-            time.sleep(0.05)
-        return cond()
+        return wait_until(cond, timeout)
 
     def send(self, f: Frame, image: Image | None = None, info: CameraInfo | None = None, pose: PoseStamped | None = None,
              frame_id: str = "cam_optical"):
@@ -627,16 +632,19 @@ def test_a_frame_awaiting_its_pose_when_stamps_jump_back_is_counted(ctx, frames)
         node.destroy_node()
 
 
+class _NoReconstructor:
+    """For tests that drive the map and mesh directly: no window is reconstructed."""
+
+    compiles_kernels = False
+
+    def clear_cache(self):
+        pass
+
+
 def test_a_mesh_beyond_the_marker_id_range_publishes_and_reset_clears_it(ctx):
     """A map 1.1 km from the origin (more than 1,024 one-metre mesh blocks out): the mesh goes out in a tile
     namespace, and ~/reset (which publishes the DELETEs) answers instead of raising out of the executor."""
-    class NoReconstructor:
-        compiles_kernels = False
-
-        def clear_cache(self):
-            pass
-
-    node = G2srNode(context=ctx, reconstructor_factory=lambda c: NoReconstructor())
+    node = G2srNode(context=ctx, reconstructor_factory=lambda c: _NoReconstructor())
     try:
         K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
         T = np.eye(4)
@@ -714,13 +722,7 @@ def _capture(node: G2srNode) -> dict[str, list]:
 def test_turning_the_mesh_off_takes_it_down_and_a_lowered_map_cap_holds_at_once(ctx):
     from rclpy.serialization import deserialize_message
 
-    class NoReconstructor:
-        compiles_kernels = False
-
-        def clear_cache(self):
-            pass
-
-    node = G2srNode(context=ctx, reconstructor_factory=lambda c: NoReconstructor(),
+    node = G2srNode(context=ctx, reconstructor_factory=lambda c: _NoReconstructor(),
                     parameter_overrides=[Parameter("map_period_s", value=0.01), Parameter("mesh_period_s", value=0.01)])
     try:
         got = _capture(node)
@@ -750,13 +752,7 @@ def test_a_mesh_subscriber_replacing_another_gets_every_block(ctx):
     get every block (the latched topic keeps only the last update, which carries only what changed)."""
     from rclpy.serialization import deserialize_message
 
-    class NoReconstructor:
-        compiles_kernels = False
-
-        def clear_cache(self):
-            pass
-
-    node = G2srNode(context=ctx, reconstructor_factory=lambda c: NoReconstructor(),
+    node = G2srNode(context=ctx, reconstructor_factory=lambda c: _NoReconstructor(),
                     parameter_overrides=[Parameter("mesh_period_s", value=0.01)])
     peer = Node("g2sr_mesh_peer", context=ctx)
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -769,9 +765,7 @@ def test_a_mesh_subscriber_replacing_another_gets_every_block(ctx):
             node._tsdf.integrate(np.full((48, 64), 2.0, np.float32), np.full((48, 64, 3), 128, np.uint8), K, np.eye(4))
             node._mesh_dirty = True
         first = peer.create_subscription(MarkerArray, "/g2sr/mesh", lambda m: None, latched)
-        deadline = time.monotonic() + 10.0
-        while len(gids()) != 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: len(gids()) == 1, 10.0)
         node._publish_maps_if_due(force=True)
         every_block = adds()
         assert every_block and len(got["mesh"]) == 1
@@ -780,10 +774,7 @@ def test_a_mesh_subscriber_replacing_another_gets_every_block(ctx):
         old = gids()
         peer.destroy_subscription(first)
         peer.create_subscription(MarkerArray, "/g2sr/mesh", lambda m: None, latched)
-        deadline = time.monotonic() + 10.0
-        while (len(gids()) != 1 or gids() == old) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert len(gids()) == 1 and gids() != old
+        assert wait_until(lambda: len(gids()) == 1 and gids() != old, 10.0), (gids(), old)
         node._publish_maps_if_due()
         assert len(got["mesh"]) == 2 and adds() == every_block
     finally:
