@@ -57,7 +57,7 @@ g2sr:
     map_period_s: 2.0             # ~/map_splats (reliable, transient_local) is republished at most this often
     mesh_enabled: true            # fuse rendered depth into a TSDF and publish ~/mesh
     mesh_period_s: 2.0            # ~/mesh (MarkerArray, reliable, transient_local) at most this often
-    mesh_block_size_m: 1.0        # one TRIANGLE_LIST marker per cube of this size (>= tsdf_voxel_size_m and >= 0.02 m); vanished cubes get DELETE
+    mesh_block_size_m: 1.0        # one TRIANGLE_LIST marker per cube of this size (>= tsdf_voxel_size_m and >= 0.0191 m); vanished cubes get DELETE
     max_triangles: 200000         # total triangles in ~/mesh; a bigger mesh is coarsened to fit
     tsdf_voxel_size_m: 0.02       # TSDF voxel edge (changing any tsdf_* at runtime starts a new, empty volume)
     tsdf_sdf_trunc_m: 0.08        # TSDF truncation distance (>= voxel size)

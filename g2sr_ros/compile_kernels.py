@@ -9,13 +9,25 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import fields
 from pathlib import Path
 from typing import Any, Sequence
 
 import yaml
 
 from g2sr_core.compiled import Kernels, kernel_store_dir, use_persistent_compile_cache, will_compile
-from g2sr_ros.node_config import NodeConfig
+from g2sr_ros.node_config import NodeConfig, unknown_parameters
+
+NODE_FIELDS = frozenset(f.name for f in fields(NodeConfig))
+
+
+def _flatten(params: dict, prefix: str = "") -> dict[str, Any]:
+    """Nested mappings as rcl reads them: {"a": {"b": 1}} -> {"a.b": 1}."""
+    flat: dict[str, Any] = {}
+    for key, value in params.items():
+        name = f"{prefix}{key}"
+        flat.update(_flatten(value, name + ".") if isinstance(value, dict) else {name: value})
+    return flat
 
 
 def load_node_parameters(path: Path, node_name: str = "g2sr") -> dict[str, Any]:
@@ -32,7 +44,7 @@ def load_node_parameters(path: Path, node_name: str = "g2sr") -> dict[str, Any]:
     for key in ("/**", node_name, f"/{node_name}"):
         section = data.get(key)
         if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
-            merged.update(section["ros__parameters"])
+            merged.update(_flatten(section["ros__parameters"]))
             found = True
     if not found:
         raise ValueError(f"{path}: no '{node_name}: ros__parameters:' section (found {sorted(map(str, data))})")
@@ -49,7 +61,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     use_persistent_compile_cache()
     try:
         params = load_node_parameters(args.params_file, args.node_name) if args.params_file else {}
-        config = NodeConfig.from_mapping(params)
+        unknown = unknown_parameters(params)
+        if unknown:  # as the node: it declares only its own parameters and warns about the rest
+            print(f"g2sr-compile-kernels: warning: ignoring parameters that g2sr-node does not have (misspelt?): "
+                  f"{', '.join(unknown)}", file=sys.stderr)
+        config = NodeConfig.from_mapping({k: v for k, v in params.items() if k in NODE_FIELDS})
     except (OSError, ValueError, yaml.YAMLError) as err:  # NodeConfig refuses bad values with a ValueError
         print(f"g2sr-compile-kernels: {err}", file=sys.stderr)
         return 2

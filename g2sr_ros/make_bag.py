@@ -388,7 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", type=Path, help="output rosbag2 directory")
     p.add_argument("--compressed", action="store_true", help="colour as JPEG sensor_msgs/CompressedImage")
     p.add_argument("--image-topic", type=topic_name, default=COLOR_TOPIC, help=f"colour topic (default {COLOR_TOPIC})")
-    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--jpeg-quality", type=at_least(1, 100), default=90, help="with --compressed: 1..100 (default 90)")
     p.add_argument("--max-frames", type=at_least(1), default=None, help="keep at most N frames (after --stride)")
     p.add_argument("--stride", type=at_least(1), default=1, help="keep every K-th source frame")
     p.add_argument("--fps", type=float, default=None, help="output frame rate (default: source fps / stride)")

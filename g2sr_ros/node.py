@@ -40,7 +40,7 @@ from g2sr_core.pipeline import UNIFORM_VIEW_CAUSES  # already loaded through nod
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.map_store import MapStore
-from g2sr_ros.node_config import READ_ONLY, RECONSTRUCTOR_FIELDS, TSDF_FIELDS, NodeConfig
+from g2sr_ros.node_config import READ_ONLY, RECONSTRUCTOR_FIELDS, TSDF_FIELDS, NodeConfig, unknown_parameters
 from g2sr_ros.pose_buffer import PoseBuffer
 from g2sr_ros.sync import ApproxTimeSync, Pair
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
@@ -119,6 +119,10 @@ class G2srNode(Node):
             )
         values = {f.name: self.get_parameter(f.name).value for f in fields(NodeConfig)}
         self.config = NodeConfig.from_mapping(values)  # ValueError with every reason: main() exits non-zero
+        # overrides (parameters file, -p) of names never declared are ignored by rclpy without a word
+        unknown = unknown_parameters(getattr(self, "_parameter_overrides", {}))
+        if unknown:
+            self.get_logger().warning(f"ignoring parameters this node does not have (misspelt?): {', '.join(unknown)}")
         self._factory = reconstructor_factory
         self._reconstructor = reconstructor_factory(self.config)
 
@@ -648,7 +652,9 @@ class G2srNode(Node):
             self._stop = True
             self._cond.notify_all()
         if self._worker.is_alive():
-            self._worker.join(timeout=30.0)
+            # a compile cannot be interrupted and main leaves by os._exit under one: do not wait for it, nor
+            # for a window slowed by it (up to ~25 s), only for a window of compiled kernels to finish
+            self._worker.join(timeout=1.0 if self._compiling else 30.0)
 
     def threads_still_running(self) -> bool:
         """The compile thread, or a worker that outlived its join (compiling, or in a window slowed by a

@@ -37,6 +37,16 @@ MAX_INPUT_QOS_DEPTH = 10_000
 # Parameters that shape subscriptions, threads or devices: changing them needs a restart.
 READ_ONLY = frozenset({"image_transport", "pose_type", "input_qos", "input_qos_depth", "queue_size", "device", "world_frame"})
 
+# Parameters every rclpy node has of its own (a parameters file may set them for every node: "/**")
+ROS_NODE_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
+
+
+def unknown_parameters(names: Any) -> list[str]:
+    """The names among ``names`` that are neither NodeConfig fields nor parameters of rclpy's own (such as
+    use_sim_time or qos_overrides.*), sorted: misspelt or stale names, which the node would not use."""
+    known = {f.name for f in fields(NodeConfig)} | ROS_NODE_PARAMETERS
+    return sorted(str(n) for n in names if str(n) not in known and not str(n).startswith("qos_overrides."))
+
 
 @dataclass(frozen=True)
 class NodeConfig:

@@ -1,6 +1,6 @@
 """g2sr-play: publish a bag's messages with rclpy in scaled real time (a small ``ros2 bag play``).
 
-``g2sr-play BAG [--rate R] [--loop] [--topics T ...] [--remap FROM:=TO ...] [--start-delay S] [--qos reliable|sensor]``
+``g2sr-play BAG [--rate R] [--loop] [--topics T ...] [--remap FROM:=TO ...] [--start-delay S] [--qos reliable|sensor] [--wait-for-subscribers S]``
 
 Works on anything BagReader opens (rosbag2 MCAP/sqlite3 directories, lone .mcap files). Messages are
 deserialised into rclpy classes resolved from their type names and published at log-time deltas / rate.

@@ -1,7 +1,7 @@
 """g2sr-refine-poses: re-estimate a posed RGB-D folder's colour-camera poses from its colour images alone.
 
     g2sr-refine-poses FOLDER OUT_POSES [--intrinsics fx,fy,cx,cy] [--depth-extrinsic=TX,TY,TZ[,RX,RY,RZ]]
-                      [--layout auto|g2sr|tum] [--overlap N] [--workdir DIR] [--json OUT]
+                      [--layout auto|g2sr|tum] [--refine-focal] [--overlap N] [--workdir DIR] [--json OUT] [--overwrite] [--verbose]
 
 Why: G2SR triangulates from the images and trusts the poses; poses that disagree with the images
 by a degree (depth-tracked trajectories such as KinectFusion's, see ``g2sr-check-poses``) cap its

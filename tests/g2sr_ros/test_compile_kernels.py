@@ -34,13 +34,14 @@ def test_reads_the_nodes_section_or_the_wildcard(tmp_path):
     f.write_text("/**:\n  ros__parameters:\n    device: cuda\n    window_size: 2\n"
                  "g2sr:\n  ros__parameters:\n    window_size: 3\n")
     assert load_node_parameters(f) == {"device": "cuda", "window_size": 3}
+    f.write_text("g2sr:\n  ros__parameters:\n    qos_overrides:\n      /tf:\n        depth: 5\n")
+    assert load_node_parameters(f) == {"qos_overrides./tf.depth": 5}  # nested names flattened, as rcl does
     f.write_text("other:\n  ros__parameters: {}\n")
     with pytest.raises(ValueError, match="no 'g2sr: ros__parameters:' section"):
         load_node_parameters(f)
 
 
 @pytest.mark.parametrize("text, message", [
-    ("g2sr:\n  ros__parameters:\n    window_sise: 3\n", "unknown parameter 'window_sise'"),
     ("g2sr:\n  ros__parameters:\n    window_size: 4\n", "window_size"),
     pytest.param("g2sr:\n  ros__parameters:\n    device: cuda\n", "CUDA",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")),
@@ -53,6 +54,20 @@ def test_bad_parameters_exit_2_naming_the_problem(recording_compile, tmp_path, c
     err = capsys.readouterr().err
     assert re.search(message, err), err
     assert CK.Kernels._compiled == {}
+
+
+def test_names_the_node_does_not_have_are_ignored_with_a_warning_as_the_node_does(recording_compile, tmp_path, capsys):
+    """The node declares only its own parameters, so a file it starts with (rclpy's use_sim_time, a
+    misspelt name) must not stop the compile; the misspelt name is named, rclpy's own are not."""
+    f = tmp_path / "p.yaml"
+    f.write_text("/**:\n  ros__parameters:\n    use_sim_time: true\n"
+                 "g2sr:\n  ros__parameters:\n    window_sise: 3\n    window_size: 3\n"
+                 "    qos_overrides:\n      /tf:\n        subscription:\n          depth: 5\n")
+    assert main(["--params-file", str(f)]) == 0
+    out, err = capsys.readouterr()
+    assert "3-view windows: kernels ready" in out  # window_size was read
+    assert "ignoring parameters that g2sr-node does not have (misspelt?): window_sise\n" in err, err
+    assert "use_sim_time" not in err and "qos_overrides" not in err
 
 
 def test_a_missing_file_exits_2(tmp_path, capsys):

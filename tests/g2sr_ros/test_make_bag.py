@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from g2sr_core.geometry import so3_exp
+from g2sr_ros import demo_bag
 from g2sr_ros.bagio import BagReader
 from g2sr_ros.demo_bag import BagFrame, main as demo_main, write_demo_bag, write_frames_to_bag
 from g2sr_ros.make_bag import DEFAULT_T0_S, TUM_INTRINSICS, main
@@ -365,12 +366,30 @@ def test_a_bad_image_topic_is_refused_before_any_work(g2sr_folder, tmp_path, cap
     assert "not a fully qualified ROS 2 name" in capsys.readouterr().err and not (tmp_path / "bag").exists()
 
 
-def test_a_failed_run_leaves_the_bag_at_out_as_it_was(g2sr_folder, tmp_path, capsys):
+@pytest.mark.parametrize("quality", ["0", "-5", "101"])
+def test_a_jpeg_quality_outside_1_to_100_is_refused_before_any_work(g2sr_folder, tmp_path, capsys, quality):
+    with pytest.raises(SystemExit):
+        main([str(g2sr_folder), str(tmp_path / "bag"), "--compressed", "--jpeg-quality", quality])
+    assert "--jpeg-quality" in capsys.readouterr().err and not (tmp_path / "bag").exists()
+
+
+def test_a_failed_run_leaves_the_bag_at_out_as_it_was(g2sr_folder, tmp_path, capsys, monkeypatch):
     out = tmp_path / "bag"
     assert main([str(g2sr_folder), str(out)]) == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    # fails while writing (the JPEG encoder refuses the quality after the bag was started)
-    assert main([str(g2sr_folder), str(out), "--overwrite", "--compressed", "--jpeg-quality", "-5"]) == 2
+    encoded = []
+
+    def full_disk_at_the_second_frame(*args, **kwargs):
+        encoded.append(1)
+        if len(encoded) == 2:
+            raise OSError(28, "No space left on device")
+        return real_encoder(*args, **kwargs)
+
+    real_encoder = demo_bag.color_to_compressed_msg
+    monkeypatch.setattr(demo_bag, "color_to_compressed_msg", full_disk_at_the_second_frame)
+    assert main([str(g2sr_folder), str(out), "--overwrite", "--compressed"]) == 2  # fails after the bag was started
+    assert "No space left on device" in capsys.readouterr().err and len(encoded) == 2
+    monkeypatch.undo()
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     (g2sr_folder / "poses.txt").write_text("nan " * 16 + "\n")  # no usable pose: nothing to write
     assert main([str(g2sr_folder), str(out), "--overwrite"]) == 1

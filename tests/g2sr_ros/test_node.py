@@ -351,6 +351,7 @@ def test_bad_start_up_parameter_is_a_clear_error(ctx):
 def test_module_entry_point_takes_ros_args_and_stops_on_sigint(tmp_path):
     repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     cmd = [sys.executable, "-m", "g2sr_ros.node", "--ros-args", "--params-file", os.path.join(repo, "config", "g2sr.yaml"),
+           "-p", "max_map_splat:=5", "-p", "use_sim_time:=false",
            "-p", "detector:=grid", "-p", "window_size:=3", "-r", "image:=/cam/image_raw"]
     proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
@@ -363,6 +364,9 @@ def test_module_entry_point_takes_ros_args_and_stops_on_sigint(tmp_path):
     text = "".join(lines) + out
     assert proc.returncode == 0, text
     assert "image '/cam/image_raw'" in text and "window 3" in text and "detector grid" in text
+    # a misspelt name (max_map_splats) is named; rclpy's own use_sim_time is no stranger
+    warned = [line for line in text.splitlines() if "ignoring parameters this node does not have" in line]
+    assert len(warned) == 1 and warned[0].endswith("(misspelt?): max_map_splat"), text
     bad = subprocess.run(cmd[:-6] + ["-p", "window_size:=4"], cwd=repo, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "window_size must be 2 or 3" in bad.stderr
 
@@ -587,12 +591,14 @@ def test_without_map_while_compiling_windows_wait_for_the_compile(rig_factory, f
     assert HeldWarmUp.warm_ups == ["g2sr-worker"] and "g2sr-worker" in recording_compile
 
 
-def test_sigint_while_the_kernels_compile_stops_cleanly(tmp_path):
+@pytest.mark.parametrize("mode", [[], ["-p", "map_while_compiling:=false"]], ids=["compile-thread", "worker-compiles"])
+def test_sigint_while_the_kernels_compile_stops_cleanly(tmp_path, mode):
     """The compile cannot be interrupted and the interpreter's exit under it aborts (SIGABRT): the
-    node shuts ROS down and leaves with status 0, promptly."""
+    node shuts ROS down and leaves with status 0, promptly, whichever thread compiles (without
+    map_while_compiling the worker does, and the exit once waited 30 s for it)."""
     repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = {**os.environ, "G2SR_COMPILE_KERNELS": "1", "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}  # empty: minutes
-    proc = subprocess.Popen([sys.executable, "-m", "g2sr_ros.node", "--ros-args", "-p", "detector:=grid"], cwd=repo, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "g2sr_ros.node", "--ros-args", "-p", "detector:=grid", *mode], cwd=repo, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
     for line in proc.stdout:
@@ -605,7 +611,7 @@ def test_sigint_while_the_kernels_compile_stops_cleanly(tmp_path):
     out, _ = proc.communicate(timeout=60)
     text = "".join(lines) + out
     assert proc.returncode == 0, text
-    assert "kernels compiled" not in text and time.monotonic() - t0 < 30.0
+    assert "kernels compiled" not in text and time.monotonic() - t0 < 10.0, text
 
 
 def test_a_frame_awaiting_its_pose_when_stamps_jump_back_is_counted(ctx, frames):
