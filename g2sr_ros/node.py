@@ -692,6 +692,11 @@ def main(args: list[str] | None = None) -> int:
         if rclpy.ok():
             raise
     finally:
+        # spin() has returned: let the callbacks it handed to the pool finish before shutdown() destroys the
+        # guard condition they trigger and destroy_node() the publishers they use (rclpy's shutdown waits for none)
+        pool = getattr(executor, "_executor", None)  # its ThreadPoolExecutor: rclpy has no public drain
+        if pool is not None:
+            pool.shutdown(wait=True)
         executor.shutdown()
         if node is not None:
             node.destroy_node()

@@ -74,6 +74,20 @@ def ctx():
     rclpy.shutdown(context=context)
 
 
+@pytest.fixture(autouse=True)
+def no_callback_failed_unseen(capsys):
+    """A callback that fails inside rclpy's executor leaves its error in a Task that nobody reads; rclpy
+    prints it when the Task is collected ("The following exception was never retrieved: ..."). Collect
+    after each test, so that such a failure fails the test that caused it (Rig.close's shutdown order
+    once left 2-4 per run of this module)."""
+    yield
+    import gc
+
+    gc.collect()
+    err = capsys.readouterr().err
+    assert "exception was never retrieved" not in err, err
+
+
 def wait_until(cond, timeout: float) -> bool:
     """Poll cond every 50 ms until it holds or timeout seconds pass -> whether it holds."""
     end = time.monotonic() + timeout
@@ -109,9 +123,15 @@ class Rig:
         self.executor = MultiThreadedExecutor(num_threads=3, context=ctx)
         self.executor.add_node(self.node)
         self.executor.add_node(self.peer)
-        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spinning = threading.Event()
+        self._spinning.set()
+        self._spin = threading.Thread(target=self._spin_loop, daemon=True)
         self._spin.start()
         self.wait(lambda: all(p.get_subscription_count() > 0 for p in (self.pub_image, self.pub_info, self.pub_pose)), 10)
+
+    def _spin_loop(self):
+        while self._spinning.is_set():  # not executor.spin(): only executor.shutdown() ends that (see close)
+            self.executor.spin_once(timeout_sec=0.1)
 
     def _record(self, key, msg):
         with self._lock:
@@ -153,10 +173,16 @@ class Rig:
         return last()
 
     def close(self):
-        # spinning stops before the nodes go: a callback still dispatched while its node is destroyed fails
-        # with "cannot use Destroyable because destruction was requested" (printed at exit, never raised)
-        self.executor.shutdown()
+        # rclpy's (Jazzy) Executor.shutdown() neither waits for the callbacks already handed to the thread pool
+        # (its wait sits behind "if not self._is_shutdown", just set) nor keeps the guard condition each of them
+        # triggers once it has taken its message (executors.py, handler, outside the try that catches
+        # InvalidHandle): such a callback fails in its Task, "The following exception was never retrieved:
+        # cannot use Destroyable because destruction was requested" at garbage collection. So: stop spinning,
+        # let the pool finish what it was given (nodes still alive), then shut down and destroy
+        self._spinning.clear()
         self._spin.join(timeout=5.0)
+        self.executor._executor.shutdown(wait=True)  # its ThreadPoolExecutor: rclpy has no public drain
+        self.executor.shutdown()
         self.node.destroy_node()
         self.peer.destroy_node()
 
