@@ -26,7 +26,7 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
-  <!-- torch, open3d, rosbags, mcap have no rosdep keys everywhere: pip install them (README). -->
+  <!-- torch, open3d, rosbags (and the tests' mcap) have no rosdep keys everywhere: pip install them (README). -->
   <exec_depend>python3-pytorch-pip</exec_depend>
   <exec_depend>python3-open3d-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
