@@ -226,8 +226,10 @@ def assert_on_surface(pts: np.ndarray, ref: Frame) -> None:
 
 def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
     # the checks below run on after the stream ends: no "no synchronized frames" warning meanwhile (its
-    # default 5 s elapsed there on a slow run; test_stalled_sync_warns_naming_topics_and_counts tests it)
-    rig = rig_factory({"output_dir": str(tmp_path), "sync_warn_after_s": 120.0})
+    # default 5 s elapsed there on a slow run; test_stalled_sync_warns_naming_topics_and_counts tests it);
+    # nor a partner or pose given up on after the default 1 s while a window holds the interpreter (a CI
+    # run under load dropped 2 frames so; the timeouts have tests of their own)
+    rig = rig_factory({"output_dir": str(tmp_path), "sync_warn_after_s": 120.0, "sync_timeout_s": 10.0, "pose_wait_s": 10.0})
     for f in frames:
         rig.send(f)
         time.sleep(0.02)
@@ -280,7 +282,7 @@ def test_stream_in_splats_depth_mesh_out(rig_factory, frames, tmp_path):
 
     d = rig.diag(lambda d: int(d["windows_reconstructed"]) == n_windows)
     assert int(d["windows_reconstructed"]) == n_windows and int(d["keyframes"]) == len(kfs)
-    assert float(d["latency_ms_p50"]) > 0 and d["drops_total"] == "0"
+    assert float(d["latency_ms_p50"]) > 0 and d["drops_total"] == "0", d
     assert d["windows_empty"] == "0" and d["windows_uniform_view"] == "0"
     assert d["warming_up"] == "False" and rig.got["diag"][-1].status[0].message == "mapping"
 
