@@ -76,11 +76,14 @@ class Camera:
 
 # |R^T R - I| and |bottom row - (0, 0, 0, 1)| beyond this: not a rigid pose (float32 round-off is ~1e-7)
 RIGID_TOLERANCE = 1e-3
+# Largest skew K[0, 1] accepted, as a fraction of fx: every projection here models none (fx, fy, cx, cy),
+# so a skew s shifts a pixel v px off-centre vertically by s/fy * v px (here at most ~0.3 px at 300 px)
+MAX_SKEW_RATIO = 1e-3
 
 
 def camera_problem(cam: Camera) -> str | None:
     """What makes ``cam`` no pinhole camera with a rigid pose, or None: K [3, 3] finite with fx, fy > 0,
-    K[1, 0] = 0 and last row (0, 0, 1); T_world_cam [4, 4] finite with bottom row (0, 0, 0, 1) and a
+    K[1, 0] = 0, no skew (|K[0, 1]| <= MAX_SKEW_RATIO fx) and last row (0, 0, 1); T_world_cam [4, 4] finite with bottom row (0, 0, 0, 1) and a
     right-handed rotation; width and height positive integers. A transposed K or pose, a scaled K or a
     mirrored rotation otherwise reconstruct silently wrong (at 64-109 % AbsRel)."""
     K, T = cam.K, cam.T_world_cam
@@ -97,6 +100,9 @@ def camera_problem(cam: Camera) -> str | None:
         return f"focal lengths must be positive, got fx {float(K64[0, 0]):g}, fy {float(K64[1, 1]):g}"
     if K64[1, 0] != 0 or (K64[2] - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).abs().max() > 1e-6:
         return f"K is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (transposed?): {K64.tolist()}"
+    if abs(K64[0, 1]) > MAX_SKEW_RATIO * K64[0, 0]:
+        return (f"K has a skew of {float(K64[0, 1]):g} px (K[0, 1]), which the projection does not model (at most "
+                f"{MAX_SKEW_RATIO:g} fx): rectify the images, or calibrate without skew")
     R = T64[:3, :3]
     bottom = (T64[3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).abs().max()
     if bottom > RIGID_TOLERANCE or (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max() > RIGID_TOLERANCE:

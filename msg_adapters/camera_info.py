@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from sensor_msgs.msg import CameraInfo
 
+from g2sr_core.types import MAX_SKEW_RATIO
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.time import make_header
 
@@ -23,7 +24,7 @@ def _field(msg, *names):
 
 def pinhole_problem(K: np.ndarray, width: int | None = None, height: int | None = None) -> str | None:
     """What makes K [3, 3] no pinhole camera matrix (finite, fx and fy > 0, zero below the diagonal,
-    K[2, 2] = 1) or, given the image size, none of that image (the principal point outside it: the
+    K[2, 2] = 1, no skew beyond MAX_SKEW_RATIO fx) or, given the image size, none of that image (the principal point outside it: the
     intrinsics of another resolution, e.g. a binned driver's), or None. One check for what is read
     (CameraInfo) and what is written (g2sr-make-bag)."""
     K = np.asarray(K, dtype=np.float64)
@@ -37,6 +38,9 @@ def pinhole_problem(K: np.ndarray, width: int | None = None, height: int | None 
         return f"has non-positive focal lengths fx={K[0, 0]}, fy={K[1, 1]}"
     if abs(K[2, 2] - 1.0) > 1e-6 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
         return f"is not an upper-triangular pinhole matrix with k[8] = 1: {K.reshape(-1).tolist()}"
+    if abs(K[0, 1]) > MAX_SKEW_RATIO * K[0, 0]:
+        return (f"has a skew of {K[0, 1]:g} px (k[1]), which the reconstruction does not model (at most "
+                f"{MAX_SKEW_RATIO:g} fx): rectify the images, or calibrate without skew")
     if width is not None and height is not None and not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height):
         return (f"puts the principal point ({K[0, 2]:g}, {K[1, 2]:g}) outside the {width}x{height} image: "
                 "the intrinsics are for another image size")

@@ -23,6 +23,9 @@ def test_a_pinhole_camera_with_a_rigid_pose_passes():
     c, s = np.cos(0.3), np.sin(0.3)
     rotated[:3, :3] = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     assert camera_problem(Camera(K, rotated, 128, 96)) is None
+    skewed = K.clone()
+    skewed[0, 1] = 0.09  # calibration noise: below MAX_SKEW_RATIO fx (0.1 px)
+    assert camera_problem(Camera(skewed, T, 128, 96)) is None
 
 
 @pytest.mark.parametrize(
@@ -40,6 +43,7 @@ def test_a_pinhole_camera_with_a_rigid_pose_passes():
         (Camera(K.numpy(), T, 128, 96), "must be tensors"),
         (Camera(K * torch.tensor([[-1.0], [1.0], [1.0]]), T, 128, 96), "focal lengths must be positive"),
         (Camera(K, T * float("nan"), 128, 96), "non-finite"),
+        (Camera(K + torch.tensor([[0.0, 0.2, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]), T, 128, 96), "skew of 0.2 px"),
     ],
 )
 def test_cameras_that_would_reconstruct_garbage_are_named(cam, match):

@@ -38,12 +38,20 @@ def test_distortion_is_accepted_and_ros1_spelling_works():
         # a K for another resolution (a binned or rescaled driver): the principal point lies outside the image
         (K.reshape(-1), (160, 120), "principal point \\(319.5, 239.5\\) outside the 160x120 image"),
         (np.r_[K.reshape(-1)[:2], -3.0, K.reshape(-1)[3:]], (640, 480), "principal point"),
+        # a skewed camera: every projection here models none (0.3 px per 100 px off-centre at this skew)
+        (np.r_[K.reshape(-1)[0], 1.5, K.reshape(-1)[2:]], (640, 480), "skew of 1.5 px"),
     ],
 )
 def test_bad_camera_info(k, size, match):
     msg = SimpleNamespace(width=size[0], height=size[1], k=k)
     with pytest.raises(MessageDecodeError, match=match):
         intrinsics_from_camera_info(msg)
+
+
+def test_a_skew_within_calibration_noise_is_accepted():
+    k = K.reshape(-1).copy()
+    k[1] = 0.9e-3 * k[0]  # below MAX_SKEW_RATIO fx
+    np.testing.assert_array_equal(intrinsics_from_camera_info(SimpleNamespace(width=640, height=480, k=k))[0], k.reshape(3, 3))
 
 
 def test_a_rectified_camera_is_taken_from_p_not_k():
