@@ -81,6 +81,15 @@ RIGID_TOLERANCE = 1e-3
 MAX_SKEW_RATIO = 1e-3
 
 
+def skew_problem(fx: float, skew: float) -> str | None:
+    """What is wrong with a camera's skew K[0, 1] beyond MAX_SKEW_RATIO fx, or None (camera_problem's and
+    msg_adapters' pinhole_problem's one wording)."""
+    if abs(skew) <= MAX_SKEW_RATIO * fx:
+        return None
+    return (f"a skew of {skew:g} px, which the projection does not model (at most {MAX_SKEW_RATIO:g} fx): "
+            "rectify the images, or calibrate without skew")
+
+
 def camera_problem(cam: Camera) -> str | None:
     """What makes ``cam`` no pinhole camera with a rigid pose, or None: K [3, 3] finite with fx, fy > 0,
     K[1, 0] = 0, no skew (|K[0, 1]| <= MAX_SKEW_RATIO fx) and last row (0, 0, 1); T_world_cam [4, 4] finite with bottom row (0, 0, 0, 1) and a
@@ -100,9 +109,9 @@ def camera_problem(cam: Camera) -> str | None:
         return f"focal lengths must be positive, got fx {float(K64[0, 0]):g}, fy {float(K64[1, 1]):g}"
     if K64[1, 0] != 0 or (K64[2] - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).abs().max() > 1e-6:
         return f"K is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (transposed?): {K64.tolist()}"
-    if abs(K64[0, 1]) > MAX_SKEW_RATIO * K64[0, 0]:
-        return (f"K has a skew of {float(K64[0, 1]):g} px (K[0, 1]), which the projection does not model (at most "
-                f"{MAX_SKEW_RATIO:g} fx): rectify the images, or calibrate without skew")
+    skew = skew_problem(float(K64[0, 0]), float(K64[0, 1]))
+    if skew is not None:
+        return f"K has {skew}"
     R = T64[:3, :3]
     bottom = (T64[3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).abs().max()
     if bottom > RIGID_TOLERANCE or (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max() > RIGID_TOLERANCE:

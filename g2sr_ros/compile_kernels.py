@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import fields
 from pathlib import Path
 from typing import Any, Sequence
 
 import yaml
 
 from g2sr_core.compiled import Kernels, kernel_store_dir, use_persistent_compile_cache, will_compile
-from g2sr_ros.node_config import NodeConfig, unknown_parameters
-
-NODE_FIELDS = frozenset(f.name for f in fields(NodeConfig))
+from g2sr_ros.node_config import PARAMETER_NAMES, NodeConfig, unknown_parameters
 
 
 def _flatten(params: dict, prefix: str = "") -> dict[str, Any]:
@@ -65,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if unknown:  # as the node: it declares only its own parameters and warns about the rest
             print(f"g2sr-compile-kernels: warning: ignoring parameters that g2sr-node does not have (misspelt?): "
                   f"{', '.join(unknown)}", file=sys.stderr)
-        config = NodeConfig.from_mapping({k: v for k, v in params.items() if k in NODE_FIELDS})
+        config = NodeConfig.from_mapping({k: v for k, v in params.items() if k in PARAMETER_NAMES})
     except (OSError, ValueError, yaml.YAMLError) as err:  # NodeConfig refuses bad values with a ValueError
         print(f"g2sr-compile-kernels: {err}", file=sys.stderr)
         return 2

@@ -40,7 +40,7 @@ from g2sr_core.pipeline import UNIFORM_VIEW_CAUSES  # already loaded through nod
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.map_store import MapStore
-from g2sr_ros.node_config import READ_ONLY, RECONSTRUCTOR_FIELDS, TSDF_FIELDS, NodeConfig, unknown_parameters
+from g2sr_ros.node_config import PARAMETER_NAMES, READ_ONLY, RECONSTRUCTOR_FIELDS, TSDF_FIELDS, NodeConfig, unknown_parameters
 from g2sr_ros.pose_buffer import PoseBuffer
 from g2sr_ros.sync import ApproxTimeSync, Pair
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
@@ -211,8 +211,7 @@ class G2srNode(Node):
         return int(min(cfg.pose_history_s, max(STREAM_RESTART_S, cfg.sync_timeout_s)) * 1e9)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
-        known = {f.name for f in fields(NodeConfig)}
-        changes = {p.name: p.value for p in params if p.name in known}
+        changes = {p.name: p.value for p in params if p.name in PARAMETER_NAMES}
         for name in changes:
             if name in READ_ONLY and changes[name] != self.config.as_parameters()[name]:
                 return SetParametersResult(successful=False, reason=f"{name} is read-only at runtime: restart the node to change it")

@@ -44,7 +44,7 @@ ROS_NODE_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service
 def unknown_parameters(names: Any) -> list[str]:
     """The names among ``names`` that are neither NodeConfig fields nor parameters of rclpy's own (such as
     use_sim_time or qos_overrides.*), sorted: misspelt or stale names, which the node would not use."""
-    known = {f.name for f in fields(NodeConfig)} | ROS_NODE_PARAMETERS
+    known = PARAMETER_NAMES | ROS_NODE_PARAMETERS
     return sorted(str(n) for n in names if str(n) not in known and not str(n).startswith("qos_overrides."))
 
 
@@ -227,6 +227,8 @@ class NodeConfig:
             clear_radius_m=self.tsdf_clear_radius_m or None,
         )
 
+
+PARAMETER_NAMES = frozenset(f.name for f in fields(NodeConfig))  # the node's own parameters
 
 RECONSTRUCTOR_FIELDS = frozenset({"detector", "weights_path", "block_size", "splats_per_block", "flow_preset",
                                   "flow_finest_scale", "fb_threshold_px", "border_margin_px", "three_view_mode", "detector_bf16",

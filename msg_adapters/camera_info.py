@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from sensor_msgs.msg import CameraInfo
 
-from g2sr_core.types import MAX_SKEW_RATIO
+from g2sr_core.types import skew_problem
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.time import make_header
 
@@ -38,9 +38,9 @@ def pinhole_problem(K: np.ndarray, width: int | None = None, height: int | None 
         return f"has non-positive focal lengths fx={K[0, 0]}, fy={K[1, 1]}"
     if abs(K[2, 2] - 1.0) > 1e-6 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
         return f"is not an upper-triangular pinhole matrix with k[8] = 1: {K.reshape(-1).tolist()}"
-    if abs(K[0, 1]) > MAX_SKEW_RATIO * K[0, 0]:
-        return (f"has a skew of {K[0, 1]:g} px (k[1]), which the reconstruction does not model (at most "
-                f"{MAX_SKEW_RATIO:g} fx): rectify the images, or calibrate without skew")
+    skew = skew_problem(float(K[0, 0]), float(K[0, 1]))
+    if skew is not None:
+        return f"has {skew}"
     if width is not None and height is not None and not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height):
         return (f"puts the principal point ({K[0, 2]:g}, {K[1, 2]:g}) outside the {width}x{height} image: "
                 "the intrinsics are for another image size")
