@@ -48,8 +48,9 @@ class DetectorConfig:
 
 
 class Detector(Protocol):
-    def detect(self, images: Tensor) -> list[Splats2D]:
-        """images [B, 3, H, W] float in [0, 1], H and W multiples of block_size."""
+    def detect(self, images: Tensor, blocks: Tensor | None = None) -> list[Splats2D]:
+        """images [B, 3, H, W] float in [0, 1], H and W multiples of block_size; blocks [B, Hb, Wb] bool:
+        only these blocks' splats, in the same order (None: every block)."""
         ...
 
 
@@ -57,12 +58,15 @@ def default_weights_path(block_size: int, splats_per_block: int) -> Path:
     return WEIGHTS_DIR / f"detector_s{block_size}_t{splats_per_block}.pt"
 
 
-def _check_images(images: Tensor, block_size: int) -> None:
+def _check_images(images: Tensor, block_size: int, blocks: Tensor | None = None) -> None:
     if images.dim() != 4 or images.shape[1] != 3:
         raise ValueError(f"images must be [B, 3, H, W], got {tuple(images.shape)}")
     H, W = images.shape[-2:]
     if H % block_size or W % block_size:
         raise ValueError(f"image size {H}x{W} (HxW) is not a multiple of block_size {block_size}")
+    want = (images.shape[0], H // block_size, W // block_size)
+    if blocks is not None and (tuple(blocks.shape) != want or blocks.dtype != torch.bool):
+        raise ValueError(f"blocks must be a bool [B, Hb, Wb] = {list(want)} mask, got {blocks.dtype} {list(blocks.shape)}")
 
 
 def _conv_strides(block_size: int) -> list[int]:
@@ -249,31 +253,52 @@ class SplatDetectorNet(nn.Module):
     def forward(self, images: Tensor) -> Tensor:
         _check_images(images, self.block_size)
         B = images.shape[0]
-        T, gx, gy = self.splats_per_block, self.gx, self.gy
-        fast = not (self.training or torch.is_grad_enabled())
-        if fast:  # compiled when configured; one image per call, so B = 1 and 2 share one program (dynamo specialises size 1)
-            feats = [self.kernels.run(_encode_images, images.shape[-2] * images.shape[-1], self, images[b:b + 1]) for b in range(B)]
-            feat = feats[0] if B == 1 else torch.cat(feats)
-        else:
-            feat = self.encoder(images * 2.0 - 1.0)  # [B, dim, Hb, Wb]
-        Hb, Wb = feat.shape[-2:]
+        T = self.splats_per_block
+        Hb, Wb = images.shape[-2] // self.block_size, images.shape[-1] // self.block_size
+        if not (self.training or torch.is_grad_enabled()):  # inference: the fast path, image by image
+            return torch.stack([self.infer_blocks(images[b:b + 1])[0] for b in range(B)]).reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT)
+        feat = self.encoder(images * 2.0 - 1.0)  # [B, dim, Hb, Wb]
         feat = feat.permute(0, 2, 3, 1).reshape(B * Hb * Wb, 1, -1)  # [M, 1, dim], M = blocks
-        if fast:  # inference: same maths as below as plain batched ops (see _decode_fast), compiled when configured
-            raw = self.kernels.run(_decode_tokens, feat.shape[0], self, feat[:, 0])
-        else:
-            tokens = feat[:, :0]  # [M, 0, dim]
-            for t in range(T):
-                new = self.make_token[t](feat + self.iter_embed[t])  # [M, 1, dim]
-                tokens = torch.cat([tokens, new], dim=1)
-                tokens = torch.cat([tokens[:, :t], self.steps[t](new, tokens)], dim=1)  # [M, t+1, dim]
-            raw = self.head(tokens)  # [M, T, 10]
-        raw = raw.reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT) + self.token_prior
-        # Colour skip: logit of each sub-cell's mean colour (area interpolation = box mean).
+        tokens = feat[:, :0]  # [M, 0, dim]
+        for t in range(T):
+            new = self.make_token[t](feat + self.iter_embed[t])  # [M, 1, dim]
+            tokens = torch.cat([tokens, new], dim=1)
+            tokens = torch.cat([tokens[:, :t], self.steps[t](new, tokens)], dim=1)  # [M, t+1, dim]
+        raw = self.head(tokens).reshape(B, Hb * Wb, T, PARAMS_PER_SPLAT) + self.token_prior  # [B, Hb*Wb, T, 10]
+        return (raw + self._colour_skip(images)).reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT)
+
+    def _colour_skip(self, images: Tensor) -> Tensor:
+        """images [B, 3, H, W] -> [B, Hb*Wb, T, 10]: the logit of each sub-cell's mean colour (area
+        interpolation = box mean) in the colour channels, zeros elsewhere."""
+        B, T, gx, gy = images.shape[0], self.splats_per_block, self.gx, self.gy
+        Hb, Wb = images.shape[-2] // self.block_size, images.shape[-1] // self.block_size
         cells = F.interpolate(images, size=(Hb * gy, Wb * gx), mode="area").clamp(0.02, 0.98)
-        cells = cells.reshape(B, 3, Hb, gy, Wb, gx).permute(0, 2, 4, 3, 5, 1).reshape(B, Hb, Wb, T, 3)
+        cells = cells.reshape(B, 3, Hb, gy, Wb, gx).permute(0, 2, 4, 3, 5, 1).reshape(B, Hb * Wb, T, 3)
         logit = torch.log(cells) - torch.log1p(-cells)
-        skip = torch.cat([raw.new_zeros(B, Hb, Wb, T, 6), logit, raw.new_zeros(B, Hb, Wb, T, 1)], -1)
-        return raw + skip
+        zeros = logit.new_zeros(B, Hb * Wb, T, 6)
+        return torch.cat([zeros, logit, zeros[..., :1]], -1)
+
+    def infer_blocks(self, image: Tensor, keep: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Inference on one image [1, 3, H, W] -> raw splat parameters [m, T, 10] of the blocks that keep
+        [Hb, Wb] bool selects (None: all), and their flat indices [m] (block_row * Wb + block_col, ascending).
+
+        The encoder runs on the whole image; the decoder, two thirds of the time in float32, only on the
+        kept blocks. Blocks are independent: a kept block's numbers are a full pass's (eager float32 bit for
+        bit; compiled, to the rounding of the loops' vector tails). Both parts are the compiled programs when
+        configured (B = 1 always: dynamo specialises size 1)."""
+        H, W = image.shape[-2:]
+        feat = self.kernels.run(_encode_images, H * W, self, image)  # [1, dim, Hb, Wb]
+        Hb, Wb = feat.shape[-2:]
+        feat = feat.permute(0, 2, 3, 1).reshape(Hb * Wb, -1)  # [M, dim]
+        if keep is None:
+            idx = torch.arange(Hb * Wb, device=feat.device)
+        else:
+            if tuple(keep.shape) != (Hb, Wb):
+                raise ValueError(f"blocks must be [{Hb}, {Wb}] for a {W}x{H} image, got {list(keep.shape)}")
+            idx = keep.to(feat.device).reshape(-1).nonzero()[:, 0]
+            feat = feat.index_select(0, idx)
+        raw = self.kernels.run(_decode_tokens, feat.shape[0], self, feat) + self.token_prior  # [m, T, 10]
+        return raw + self._colour_skip(image)[0].index_select(0, idx), idx
 
 
 def _encode_images(net: SplatDetectorNet, images: Tensor) -> Tensor:
@@ -293,17 +318,32 @@ def _decode_tokens(net: SplatDetectorNet, feat: Tensor) -> Tensor:
 def decode_splats(raw: Tensor, block_size: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """raw [B, Hb, Wb, T, 10] -> means [B, N, 2], covs [B, N, 2, 2], colors [B, N, 3], opacities [B, N].
 
-    N = Hb * Wb * T. Channels: centre offset (2, sigmoid, inside the block), s_u, s_v (2, sigmoid
-    into [SIGMA_MIN, SIGMA_MAX]), sin θ, cos θ (2, normalised), rgb (3, sigmoid), α (1, sigmoid).
+    N = Hb * Wb * T, every block (``decode_block_splats`` for the channels).
     """
     B, Hb, Wb, T, P = raw.shape
+    if P != PARAMS_PER_SPLAT:
+        raise ValueError(f"raw splat parameters need {PARAMS_PER_SPLAT} channels, got {P}")
+    bv, bu = torch.meshgrid(torch.arange(Hb, device=raw.device), torch.arange(Wb, device=raw.device), indexing="ij")
+    blocks = torch.stack([bu, bv], -1).reshape(1, Hb * Wb, 2).expand(B, -1, -1).reshape(B * Hb * Wb, 2)
+    out = decode_block_splats(raw.reshape(B * Hb * Wb, T, P), blocks, block_size)
+    N = Hb * Wb * T
+    return tuple(t.reshape((B, N) + t.shape[1:]) for t in out)  # type: ignore[return-value]
+
+
+def decode_block_splats(raw: Tensor, blocks: Tensor, block_size: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """raw [M, T, 10] of the blocks at blocks [M, 2] (block column, block row) -> means [M*T, 2], covs
+    [M*T, 2, 2], colors [M*T, 3], opacities [M*T], block by block.
+
+    Channels: centre offset (2, sigmoid, inside the block), s_u, s_v (2, sigmoid into [SIGMA_MIN,
+    SIGMA_MAX]), sin θ, cos θ (2, normalised), rgb (3, sigmoid), α (1, sigmoid).
+    """
+    M, T, P = raw.shape
     if P != PARAMS_PER_SPLAT:
         raise ValueError(f"raw splat parameters need {PARAMS_PER_SPLAT} channels, got {P}")
     s = float(block_size)
     raw = raw.float()
     dev = raw.device
-    bv, bu = torch.meshgrid(torch.arange(Hb, device=dev), torch.arange(Wb, device=dev), indexing="ij")
-    origin = torch.stack([bu, bv], dim=-1).to(raw.dtype)[None, :, :, None, :] * s - 0.5  # [1, Hb, Wb, 1, 2]
+    origin = blocks.to(raw.dtype)[:, None, :] * s - 0.5  # [M, 1, 2]
     # Block covers pixel centres origin+0.5 .. origin+s-0.5, i.e. the open interval (origin, origin+s).
     means = origin + s * torch.sigmoid(raw[..., 0:2])
     sig_max = SIGMA_MAX_PER_BLOCK * s
@@ -316,8 +356,8 @@ def decode_splats(raw: Tensor, block_size: int) -> tuple[Tensor, Tensor, Tensor,
     covs = 0.5 * (covs + covs.transpose(-1, -2))  # exact symmetry
     colors = torch.sigmoid(raw[..., 6:9])
     opacities = torch.sigmoid(raw[..., 9])
-    N = Hb * Wb * T
-    return means.reshape(B, N, 2), covs.reshape(B, N, 2, 2), colors.reshape(B, N, 3), opacities.reshape(B, N)
+    N = M * T
+    return means.reshape(N, 2), covs.reshape(N, 2, 2), colors.reshape(N, 3), opacities.reshape(N)
 
 
 def _split(means: Tensor, covs: Tensor, colors: Tensor, opacities: Tensor) -> list[Splats2D]:
@@ -355,17 +395,19 @@ class LearnedDetector:
         self.splats_per_block = net.splats_per_block
 
     @torch.no_grad()
-    def detect(self, images: Tensor) -> list[Splats2D]:
-        _check_images(images, self.block_size)
+    def detect(self, images: Tensor, blocks: Tensor | None = None) -> list[Splats2D]:
+        _check_images(images, self.block_size, blocks)
         x = images.to(self.device, torch.float16 if self.half else torch.float32)
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            raw = self.net(x)
-        # decoded outside inference mode: the returned splats are ordinary tensors (in-place safe); one
-        # fused kernel when compiling (eager it is ~20 passes over the splats: 1.9 -> 0.7 ms per image),
-        # image by image as the encoder: a batch of 1 would compile again (3-view pairs in sliding windows
-        # detect in 2 references, then in 1: a 0.65 s stall in the second window)
-        n = raw.shape[1] * raw.shape[2]
-        return [s for b in range(raw.shape[0]) for s in _split(*self.net.kernels.run(decode_splats, n, raw[b:b + 1], self.block_size))]
+        Wb = images.shape[-1] // self.block_size
+        out = []
+        for b in range(x.shape[0]):  # image by image, as the encoder (a batch of 1 would compile again)
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                raw, idx = self.net.infer_blocks(x[b:b + 1], None if blocks is None else blocks[b])
+            # decoded outside inference mode: the returned splats are ordinary tensors (in-place safe); one
+            # fused kernel when compiling (eager it is ~20 passes over the splats: 1.9 -> 0.7 ms per image)
+            uv = torch.stack([idx % Wb, idx // Wb], -1)  # [m, 2] block column, row
+            out.append(Splats2D(*self.net.kernels.run(decode_block_splats, idx.numel(), raw, uv, self.block_size)))
+        return out
 
 
 class GridDetector:
@@ -383,8 +425,8 @@ class GridDetector:
         self.gx, self.gy = _grid_shape(splats_per_block)
 
     @torch.no_grad()
-    def detect(self, images: Tensor) -> list[Splats2D]:
-        _check_images(images, self.block_size)
+    def detect(self, images: Tensor, blocks: Tensor | None = None) -> list[Splats2D]:
+        _check_images(images, self.block_size, blocks)
         x = images.to(self.device, torch.float32)
         B, _, H, W = x.shape
         s, gx, gy = self.block_size, self.gx, self.gy
@@ -401,7 +443,11 @@ class GridDetector:
         var = torch.tensor([(self.sigma_per_spacing * su) ** 2, (self.sigma_per_spacing * sv) ** 2], device=x.device)
         covs = torch.diag_embed(var).expand(B, N, 2, 2)
         opac = torch.full((B, N), self.opacity, device=x.device)
-        return _split(means.expand(B, N, 2), covs, colors, opac)
+        splats = _split(means.expand(B, N, 2), covs, colors, opac)
+        if blocks is None:
+            return splats
+        T = self.splats_per_block  # splat index = block index * T + t
+        return [sp.select(blocks[b].to(x.device).reshape(-1).repeat_interleave(T)) for b, sp in enumerate(splats)]
 
 
 def save_detector_weights(net: SplatDetectorNet, path: str | Path, train_info: dict | None = None) -> None:

@@ -15,7 +15,7 @@ from g2sr_core.detect import DetectorConfig, build_detector
 from g2sr_core.flow import FlowConfig, build_flow, flows_forward_backward
 from g2sr_core.image import fit_to_multiple, to_rgb_float
 from g2sr_core.render import render_surfels
-from g2sr_core.track import BORDER_MARGIN_PX, track_splats
+from g2sr_core.track import BORDER_MARGIN_PX, track_splats, trackable_blocks
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
 from g2sr_core.types import Camera, Splats2D, Surfels, as_index, camera_problem
 
@@ -135,7 +135,7 @@ def override_config(config: "ReconstructorConfig", settings: Sequence[str]) -> "
 class Reconstruction:
     surfels: Surfels  # valid surfels only, world frame
     timings_ms: dict[str, float]  # per stage: detect, flow, track, triangulate, total
-    num_detected: int  # splats detected (all reference views)
+    num_detected: int  # splats detected (all reference views; in the blocks that can track, ``trackable_blocks``)
     num_tracked: int  # splats with enough valid tracks to triangulate
     cameras: list[Camera]  # the cameras actually used (cropped to multiples of block_size)
     # the surfels of this call's own triangulation problems, without those reused from the cache
@@ -241,11 +241,13 @@ class Reconstructor:
             out_cams.append(c)
         return out_imgs, out_cams
 
-    def _detect(self, images: list[Tensor]) -> list[Splats2D]:
-        """Detect in each [3, H, W] image, one batched call (3-view pairs: both references at once)."""
+    def _detect(self, images: list[Tensor], blocks: list[Tensor]) -> list[Splats2D]:
+        """Detect in each [3, H, W] image, in its blocks [Hb, Wb] (bool) only; one call (3-view pairs: both
+        references at once)."""
         if not images:
             return []
-        return [s.select(s.opacities >= self.config.min_splat_opacity) for s in self.detector.detect(torch.stack(images))]
+        return [s.select(s.opacities >= self.config.min_splat_opacity)
+                for s in self.detector.detect(torch.stack(images), torch.stack(blocks))]
 
     def _triangulate_tracks(self, cams: list[Camera], ref: Splats2D, tracks: list) -> Surfels:
         n = len(ref)
@@ -286,11 +288,15 @@ class Reconstructor:
                     n_det, n_trk = n_det + det, n_trk + trk
                 else:
                     todo.append((p, key, ref_i, others))
-            with timer("detect"):
-                refs = self._detect([imgs[ref_i] for _, _, ref_i, _ in todo])
             with timer("flow"):  # every view pair of every problem at once: the flow pool stays busy
                 pairs = [(ref_i, k) for _, _, ref_i, others in todo for k in others]
                 flows = dict(zip(pairs, flows_forward_backward(self.flow, [(imgs[r], imgs[k]) for r, k in pairs])))
+            with timer("detect"):
+                # only in the blocks where some splat can track into some other view (the rest would be
+                # decoded to be dropped: ~21 % of the blocks of a 7-Scenes pair)
+                blocks = [torch.stack([trackable_blocks(flows[(ref_i, k)][0], self.config.block_size, self.config.border_margin_px)
+                                       for k in others]).any(0) for _, _, ref_i, others in todo]
+                refs = self._detect([imgs[ref_i] for _, _, ref_i, _ in todo], blocks)
             for (p, key, ref_i, others), ref in zip(todo, refs):
                 with timer("track"):
                     tracks = [track_splats(ref, *flows[(ref_i, k)], fb_threshold_px=self.config.fb_threshold_px,

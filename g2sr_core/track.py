@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -69,6 +71,54 @@ def _sample_uv(flow: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
     out = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)[0, :, 0]  # [2, M]
     nan = torch.full_like(u, float("nan"))
     return torch.where(inside, out[0].view(u.shape), nan), torch.where(inside, out[1].view(u.shape), nan)
+
+
+# Slack in pixels for the bounds below: the tracked centre is the flow interpolated by grid_sample, whose
+# float32 rounding may put it a hair outside the convex hull of the four pixels it blends
+_TRACKABLE_SLACK_PX = 1e-3
+_CELL = np.ones((2, 2), np.uint8)
+
+
+def trackable_blocks(flow_fwd: Tensor, block_size: int, border_margin_px: float = BORDER_MARGIN_PX) -> Tensor:
+    """Blocks of the reference view where some splat can pass ``track_splats``: flow_fwd [H, W, 2] -> [Hb, Wb]
+    bool, on the CPU.
+
+    Conservative, from the flow alone: a block is False only when every centre a splat of it can have
+    (inside the block, ``detect``) fails ``track_splats``' checks of the centre, whatever the splat. Such
+    a centre's flow is the bilinear blend of the 2x2 pixels around it, so it fails when one of them is
+    NaN or when all four pixels' targets lie beyond one side of the other view's inner rectangle (a
+    blend of them does too); and every centre of a block fails within ``border_margin_px`` of the
+    reference's border.
+    The detector skips the False blocks (``Detector.detect(blocks=...)``): ~21 % of the blocks of 7-Scenes
+    pairs (of the ~40 % without a tracked splat), ~5 % on the demo (README, Performance).
+    """
+    _check_flow(flow_fwd, "trackable_blocks: flow_fwd")
+    H, W = flow_fwd.shape[:2]
+    s, m, slack = block_size, border_margin_px, _TRACKABLE_SLACK_PX
+    if H % s or W % s:
+        raise ValueError(f"trackable_blocks: flow of {W}x{H} is not a whole number of {s}-pixel blocks")
+    # OpenCV's 2x2 morphology on numpy: ~1 ms at 512x384, 5x faster than the same with torch ops
+    flow = flow_fwd.detach().to("cpu", torch.float32).numpy()
+    tu = flow[..., 0] + np.arange(W, dtype=np.float32)  # [H, W] targets in the other view (NaN: no match)
+    tv = flow[..., 1] + np.arange(H, dtype=np.float32)[:, None]
+    # ok[y, x]: the cell of the centres in [x, x+1] x [y, y+1], i.e. of pixels y..y+1 x x..x+1; the last row
+    # and column replicate the border pixels, as the sampling does (a centre exactly on the last pixel)
+    cell = dict(kernel=_CELL, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    ok = cv2.erode((np.isfinite(tu) & np.isfinite(tv)).view(np.uint8), **cell).view(bool)
+    ok &= cv2.dilate(tu, **cell) >= m - slack  # NaN pixels: their cells are already False
+    ok &= cv2.erode(tu, **cell) <= W - 1 - m + slack
+    ok &= cv2.dilate(tv, **cell) >= m - slack
+    ok &= cv2.erode(tv, **cell) <= H - 1 - m + slack
+    # A block's centres lie in (s*b - 0.5, s*b + s - 0.5): cells s*b - 1 .. s*b + s - 1, i.e. s + 1 cells
+    # overlapping the next block's by one. With a False cell -1 in front, a max over s + 1 at stride s.
+    padded = np.zeros((H + 1, W + 1), np.uint8)
+    padded[1:, 1:] = ok
+    blocks = cv2.dilate(padded, np.ones((s + 1, s + 1), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    blocks = blocks[0:H:s, 0:W:s].astype(bool)
+    # and the centre itself at least border_margin_px inside the reference: block b's open interval reaches it
+    bv, bu = np.arange(H // s) * s - 0.5, np.arange(W // s) * s - 0.5
+    blocks &= ((bv + s > m - slack) & (bv < H - 1 - m + slack))[:, None] & ((bu + s > m - slack) & (bu < W - 1 - m + slack))[None, :]
+    return torch.from_numpy(blocks)
 
 
 def track_splats(

@@ -225,24 +225,46 @@ def test_compiled_encoder_and_decoder_match_eager(compiling):
 
 def test_compiled_detector_kernels_see_one_image_per_call(monkeypatch):
     """Batches of 1 and 2 images (3-view pairs: both references, then in sliding windows only the new
-    one) must share the compiled programs: dynamo specialises a size-1 dim, so the kernels whose batch
-    dim is the image get one image at a time."""
+    one) must share the compiled programs: dynamo specialises a size-1 dim, so the encoder gets one
+    image at a time, and the decoding of splats one image's blocks at a time."""
     import g2sr_core.compiled as CK
 
-    seen: dict[str, set] = {}
+    seen: dict[str, list] = {}
     run = CK.Kernels.run
 
     def spy(self, fn, n, *args):
-        if fn.__name__ in ("_encode_images", "decode_splats"):
-            seen.setdefault(fn.__name__, set()).add(args[1].shape[0] if fn.__name__ == "_encode_images" else args[0].shape[0])
+        if fn.__name__ in ("_encode_images", "decode_block_splats"):
+            seen.setdefault(fn.__name__, []).append(args[1].shape[0] if fn.__name__ == "_encode_images" else args[0].shape[0])
         return run(self, fn, n, *args)
 
     monkeypatch.setattr(CK.Kernels, "run", spy)
     det = LearnedDetector(load_detector_net(default_weights_path(8, 4)))
     imgs = torch.rand(2, 3, 48, 64, generator=torch.Generator().manual_seed(1))
     both, first = det.detect(imgs), det.detect(imgs[:1])
-    assert seen == {"_encode_images": {1}, "decode_splats": {1}}
+    assert seen == {"_encode_images": [1, 1, 1], "decode_block_splats": [48, 48, 48]}  # 6 x 8 blocks per image
     assert len(both) == 2 and torch.equal(both[0].means, first[0].means) and not torch.equal(both[0].means, both[1].means)
+
+
+def test_detection_in_some_blocks_is_those_blocks_of_a_full_detection():
+    """detect(images, blocks) returns exactly the selected blocks' splats of a full pass, in block
+    order: the decoder's blocks are independent (the pipeline skips blocks that cannot track)."""
+    g = torch.Generator().manual_seed(3)
+    imgs = torch.rand(2, 3, 48, 64, generator=g)
+    blocks = torch.rand(2, 6, 8, generator=g) < 0.4
+    blocks[1] = False  # an image with no block to decode
+    for det in (LearnedDetector(load_detector_net(default_weights_path(8, 4)), compile_decoder=False, bf16_on_cpu=False),
+                GridDetector(8, 4)):
+        full, part = det.detect(imgs), det.detect(imgs, blocks)
+        for b in range(2):
+            rows = blocks[b].reshape(-1).repeat_interleave(4)  # splat index = block index * T + t
+            assert len(part[b]) == int(rows.sum())
+            for name in ("means", "covs", "colors", "opacities"):
+                assert torch.equal(getattr(part[b], name), getattr(full[b], name)[rows]), (type(det).__name__, name)
+        assert len(part[1]) == 0 and part[1].covs.shape == (0, 2, 2)
+    det = GridDetector(8, 4)
+    for bad in (blocks[:1], blocks[:, :5], blocks.float()):
+        with pytest.raises(ValueError, match="blocks must be a bool"):
+            det.detect(imgs, bad)
 
 
 def test_bf16_on_cpu_only_where_native(monkeypatch):

@@ -56,6 +56,26 @@ def test_three_views_both_modes(frames, mode):
         assert m.abs_rel < 0.035 and m.delta_125 > 0.98 and m.coverage > 0.6, (mode, target, m)  # measured 1.5-2.4 %, 73-82 %
 
 
+@pytest.mark.parametrize("views,mode", [(2, "joint"), (3, "joint"), (3, "pairs")])
+def test_blocks_that_cannot_track_are_not_decoded_and_nothing_else_changes(frames, reconstructor, views, mode, monkeypatch):
+    """The detector skips the blocks trackable_blocks drops (the border ring at least): the same surfels
+    as when every block is decoded, from fewer detections."""
+    import g2sr_core.pipeline as P
+
+    rec = reconstructor if views == 2 else Reconstructor(ReconstructorConfig(three_view_mode=mode))
+    ctx = [frames[0], frames[GAP], frames[2 * GAP]][:views]
+    args = [f.rgb for f in ctx], [_camera(f) for f in ctx]
+    skipping = rec.reconstruct(*args)
+    monkeypatch.setattr(P, "trackable_blocks", lambda flow, s, m: torch.ones(flow.shape[0] // s, flow.shape[1] // s, dtype=torch.bool))
+    every = rec.reconstruct(*args)
+    refs = 2 if mode == "pairs" else 1
+    border_ring = refs * 4 * 2 * (W // 8 + H // 8 - 2)  # T = 4 splats per block, never trackable
+    assert skipping.num_detected <= every.num_detected - border_ring, (skipping.num_detected, every.num_detected)
+    assert skipping.num_tracked == every.num_tracked > 0
+    for name in ("means", "quats", "scales", "colors", "opacities", "residual"):
+        assert torch.equal(getattr(skipping.surfels, name), getattr(every.surfels, name)), name
+
+
 def test_sizes_not_divisible_by_the_block_are_cropped_with_intrinsics_kept(frames, reconstructor):
     ctx = [frames[0], frames[GAP]]
     imgs = [f.rgb[:190, :250] for f in ctx]  # 250 x 190: neither a multiple of 8
@@ -272,7 +292,7 @@ def test_warm_up_runs_every_kernel_and_is_skipped_when_nothing_compiles(reconstr
     assert set(LK.Kernels._compiled) == {
         "g2sr_core.detect._encode_images",
         "g2sr_core.detect._decode_tokens",
-        "g2sr_core.detect.decode_splats",
+        "g2sr_core.detect.decode_block_splats",
         "g2sr_core.triangulate.setup_problem",
         "g2sr_core.lm_kernels.normal_equations",
         "g2sr_core.lm_kernels.lm_iteration",

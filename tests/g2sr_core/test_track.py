@@ -9,7 +9,7 @@ import torch
 
 from g2sr_core.flow import FlowConfig, build_flow, flow_forward_backward
 from g2sr_core.image import to_rgb_float
-from g2sr_core.track import BORDER_MARGIN_PX, sample_flow, track_splats
+from g2sr_core.track import BORDER_MARGIN_PX, sample_flow, track_splats, trackable_blocks
 from g2sr_core.types import Splats2D
 
 W, H = 512, 384
@@ -144,6 +144,53 @@ def test_shape_errors_and_empty_input():
     empty = sp.select(torch.zeros(1, dtype=torch.bool))
     res = track_splats(empty, torch.zeros(60, 80, 2), torch.zeros(60, 80, 2))
     assert res.valid.shape == (0,) and res.affines.shape == (0, 2, 2) and len(res.splats) == 0
+
+
+def _splats_in_blocks(hb: int, wb: int, s: int, per_block: int, rng) -> Splats2D:
+    """per_block random splats in each s-pixel block, centres anywhere in the block's open interval
+    (s*b - 0.5, s*b + s - 0.5) as the detectors place them, std 0.35..4 px (the detector's bounds)."""
+    n = hb * wb * per_block
+    blk = np.repeat(np.arange(hb * wb), per_block)
+    frac = rng.uniform(1e-6, 1 - 1e-6, (n, 2))
+    means = np.stack([blk % wb, blk // wb], 1) * s - 0.5 + s * frac
+    return _splats(means, rng.uniform(0.35, 4.0, n), rng.uniform(0.35, 4.0, n), rng.uniform(0, math.pi, n))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_trackable_blocks_keep_every_block_with_a_valid_track(seed):
+    """Conservative: on flows with holes, shear and motion out of the other view, no block holding a
+    splat that tracks is dropped, while the border ring and a NaN hole are (targets beyond the other
+    view: test_trackable_blocks_edge_cases)."""
+    rng = np.random.default_rng(seed)
+    h, w, s = 96, 128, 8
+    A = np.eye(2) + rng.normal(0, 0.05, (2, 2))
+    t = rng.normal(0, 1, 2) * np.array([40.0, 25.0])  # up to a third of the view out of the other one
+    fwd, bwd = _affine_flow(A, t, h, w), _affine_flow(np.linalg.inv(A), -np.linalg.inv(A) @ t, h, w)
+    fwd = fwd + torch.tensor(rng.normal(0, 0.3, (h, w, 2)), dtype=torch.float32)  # not exactly affine
+    hole = (slice(24, 48), slice(40, 72))
+    fwd[hole] = float("nan")
+    sp = _splats_in_blocks(h // s, w // s, s, 12, rng)
+    keep = trackable_blocks(fwd, s)
+    for margin in (BORDER_MARGIN_PX, 0.0):
+        res = track_splats(sp, fwd, bwd, fb_threshold_px=1e3, border_margin_px=margin)  # every other check at its loosest
+        tracked = res.valid.view(h // s, w // s, 12).any(-1)
+        assert not (tracked & ~trackable_blocks(fwd, s, margin)).any()
+    assert tracked.any() and not keep[0].any() and not keep[:, 0].any() and not keep[-1].any() and not keep[:, -1].any()
+    assert not keep[3:6, 5:9].any()  # inside the NaN hole (blocks 3..5 x 5..8 lie within rows 24..47, cols 40..71)
+
+
+def test_trackable_blocks_edge_cases():
+    s = 8
+    flow = torch.zeros(48, 64, 2)
+    keep = trackable_blocks(flow, s)  # identity flow: all but the 8-px border ring of blocks
+    assert keep.shape == (6, 8) and keep[1:-1, 1:-1].all() and not keep[0].any() and not keep[:, -1].any()
+    assert trackable_blocks(flow, s, 0.0).all()  # no margin: every block
+    flow[..., 0] = 1e3  # everything lands right of the other view
+    assert not trackable_blocks(flow, s).any()
+    with pytest.raises(ValueError, match="whole number"):
+        trackable_blocks(torch.zeros(50, 64, 2), s)
+    with pytest.raises(ValueError):
+        trackable_blocks(torch.zeros(48, 64), s)
 
 
 # ---------------------------------------------------------------- DIS on rendered homography pairs
