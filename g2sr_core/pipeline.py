@@ -293,7 +293,7 @@ class Reconstructor:
                 flows = dict(zip(pairs, flows_forward_backward(self.flow, [(imgs[r], imgs[k]) for r, k in pairs])))
             with timer("detect"):
                 # only in the blocks where some splat can track into some other view (the rest would be
-                # decoded to be dropped: ~21 % of the blocks of a 7-Scenes pair)
+                # decoded to be dropped: ~24 % of the blocks of a 7-Scenes pair)
                 blocks = [torch.stack([trackable_blocks(flows[(ref_i, k)][0], self.config.block_size, self.config.border_margin_px)
                                        for k in others]).any(0) for _, _, ref_i, others in todo]
                 refs = self._detect([imgs[ref_i] for _, _, ref_i, _ in todo], blocks)
