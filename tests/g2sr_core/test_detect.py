@@ -246,8 +246,8 @@ def test_compiled_detector_kernels_see_one_image_per_call(monkeypatch):
 
 
 def test_detection_in_some_blocks_is_those_blocks_of_a_full_detection():
-    """detect(images, blocks) returns exactly the selected blocks' splats of a full pass, in block
-    order: the decoder's blocks are independent (the pipeline skips blocks that cannot track)."""
+    """detect(images, blocks) returns the selected blocks' splats of a full pass, in block order: the
+    decoder's blocks are independent (the pipeline skips blocks that cannot track)."""
     g = torch.Generator().manual_seed(3)
     imgs = torch.rand(2, 3, 48, 64, generator=g)
     blocks = torch.rand(2, 6, 8, generator=g) < 0.4
@@ -259,7 +259,9 @@ def test_detection_in_some_blocks_is_those_blocks_of_a_full_detection():
             rows = blocks[b].reshape(-1).repeat_interleave(4)  # splat index = block index * T + t
             assert len(part[b]) == int(rows.sum())
             for name in ("means", "covs", "colors", "opacities"):
-                assert torch.equal(getattr(part[b], name), getattr(full[b], name)[rows]), (type(det).__name__, name)
+                # the grid exactly; the network to the rounding of a GEMM over fewer rows (bit for bit on session 17's AVX2 box)
+                tol = 0.0 if isinstance(det, GridDetector) else 1e-5
+                torch.testing.assert_close(getattr(part[b], name), getattr(full[b], name)[rows], atol=tol, rtol=tol)
         assert len(part[1]) == 0 and part[1].covs.shape == (0, 2, 2)
     det = GridDetector(8, 4)
     for bad in (blocks[:1], blocks[:, :5], blocks.float()):

@@ -57,12 +57,13 @@ def test_three_views_both_modes(frames, mode):
 
 
 @pytest.mark.parametrize("views,mode", [(2, "joint"), (3, "joint"), (3, "pairs")])
-def test_blocks_that_cannot_track_are_not_decoded_and_nothing_else_changes(frames, reconstructor, views, mode, monkeypatch):
+def test_blocks_that_cannot_track_are_not_decoded_and_nothing_else_changes(frames, views, mode, monkeypatch):
     """The detector skips the blocks trackable_blocks drops (the border ring at least): the same surfels
-    as when every block is decoded, from fewer detections."""
+    as when every block is decoded, from fewer detections. The grid detector, whose blocks are exactly
+    independent on any machine (the learned one's are to the GEMM's rounding: test_detect)."""
     import g2sr_core.pipeline as P
 
-    rec = reconstructor if views == 2 else Reconstructor(ReconstructorConfig(three_view_mode=mode))
+    rec = Reconstructor(ReconstructorConfig(detector="grid", three_view_mode=mode))
     ctx = [frames[0], frames[GAP], frames[2 * GAP]][:views]
     args = [f.rgb for f in ctx], [_camera(f) for f in ctx]
     skipping = rec.reconstruct(*args)
