@@ -298,7 +298,8 @@ class SplatDetectorNet(nn.Module):
             idx = keep.to(feat.device).reshape(-1).nonzero()[:, 0]
             feat = feat.index_select(0, idx)
         raw = self.kernels.run(_decode_tokens, feat.shape[0], self, feat) + self.token_prior  # [m, T, 10]
-        return raw + self._colour_skip(image)[0].index_select(0, idx), idx
+        skip = self._colour_skip(image)[0]  # [M, T, 10]
+        return raw + (skip if keep is None else skip.index_select(0, idx)), idx
 
 
 def _encode_images(net: SplatDetectorNet, images: Tensor) -> Tensor:
@@ -321,8 +322,6 @@ def decode_splats(raw: Tensor, block_size: int) -> tuple[Tensor, Tensor, Tensor,
     N = Hb * Wb * T, every block (``decode_block_splats`` for the channels).
     """
     B, Hb, Wb, T, P = raw.shape
-    if P != PARAMS_PER_SPLAT:
-        raise ValueError(f"raw splat parameters need {PARAMS_PER_SPLAT} channels, got {P}")
     bv, bu = torch.meshgrid(torch.arange(Hb, device=raw.device), torch.arange(Wb, device=raw.device), indexing="ij")
     blocks = torch.stack([bu, bv], -1).reshape(1, Hb * Wb, 2).expand(B, -1, -1).reshape(B * Hb * Wb, 2)
     out = decode_block_splats(raw.reshape(B * Hb * Wb, T, P), blocks, block_size)
