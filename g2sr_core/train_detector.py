@@ -22,7 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from g2sr_core.detect import GridDetector, LearnedDetector, SplatDetectorNet, decode_splats, save_detector_weights
+from g2sr_core.detect import (GridDetector, LearnedDetector, SplatDetectorNet, decode_splats, load_detector_net,
+                              save_detector_weights)
 from g2sr_core.raster2d import rasterize_splats2d
 
 EVAL_SIZE = (384, 512)  # (H, W)
@@ -62,6 +63,17 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
 
 def detection_loss(pred: Tensor, target: Tensor) -> Tensor:
     return 0.8 * (pred - target).abs().mean() + 0.2 * (1 - ssim(pred, target))
+
+
+def distillation_loss(student: tuple[Tensor, ...], teacher: tuple[Tensor, ...], block_size: int) -> Tensor:
+    """Mean L1 between two detectors' splats of the same images, splat by splat (both put token t of a
+    block on the same prior sub-cell): means [B, N, 2] and covs [B, N, 2, 2] in block units (covs as
+    std-dev-sized terms, / s²), colours [B, N, 3], opacities [B, N]. A dense target: a small network
+    learns a trained one's splats in far fewer steps than from the rendering loss alone."""
+    (m, c, rgb, a), (mt, ct, rgbt, at) = student, teacher
+    s = float(block_size)
+    return ((m - mt).abs().mean() / s + (c - ct).abs().mean() / (s * s) + (rgb - rgbt).abs().mean()
+            + (a - at).abs().mean())
 
 
 def psnr(pred: Tensor, target: Tensor) -> float:
@@ -231,11 +243,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--max-minutes", type=float, default=None, help="stop early (and still save/evaluate) after this")
     p.add_argument("--checkpoint-every", type=int, default=250)
     p.add_argument("--eval-frames", type=int, default=0, help="held-out frames to evaluate (0 = all)")
+    p.add_argument("--dim", type=int, default=64, help="block feature / token width")
+    p.add_argument("--conv-channels", type=str, default="32,64", help="the first two convolutions' output channels")
+    p.add_argument("--heads", type=int, default=4, help="attention heads (dim must divide by it)")
+    p.add_argument("--ffn", type=int, default=128, help="the attention steps' MLP width")
+    p.add_argument("--teacher", type=str, default=None,
+                   help="weights of a trained detector (same s, T) to distil from: its splats are a second target")
+    p.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation term (with --teacher)")
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    conv_channels = tuple(int(c) for c in args.conv_channels.split(","))
+    if len(conv_channels) != 2 or args.dim % args.heads:
+        raise SystemExit(f"--conv-channels needs two numbers and --dim must divide by --heads, got {args.conv_channels!r}, "
+                         f"{args.dim}, {args.heads}")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
@@ -255,7 +278,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"train frames {len(train_paths)}, held-out frames {len(held_paths)}", flush=True)
     sampler = CropSampler(frames, args.crop, args.block_size, args.procedural_fraction, args.seed)
 
-    net = SplatDetectorNet(args.block_size, args.splats_per_block).to(dev)
+    net = SplatDetectorNet(args.block_size, args.splats_per_block, dim=args.dim, conv_channels=conv_channels,
+                           heads=args.heads, ffn=args.ffn).to(dev)
+    teacher = None
+    if args.teacher:
+        teacher = load_detector_net(args.teacher, args.block_size, args.splats_per_block).to(dev).eval().requires_grad_(False)
     n_params = sum(p.numel() for p in net.parameters())
     print(f"parameters {n_params}", flush=True)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
@@ -281,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
         return {"steps": done, "batch": args.batch, "crop": args.crop, "lr": args.lr, "seed": args.seed,
                 "seconds": round(time.time() - t0, 1), "threads": args.threads, "device": args.device,
                 "train_frames": len(train_paths), "data": data.name, "procedural_fraction": args.procedural_fraction,
-                "parameters": n_params, "final_loss_ema": ema}
+                "parameters": n_params, "final_loss_ema": ema, "arch": dict(net.arch), "teacher": args.teacher,
+                "distill_weight": args.distill_weight if args.teacher else None}
 
     for step in range(1, args.steps + 1):
         lr, progress = set_lr(step, time.time() - t0)
@@ -293,6 +321,10 @@ def main(argv: list[str] | None = None) -> int:
         # transparency (the black evaluation background would hide it, but 3D needs coverage).
         pred = rgb + (1 - acc) * torch.rand(x.shape[0], 3, 1, 1, device=dev)
         loss = detection_loss(pred, x)
+        if teacher is not None:
+            with torch.no_grad():
+                target = decode_splats(teacher(x), args.block_size)
+            loss = loss + args.distill_weight * distillation_loss((means, covs, colors, opac), target, args.block_size)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)

@@ -131,7 +131,7 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         dense_render_ms.append(1e3 * (d2 - d1))
     total = median(stages["total"])
     n_tri = median([float(c) for c in counts])
-    wpath = default_weights_path(cfg.block_size, cfg.splats_per_block)
+    wpath = Path(cfg.weights_path) if cfg.weights_path else default_weights_path(cfg.block_size, cfg.splats_per_block)
     return {
         "machine": machine_description(device),
         "device": device,
@@ -141,6 +141,7 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         "sliding": sliding,
         "size": f"{width}x{height}",
         "detector": cfg.detector,
+        "weights": str(wpath) if cfg.detector == "learned" else None,
         "windows": windows,
         "rps": 1e3 / total,
         "per_stage_ms": {k: median(v) for k, v in stages.items()},

@@ -168,6 +168,33 @@ def test_training_cli_writes_loadable_weights_and_curve(tmp_path):
     assert sum(p.numel() for p in net.parameters()) <= 500_000
 
 
+def test_training_cli_distils_a_smaller_network_from_a_teacher(tmp_path):
+    from g2sr_core import train_detector
+
+    out = tmp_path / "small.pt"
+    rc = train_detector.main(["--steps", "2", "--batch", "2", "--crop", "32", "--out", str(out), "--data", str(tmp_path / "no_data"),
+                              "--threads", "1", "--dim", "16", "--conv-channels", "8,16", "--heads", "2", "--ffn", "32",
+                              "--teacher", str(default_weights_path(8, 4))])
+    assert rc == 0
+    net = load_detector_net(out, 8, 4)
+    assert net.arch == {"dim": 16, "conv_channels": [8, 16], "heads": 2, "ffn": 32}
+    assert torch.load(out, weights_only=True)["train_info"]["teacher"] == str(default_weights_path(8, 4))
+    with pytest.raises(SystemExit, match="divide"):
+        train_detector.main(["--steps", "1", "--out", str(tmp_path / "x.pt"), "--dim", "30", "--heads", "4"])
+
+
+def test_distillation_loss_is_zero_for_the_same_splats_and_grows_with_the_gap():
+    from g2sr_core.train_detector import distillation_loss
+
+    torch.manual_seed(0)
+    raw = torch.randn(1, 4, 5, 4, 10)
+    same = decode_splats(raw, 8)
+    assert float(distillation_loss(same, same, 8)) == 0.0
+    near = decode_splats(raw + 0.1 * torch.randn_like(raw), 8)
+    far = decode_splats(raw + 1.0 * torch.randn_like(raw), 8)
+    assert 0.0 < float(distillation_loss(near, same, 8)) < float(distillation_loss(far, same, 8))
+
+
 def test_ssim_is_one_for_identical_and_lower_for_noise():
     from g2sr_core.train_detector import detection_loss, procedural_images, ssim
 
