@@ -39,7 +39,7 @@ g2sr:
 
     # ---------------------------------------------------------------- reconstruction (g2sr_core.pipeline)
     detector: learned             # learned (shipped weights) | grid (no weights, classical baseline)
-    weights_path: ""              # detector weights; "" = the weights shipped in the package
+    weights_path: ""              # detector weights; "" = the package's default (g2sr_core/weights/detector_s8_t4.pt, 78 k parameters); its detector_s8_t4_large.pt: 4x the parameters, 2.7x the detect time in float32, the same replay accuracy (README)
     block_size: 8                 # detector block size s (pixels, 2..64): one set of splats per s x s block
     splats_per_block: 4           # detector splats per block T (1..s², a splat per pixel at most)
     flow_preset: medium           # OpenCV DIS optical-flow preset: ultrafast | fast | medium

@@ -2,7 +2,9 @@
 
 Loss 0.8·L1 + 0.2·(1 − SSIM) between the input crop and its splats rasterized in a fresh random
 order every step, composited over a random background colour (so coverage is learned). Data: random crops of the HoloLens frames (frame index % 10 == 0 held out for
-evaluation, never trained on) mixed with procedurally generated images. Never 7-Scenes.
+evaluation, never trained on) mixed with procedurally generated images. Never 7-Scenes. With
+``--teacher``, a trained detector's splats of the same crops are a second target (distillation: how the
+shipped small network was made from the large one, ``g2sr_core/weights/MODEL_CARD.md``).
 
     python -m g2sr_core.train_detector --steps 6000 --out runs/detector_s8_t4.pt
 """
@@ -190,7 +192,10 @@ def evaluate(net: SplatDetectorNet, images: list[Tensor], device: str = "cpu") -
 
 
 # ---------------------------------------------------------------- outputs
-def write_curve(rows: list[tuple], csv_path: Path, png_path: Path) -> None:
+LOSS_NAME = "0.8 L1 + 0.2 (1-SSIM)"
+
+
+def write_curve(rows: list[tuple], csv_path: Path, png_path: Path, loss_name: str = LOSS_NAME) -> None:
     """loss_curve.csv (step, loss, loss_ema, lr, seconds) and a PNG of it drawn with cv2."""
     with open(csv_path, "w", newline="") as f:
         w = csv.writer(f)
@@ -215,7 +220,7 @@ def write_curve(rows: list[tuple], csv_path: Path, png_path: Path) -> None:
     cv2.polylines(img, [pts(loss)], False, (200, 200, 200), 1, cv2.LINE_AA)
     cv2.polylines(img, [pts(ema)], False, (180, 60, 0), 2, cv2.LINE_AA)
     font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.putText(img, "detector training loss 0.8 L1 + 0.2 (1-SSIM)  (grey: per step, blue: EMA)", (m, 35), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, f"training loss {loss_name}  (grey: step, blue: EMA)", (m, 35), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     for frac in (0.0, 0.5, 1.0):
         yv = lo + frac * (hi - lo)
         cv2.putText(img, f"{yv:.3f}", (5, int(Hp - m - frac * (Hp - 2 * m)) + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
@@ -299,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
             group["lr"] = lr
         return lr, progress
 
+    loss_name = LOSS_NAME if teacher is None else f"{LOSS_NAME} + {args.distill_weight:g} distillation"
     rows: list[tuple] = []
     ema = None
     t0 = time.time()
@@ -340,13 +346,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"ETA {eta / 60:.1f} min", flush=True)
         if step % args.checkpoint_every == 0:
             save_detector_weights(net, out, info(step))
-            write_curve(rows, csv_path, png_path)
+            write_curve(rows, csv_path, png_path, loss_name)
         if progress >= 1.0 and step < args.steps:
             print(f"time limit reached at step {step}", flush=True)
             break
 
     save_detector_weights(net, out, info(step))
-    write_curve(rows, csv_path, png_path)
+    write_curve(rows, csv_path, png_path, loss_name)
     if held_paths:
         sel = held_paths if args.eval_frames <= 0 else held_paths[: args.eval_frames]
         res = evaluate(net, [load_frame(p) for p in sel], args.device)

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from g2sr_core.detect import (
+    WEIGHTS_DIR,
     DetectorConfig,
     GridDetector,
     LearnedDetector,
@@ -28,14 +29,18 @@ def _psnr(a, b):
     return float(10 * torch.log10(1.0 / ((a.clamp(0, 1) - b) ** 2).mean()))
 
 
+SHIPPED_WEIGHTS = [default_weights_path(8, 4), WEIGHTS_DIR / "detector_s8_t4_large.pt"]
+
+
 @pytest.mark.skipif(not (DATA / "color").is_dir(), reason="../shared/data/hololens-000 not available")
-def test_learned_detector_on_held_out_frames_beats_grid():
+@pytest.mark.parametrize("weights", SHIPPED_WEIGHTS, ids=lambda p: p.name)
+def test_learned_detector_on_held_out_frames_beats_grid(weights):
     from g2sr_core.train_detector import frame_paths, load_frame
 
     held = frame_paths(DATA, held_out=True)
     assert held and all(int(p.stem) % 10 == 0 for p in held)
     picks = [held[0], held[len(held) // 2], held[-1]]
-    learned = build_detector(DetectorConfig(kind="learned"))
+    learned = build_detector(DetectorConfig(kind="learned", weights_path=str(weights)))
     grid = build_detector(DetectorConfig(kind="grid"))
     for path in picks:
         img = load_frame(path)[None]  # [1, 3, 384, 512]
@@ -47,12 +52,20 @@ def test_learned_detector_on_held_out_frames_beats_grid():
         assert p_l > p_g, f"{path.name}: learned {p_l:.2f} dB vs grid {p_g:.2f} dB"
 
 
-def test_shipped_weights_load_and_are_small():
-    path = default_weights_path(8, 4)
+@pytest.mark.parametrize("path", SHIPPED_WEIGHTS, ids=lambda p: p.name)
+def test_shipped_weights_load_and_are_small(path):
     assert path.is_file(), f"shipped weights missing: {path}"
     assert path.stat().st_size <= 2 * 1024 * 1024
     net = load_detector_net(path, 8, 4)
     assert sum(p.numel() for p in net.parameters()) <= 500_000
+
+
+def test_default_weights_are_the_small_network():
+    """The default is the network distilled for CPUs without native bf16 (MODEL_CARD.md): a third of
+    the large one's parameters or fewer."""
+    small, large = (load_detector_net(p) for p in SHIPPED_WEIGHTS)
+    assert small.arch == {"dim": 32, "conv_channels": [16, 32], "heads": 2, "ffn": 64}
+    assert 3 * sum(p.numel() for p in small.parameters()) <= sum(p.numel() for p in large.parameters())
 
 
 @pytest.mark.parametrize("s,T", [(8, 4), (4, 2), (16, 3), (8, 1)])
