@@ -260,10 +260,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    conv_channels = tuple(int(c) for c in args.conv_channels.split(","))
-    if len(conv_channels) != 2 or args.dim % args.heads:
-        raise SystemExit(f"--conv-channels needs two numbers and --dim must divide by --heads, got {args.conv_channels!r}, "
-                         f"{args.dim}, {args.heads}")
+    try:
+        conv_channels = tuple(int(c) for c in args.conv_channels.split(","))
+    except ValueError:
+        conv_channels = ()
+    if len(conv_channels) != 2 or min(conv_channels) < 1 or args.dim < 1 or args.heads < 1 or args.dim % args.heads:
+        raise SystemExit(f"--conv-channels needs two positive numbers and --dim must divide by --heads, got "
+                         f"{args.conv_channels!r}, {args.dim}, {args.heads}")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     dev = torch.device(args.device)

@@ -192,8 +192,9 @@ def test_training_cli_distils_a_smaller_network_from_a_teacher(tmp_path):
     net = load_detector_net(out, 8, 4)
     assert net.arch == {"dim": 16, "conv_channels": [8, 16], "heads": 2, "ffn": 32}
     assert torch.load(out, weights_only=True)["train_info"]["teacher"] == str(default_weights_path(8, 4))
-    with pytest.raises(SystemExit, match="divide"):
-        train_detector.main(["--steps", "1", "--out", str(tmp_path / "x.pt"), "--dim", "30", "--heads", "4"])
+    for bad in (["--dim", "30", "--heads", "4"], ["--conv-channels", "16"], ["--conv-channels", "a,b"], ["--heads", "0"]):
+        with pytest.raises(SystemExit, match="divide"):
+            train_detector.main(["--steps", "1", "--out", str(tmp_path / "x.pt"), *bad])
 
 
 def test_distillation_loss_is_zero_for_the_same_splats_and_grows_with_the_gap():
