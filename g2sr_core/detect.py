@@ -58,6 +58,11 @@ def default_weights_path(block_size: int, splats_per_block: int) -> Path:
     return WEIGHTS_DIR / f"detector_s{block_size}_t{splats_per_block}.pt"
 
 
+def weights_file(weights_path: str | None, block_size: int, splats_per_block: int) -> Path:
+    """The weights a learned detector loads: weights_path, or the shipped default for s, T when None/""."""
+    return Path(weights_path) if weights_path else default_weights_path(block_size, splats_per_block)
+
+
 def _check_images(images: Tensor, block_size: int, blocks: Tensor | None = None) -> None:
     if images.dim() != 4 or images.shape[1] != 3:
         raise ValueError(f"images must be [B, 3, H, W], got {tuple(images.shape)}")
@@ -494,7 +499,7 @@ def build_detector(config: DetectorConfig) -> Detector:
     if config.kind == "grid":
         return GridDetector(config.block_size, config.splats_per_block, config.device)
     if config.kind == "learned":
-        path = Path(config.weights_path) if config.weights_path else default_weights_path(config.block_size, config.splats_per_block)
+        path = weights_file(config.weights_path, config.block_size, config.splats_per_block)
         net = load_detector_net(path, config.block_size, config.splats_per_block)
         return LearnedDetector(net, config.device, config.half_on_cuda, config.compile_decoder, config.bf16_on_cpu)
     raise ValueError(f"unknown detector kind {config.kind!r}; expected 'learned' or 'grid'")

@@ -290,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
                            heads=args.heads, ffn=args.ffn).to(dev)
     teacher = None
     if args.teacher:
-        teacher = load_detector_net(args.teacher, args.block_size, args.splats_per_block).to(dev).eval().requires_grad_(False)
+        teacher = load_detector_net(args.teacher, args.block_size, args.splats_per_block).to(dev).eval()
+        teacher.freeze_for_inference()  # its attention folds once, not at every step (and no gradients)
     n_params = sum(p.numel() for p in net.parameters())
     print(f"parameters {n_params}", flush=True)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)

@@ -28,7 +28,7 @@ import torch
 from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
 from g2sr_core.files import check_result_file, write_text_atomically
-from g2sr_core.detect import default_weights_path
+from g2sr_core.detect import weights_file
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.profiling import PeakMemory, median
 from g2sr_core.render import render_surfels
@@ -131,7 +131,7 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         dense_render_ms.append(1e3 * (d2 - d1))
     total = median(stages["total"])
     n_tri = median([float(c) for c in counts])
-    wpath = Path(cfg.weights_path) if cfg.weights_path else default_weights_path(cfg.block_size, cfg.splats_per_block)
+    wpath = weights_file(cfg.weights_path, cfg.block_size, cfg.splats_per_block)
     return {
         "machine": machine_description(device),
         "device": device,
