@@ -12,6 +12,8 @@ check (``PhotometricCheck``) marks pixels whose warped neighbourhood does not ma
 """
 from __future__ import annotations
 
+import functools
+import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -47,7 +49,7 @@ class FlowConfig:
     finest_scale: Optional[int] = None  # DIS finest pyramid level; None keeps the preset's (0 = full resolution)
     variational_alpha: float = 200.0  # DIS variational smoothness weight (OpenCV default 20 is too noisy)
     # Photometric check on any estimator's flow (None = off): flow -> NaN where the normalised residual
-    # of the warped image over a Gaussian window of std photometric_sigma px exceeds photometric_max.
+    # of the warped image over a window of std photometric_sigma px (box_widths) exceeds photometric_max.
     photometric_max: Optional[float] = 0.5
     photometric_sigma: float = 5.0
 
@@ -87,27 +89,47 @@ def _grey_u8_np(grey: np.ndarray) -> np.ndarray:
     return (grey * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
 
 
-def _gaussian_blur_torch(maps: Tensor, sigma: float) -> Tensor:
-    """Separable Gaussian (truncated at 3 sigma, replicated borders) of maps [C, H, W], any device."""
-    r = max(1, int(3.0 * sigma))
-    x = torch.arange(-r, r + 1, dtype=maps.dtype, device=maps.device)
-    k = torch.exp(-0.5 * (x / sigma) ** 2)
-    k = k / k.sum()
-    C = maps.shape[0]
-    out = torch.nn.functional.pad(maps[None], (r, r, r, r), mode="replicate")
-    out = torch.nn.functional.conv2d(out, k.view(1, 1, 1, -1).expand(C, 1, 1, -1), groups=C)
-    out = torch.nn.functional.conv2d(out, k.view(1, 1, -1, 1).expand(C, 1, -1, 1), groups=C)
+# The check's window is a Gaussian of std sigma approximated by three box filters in a row (Kovesi 2010,
+# "Fast almost-Gaussian filtering"): a box costs the same few operations per pixel at any width where a
+# 31-tap Gaussian costs 62, and under load the Gaussian slowed most (README, session 19).
+WINDOW_BOXES = 3
+
+
+@functools.lru_cache(maxsize=16)
+def box_widths(sigma: float) -> tuple[int, ...]:
+    """Odd widths of the WINDOW_BOXES boxes whose cascade has a std closest to sigma (px, > 0)."""
+    n = WINDOW_BOXES
+    lo = int(math.sqrt(12.0 * sigma * sigma / n + 1.0))
+    lo -= 1 - lo % 2  # the odd width at or below the ideal one
+    m = round((12.0 * sigma * sigma - n * lo * lo - 4 * n * lo - 3 * n) / (-4.0 * lo - 4.0))  # boxes of width lo
+    m = min(max(m, 0), n)
+    return (lo,) * m + (lo + 2,) * (n - m)
+
+
+def _window_mean_torch(maps: Tensor, sigma: float) -> Tensor:
+    """The window mean (``box_widths`` cascade, replicated borders) of maps [C, H, W], any device."""
+    out = maps[None]
+    for k in box_widths(sigma):
+        r = k // 2
+        out = torch.nn.functional.pad(out, (r, r, r, r), mode="replicate")
+        out = torch.nn.functional.avg_pool2d(torch.nn.functional.avg_pool2d(out, (1, k), stride=1), (k, 1), stride=1)
     return out[0]
 
 
-def _gaussian_blur(maps: Tensor, sigma: float) -> Tensor:
-    """_gaussian_blur_torch, through OpenCV on CPU (about 10x faster there than torch's conv2d)."""
+def _window_mean_np(src: np.ndarray, dst: np.ndarray, sigma: float) -> np.ndarray:
+    """_window_mean_torch of one float32 map [H, W] through OpenCV, into dst (may be src) -> dst."""
+    for k in box_widths(sigma):
+        cv2.boxFilter(src, -1, (k, k), dst=dst, borderType=cv2.BORDER_REPLICATE)
+        src = dst
+    return dst
+
+
+def _window_mean(maps: Tensor, sigma: float) -> Tensor:
+    """_window_mean_torch, through OpenCV on CPU."""
     if maps.device.type != "cpu":
-        return _gaussian_blur_torch(maps, sigma)
-    r = max(1, int(3.0 * sigma))
+        return _window_mean_torch(maps, sigma)
     a = maps.detach().to(torch.float32).numpy()
-    out = [cv2.GaussianBlur(m, (2 * r + 1, 2 * r + 1), sigma, borderType=cv2.BORDER_REPLICATE) for m in a]
-    return torch.from_numpy(np.stack(out)).to(maps.dtype)
+    return torch.from_numpy(np.stack([_window_mean_np(m, np.empty_like(m), sigma) for m in a])).to(maps.dtype)
 
 
 def warp_backward(image: Tensor, flow: Tensor) -> Tensor:
@@ -132,8 +154,9 @@ def photometric_residual(image0: Tensor, image1: Tensor, flow: Tensor, sigma: fl
     """Normalised local residual of image1 warped back by flow: [3, H, W] x2, [H, W, 2] -> [H, W].
 
     rho = var_w(e) / (var_w(I0) + var_w(I1∘warp) + floor), e = I1∘warp - I0, all variances over a
-    Gaussian window of std ``sigma``. Zero-mean, so a local brightness offset costs nothing; ~0 where
-    the flow matches, ~1 where two unrelated textures meet (an occlusion or a wrong match).
+    window of std ``sigma`` (an almost-Gaussian box cascade, ``box_widths``). Zero-mean, so a local
+    brightness offset costs nothing; ~0 where the flow matches, ~1 where two unrelated textures meet
+    (an occlusion or a wrong match).
     """
     if image0.device.type == "cpu" and flow.device.type == "cpu":
         rho = _photometric_residual_np(_grey_np(image0), _grey_np(image1), flow.detach().to(torch.float32).numpy(), sigma)
@@ -141,7 +164,7 @@ def photometric_residual(image0: Tensor, image1: Tensor, flow: Tensor, sigma: fl
     g0, g1 = _grey(image0), _grey(image1)
     w1 = warp_backward(g1[None], flow)[0]
     e = w1 - g0
-    m = _gaussian_blur(torch.stack([g0, g0 * g0, w1, w1 * w1, e * e]), sigma)
+    m = _window_mean(torch.stack([g0, g0 * g0, w1, w1 * w1, e * e]), sigma)
     var0, var1 = (m[1] - m[0] ** 2).clamp_min(0.0), (m[3] - m[2] ** 2).clamp_min(0.0)
     var_e = (m[4] - (m[2] - m[0]) ** 2).clamp_min(0.0)  # the blur is linear: mean(e) = mean(w1) - mean(g0)
     return var_e / (var0 + var1 + _PHOTOMETRIC_VAR_FLOOR)
@@ -189,10 +212,9 @@ def _photometric_residual_np(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, s
         mx[bad], my[bad] = 0.5 * (w - 1), 0.5 * (h - 1)
     cv2.remap(g1, mx, my, cv2.INTER_LINEAR, dst=w1, borderMode=cv2.BORDER_REPLICATE)
     np.subtract(w1, g0, out=e)
-    r = max(1, int(3.0 * sigma))
 
     def blur(src: np.ndarray, dst: np.ndarray) -> None:
-        cv2.GaussianBlur(src, (2 * r + 1, 2 * r + 1), sigma, dst=dst, borderType=cv2.BORDER_REPLICATE)
+        _window_mean_np(src, dst, sigma)
 
     def var(x: np.ndarray, mean: np.ndarray, out: np.ndarray) -> np.ndarray:  # out may be x
         blur(np.multiply(x, x, out=tmp), out)

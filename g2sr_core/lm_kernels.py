@@ -27,7 +27,7 @@ def _dot3(x: list, y: list) -> Tensor:
     return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
 
 
-def _sum_terms(terms: list) -> Tensor:
+def sum_terms(terms: list) -> Tensor:
     out = terms[0]
     for t in terms[1:]:
         out = out + t
@@ -91,7 +91,7 @@ def normal_equations(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Te
         [c1 * p10x, c2 * p11y, c1 * p10z + c2 * p11z],  # dE11 / dx_c
         [e0 * p10x + e1 * p00x, e2 * p01y, e0 * p10z + e1 * p00z + e2 * p01z],  # dE01 / dx_c
     ]
-    mean_cols = [[_sum_terms([d[j] * Rc[j][i] for j in range(3) if d[j] is not None]) for i in range(3)] for d in dxc]
+    mean_cols = [[sum_terms([d[j] * Rc[j][i] for j in range(3) if d[j] is not None]) for i in range(3)] for d in dxc]
     # rotation: dE/dδ_i = c_i (g_a g_bᵀ + g_b g_aᵀ), g = columns of N; log-scales: dE/dℓ_i = 2 g_i g_iᵀ
     ia, ib = [2, 2, 1, 0, 1], [1, 0, 0, 0, 1]
     coef = [(sv * sv - ep * ep) / (sv * ep), (ep * ep - su * su) / (ep * su), (su * su - sv * sv) / (su * sv), None, None]
@@ -109,10 +109,10 @@ def normal_equations(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Te
     for i in range(8):
         for j in range(i, 8):
             terms = [row[i] * row[j] for row in rows if row[i] is not None and row[j] is not None]
-            Hu[i, j] = _sum_terms(terms).sum(0)  # over views: [n]
+            Hu[i, j] = sum_terms(terms).sum(0)  # over views: [n]
     H = torch.stack([torch.stack([Hu[min(i, j), max(i, j)] for j in range(8)], -1) for i in range(8)], -2)
-    g = torch.stack([_sum_terms([row[i] * rr for row, rr in zip(rows, r) if row[i] is not None]).sum(0) for i in range(8)], -1)
-    cost = _sum_terms([rr * rr for rr in r]).sum(0)
+    g = torch.stack([sum_terms([row[i] * rr for row, rr in zip(rows, r) if row[i] is not None]).sum(0) for i in range(8)], -1)
+    cost = sum_terms([rr * rr for rr in r]).sum(0)
     S_hat = torch.stack([_dot3(M0, M0).T, _dot3(M1, M1).T, _dot3(M0, M1).T], -1)
     # z contiguous like lm_iteration's own z: a transposed view would compile lm_iteration twice (strides are guarded)
     return H, g, cost, z.T.contiguous(), torch.stack([u_hat.T, v_hat.T], -1), S_hat
@@ -170,9 +170,9 @@ def _rotate_by_exp(R: Tensor, w: Tensor) -> Tensor:
     W = [[None, -wz, wy], [wz, None, -wx], [-wy, wx, None]]
     E = [[(1.0 if i == j else 0.0)
           + (a * W[i][j] if W[i][j] is not None else 0.0)
-          + b * _sum_terms([W[i][k] * W[k][j] for k in range(3) if W[i][k] is not None and W[k][j] is not None])
+          + b * sum_terms([W[i][k] * W[k][j] for k in range(3) if W[i][k] is not None and W[k][j] is not None])
           for j in range(3)] for i in range(3)]
-    return torch.stack([torch.stack([_sum_terms([R[:, i, k] * E[k][j] for k in range(3)]) for j in range(3)], -1)
+    return torch.stack([torch.stack([sum_terms([R[:, i, k] * E[k][j] for k in range(3)]) for j in range(3)], -1)
                         for i in range(3)], -2)
 
 

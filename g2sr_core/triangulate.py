@@ -32,7 +32,7 @@ from torch import Tensor
 
 from g2sr_core.geometry import rotmat_to_quat
 from g2sr_core.compiled import Kernels
-from g2sr_core.lm_kernels import lm_iteration, normal_equations
+from g2sr_core.lm_kernels import lm_iteration, normal_equations, sum_terms
 from g2sr_core.types import Camera, Surfels, put_rows, take_rows
 
 _F64 = torch.float64
@@ -117,13 +117,6 @@ def _det2(S: Tensor) -> Tensor:  # [..., 2, 2] -> [...]
     return S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
 
 
-def _inv2(A: Tensor) -> Tensor:
-    """Closed-form 2x2 inverse (callers guarantee a usable determinant): [..., 2, 2] -> [..., 2, 2]."""
-    d = _det2(A)
-    adj = torch.stack([A[..., 1, 1], -A[..., 0, 1], -A[..., 1, 0], A[..., 0, 0]], -1).reshape(A.shape)
-    return adj / d[..., None, None]
-
-
 def _normalize(v: Tensor) -> Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(_tiny(v))
 
@@ -174,46 +167,59 @@ def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> tuple[T
 
     xn [K, N, 2] normalised image coords, Rcw [K, 3, 3], tcw [K, 3], w [K, N] view weights,
     ok [N] splats with a well-posed system -> p [N, 3] (zeros where not ok), ok [N] (solved).
+    In components (see ``_init_normals``): per view two rows x R_2 - R_0, y R_2 - R_1, weighted by w.
     """
-    R3 = Rcw[:, None, 2, :]  # [K, 1, 3]
-    rows = torch.stack(
-        [xn[..., 0:1] * R3 - Rcw[:, None, 0, :], xn[..., 1:2] * R3 - Rcw[:, None, 1, :]], 2
-    )  # [K, N, 2, 3]
-    t3 = tcw[:, None, 2:3]
-    rhs = torch.stack([xn[..., 0] * t3[..., 0] - tcw[:, None, 0], xn[..., 1] * t3[..., 0] - tcw[:, None, 1]], 2)  # [K, N, 2]
-    rows = rows * w[..., None, None]
-    H = (rows[..., :, None] * rows[..., None, :]).sum((0, 2))  # [N, 3, 3]
-    g = -(rows * (rhs * w[..., None])[..., None]).sum((0, 2))  # [N, 3]
+    x, y = xn[..., 0], xn[..., 1]  # [K, N]
+    Rc = [[Rcw[:, i, j, None] for j in range(3)] for i in range(3)]  # [K, 1]
+    t = [tcw[:, i, None] for i in range(3)]
+    rows = [[(x * Rc[2][j] - Rc[0][j]) * w for j in range(3)], [(y * Rc[2][j] - Rc[1][j]) * w for j in range(3)]]  # [K, N]
+    rhs = [(x * t[2] - t[0]) * w, (y * t[2] - t[1]) * w]
+    h = [[None] * 3 for _ in range(3)]
+    for i in range(3):
+        for j in range(i, 3):
+            h[i][j] = h[j][i] = (rows[0][i] * rows[0][j] + rows[1][i] * rows[1][j]).sum(0)  # [N]
+    g = [-(rows[0][i] * rhs[0] + rows[1][i] * rhs[1]).sum(0) for i in range(3)]
     # symmetric 3x3: p = adj(H) g / det(H); only a (numerically) singular H fails, as with an LU solve
     # (the parallax check has already rejected the ill-conditioned rays)
-    h = [[H[:, i, j] for j in range(3)] for i in range(3)]
     adj = [[h[(j + 1) % 3][(i + 1) % 3] * h[(j + 2) % 3][(i + 2) % 3] - h[(j + 1) % 3][(i + 2) % 3] * h[(j + 2) % 3][(i + 1) % 3]
             for j in range(3)] for i in range(3)]
     det = h[0][0] * adj[0][0] + h[0][1] * adj[1][0] + h[0][2] * adj[2][0]
-    scale = H.abs().amax((-1, -2))
-    solvable = ok & (det.abs() > torch.finfo(H.dtype).eps ** 2 * scale ** 3)
+    scale = h[0][0].abs()
+    for i, j in ((0, 1), (0, 2), (1, 1), (1, 2), (2, 2)):
+        scale = torch.maximum(scale, h[i][j].abs())
+    solvable = ok & (det.abs() > torch.finfo(det.dtype).eps ** 2 * scale ** 3)
     inv_det = 1.0 / torch.where(solvable, det, torch.ones_like(det))
-    p = torch.stack([(adj[i][0] * g[:, 0] + adj[i][1] * g[:, 1] + adj[i][2] * g[:, 2]) * inv_det for i in range(3)], -1)
+    p = torch.stack([(adj[i][0] * g[0] + adj[i][1] * g[1] + adj[i][2] * g[2]) * inv_det for i in range(3)], -1)
     good = solvable & _finite(p)
     return torch.where(good[:, None], p, torch.zeros_like(p)), good
 
 
 def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
     """World Jacobians of the projection at X [N, 3] for every view -> Jw [K, N, 2, 3], z [K, N]."""
-    xc = (Rcw[:, None] * X[None, :, None, :]).sum(-1) + tcw[:, None]  # [K, N, 3]
-    z = xc[..., 2]
+    Rc = [[Rcw[:, i, j, None] for j in range(3)] for i in range(3)]  # [K, 1]
+    xc = [Rc[i][0] * X[:, 0] + Rc[i][1] * X[:, 1] + Rc[i][2] * X[:, 2] + tcw[:, i, None] for i in range(3)]  # [K, N]
+    z = xc[2]
     iz = 1.0 / torch.where(z.abs() < _tiny(z), torch.full_like(z, _tiny(z)), z)
-    fx, fy = f[:, None, 0], f[:, None, 1]
-    R = Rcw[:, None]  # [K, 1, 3, 3]
-    row0 = fx[..., None] * iz[..., None] * (R[..., 0, :] - (xc[..., 0] * iz)[..., None] * R[..., 2, :])
-    row1 = fy[..., None] * iz[..., None] * (R[..., 1, :] - (xc[..., 1] * iz)[..., None] * R[..., 2, :])
-    return torch.stack([row0, row1], -2), z
+    ax, ay = f[:, 0, None] * iz, f[:, 1, None] * iz
+    u, v = xc[0] * iz, xc[1] * iz
+    row0 = [ax * (Rc[0][j] - u * Rc[2][j]) for j in range(3)]
+    row1 = [ay * (Rc[1][j] - v * Rc[2][j]) for j in range(3)]
+    return torch.stack([torch.stack(row0, -1), torch.stack(row1, -1)], -2), z
 
 
-def _mm(a: Tensor, b: Tensor) -> Tensor:
-    """Batched small matrix product as broadcast-multiply-sum (fuses under torch.compile, where a
-    bmm of [N, 2, 2] blocks would be a library call): [..., i, k] x [..., k, j] -> [..., i, j]."""
-    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+# The initialisation below works on components: vectors and small matrices as Python lists of [N]
+# tensors, as ``lm_kernels`` does. Compiled with dynamic shapes, a [N, 2, 3]-shaped product or sum
+# becomes a masked vector loop over its tiny trailing dims for every splat; in components the set-up is
+# one loop over the splats (normals + in-plane frame 14.3 -> ~2 ms on a 2-view demo window, README).
+
+def _unit3(v: list) -> list:
+    """v / |v| of a 3-vector of [N] tensors (|v| clamped to the dtype's tiny, as ``_normalize``)."""
+    inv = 1.0 / (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().clamp_min(_tiny(v[0]))
+    return [x * inv for x in v]
+
+
+def _cross3(a: list, b: list) -> list:
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
 def _init_normals(Jw: Tensor, A: Tensor, w: Tensor, view_dir: Tensor) -> Tensor:
@@ -221,51 +227,64 @@ def _init_normals(Jw: Tensor, A: Tensor, w: Tensor, view_dir: Tensor) -> Tensor:
     parallel to n. Jw [K, N, 2, 3], A [K, N, 2, 2], w [K, N] view weights, view_dir [N, 3] unit
     vector from the mean toward the reference camera -> n [N, 3], oriented toward that camera."""
     K = Jw.shape[0]
-    Ainv = _inv2(A)
-    Ds = []
+    J = [[[Jw[k, :, r, j] for j in range(3)] for r in range(2)] for k in range(K)]  # J[k][row][col]: [N]
+    a = [[[A[k, :, r, c] for c in range(2)] for r in range(2)] for k in range(K)]
+    rows = []  # the rows of D (3-vectors), weighted by their views
     for l, k in combinations(range(K), 2):  # at most 3 view pairs
-        D = _mm(_mm(A[k], Ainv[l]), Jw[l]) - Jw[k]  # [N, 2, 3]
-        Ds.append(D * (w[l] * w[k])[:, None, None])
-    D = torch.cat(Ds, 1)  # [N, 2P, 3]
-    M = (D[..., :, None] * D[..., None, :]).sum(1)  # [N, 3, 3] = DᵀD, ideally rank 1: power iteration converges in a few steps
-    norms = (D * D).sum(-1)  # [N, 2P]
-    start, best = D[:, 0], norms[:, 0]  # start at the largest row
-    for r in range(1, D.shape[1]):
-        larger = norms[:, r] > best
-        start, best = torch.where(larger[:, None], D[:, r], start), torch.where(larger, norms[:, r], best)
-    v = _normalize(start)
+        al, ak = a[l], a[k]
+        det = al[0][0] * al[1][1] - al[0][1] * al[1][0]
+        inv = [[al[1][1] / det, -al[0][1] / det], [-al[1][0] / det, al[0][0] / det]]  # A_l⁻¹
+        P = [[ak[r][0] * inv[0][c] + ak[r][1] * inv[1][c] for c in range(2)] for r in range(2)]  # A_k A_l⁻¹
+        wlk = w[l] * w[k]
+        for r in range(2):
+            rows.append([(P[r][0] * J[l][0][j] + P[r][1] * J[l][1][j] - J[k][r][j]) * wlk for j in range(3)])
+    # M = DᵀD (symmetric), ideally rank 1: power iteration converges in a few steps
+    M = [[None] * 3 for _ in range(3)]
+    for i in range(3):
+        for j in range(i, 3):
+            M[i][j] = M[j][i] = sum_terms([d[i] * d[j] for d in rows])
+    start, best = rows[0], sum_terms([x * x for x in rows[0]])  # start at the largest row
+    for d in rows[1:]:
+        norm = sum_terms([x * x for x in d])
+        larger = norm > best
+        start, best = [torch.where(larger, x, y) for x, y in zip(d, start)], torch.where(larger, norm, best)
+    v = _unit3(start)
     for _ in range(4):
-        v = _normalize((M * v[:, None, :]).sum(-1))
-    degenerate = ~(v.norm(dim=-1) > 0.5)
-    v = torch.where(degenerate[:, None], view_dir, v)
-    return torch.where(((v * view_dir).sum(-1) < 0)[:, None], -v, v)
+        v = _unit3([M[i][0] * v[0] + M[i][1] * v[1] + M[i][2] * v[2] for i in range(3)])
+    vd = [view_dir[:, j] for j in range(3)]
+    degenerate = ~((v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() > 0.5)
+    v = [torch.where(degenerate, y, x) for x, y in zip(v, vd)]
+    flip = (v[0] * vd[0] + v[1] * vd[1] + v[2] * vd[2]) < 0
+    return torch.stack([torch.where(flip, -x, x) for x in v], -1)
 
 
 def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Back-project the reference splat onto the tangent plane: B = J_r [t1 t2], C = B⁻¹ S B⁻ᵀ,
     eigen-decompose C (closed form). n [N, 3], J_ref [N, 2, 3], S_ref [N, 2, 2] ->
     R [N, 3, 3] = [t_u t_v n], log-scales [N, 2], ok [N] (plane not seen edge-on)."""
-    ex = torch.zeros_like(n)
-    ex[:, 0] = 1.0
-    ey = torch.zeros_like(n)
-    ey[:, 1] = 1.0
-    a = torch.where((n[:, 0].abs() < 0.9)[:, None], ex, ey)
-    t1 = _normalize(torch.linalg.cross(n, a))
-    t2 = torch.linalg.cross(n, t1)
-    B = _mm(J_ref, torch.stack([t1, t2], -1))  # [N, 2, 2]
-    dB = _det2(B)
-    ok = dB.abs() > 1e-9 * (B * B).sum((-1, -2))  # grazing views make B singular
-    B = torch.where(ok[:, None, None], B, torch.eye(2, dtype=n.dtype, device=n.device))
-    Bi = _inv2(B)
-    C = _mm(_mm(Bi, S_ref), Bi.transpose(-1, -2))
-    p, q, r = C[:, 0, 0], 0.5 * (C[:, 0, 1] + C[:, 1, 0]), C[:, 1, 1]
+    nv = [n[:, j] for j in range(3)]
+    use_x = nv[0].abs() < 0.9  # the helper axis: e_x unless n is close to it, else e_y
+    one, zero = torch.ones_like(nv[0]), torch.zeros_like(nv[0])
+    t1 = _unit3(_cross3(nv, [torch.where(use_x, one, zero), torch.where(use_x, zero, one), zero]))
+    t2 = _cross3(nv, t1)
+    J = [[J_ref[:, r, j] for j in range(3)] for r in range(2)]
+    B = [[J[r][0] * t[0] + J[r][1] * t[1] + J[r][2] * t[2] for t in (t1, t2)] for r in range(2)]  # [2][2]
+    dB = B[0][0] * B[1][1] - B[0][1] * B[1][0]
+    ok = dB.abs() > 1e-9 * (B[0][0] * B[0][0] + B[0][1] * B[0][1] + B[1][0] * B[1][0] + B[1][1] * B[1][1])  # grazing views make B singular
+    B = [[torch.where(ok, B[r][c], one if r == c else zero) for c in range(2)] for r in range(2)]
+    dB = torch.where(ok, dB, one)
+    Bi = [[B[1][1] / dB, -B[0][1] / dB], [-B[1][0] / dB, B[0][0] / dB]]
+    S = [[S_ref[:, r, c] for c in range(2)] for r in range(2)]
+    X = [[Bi[r][0] * S[0][c] + Bi[r][1] * S[1][c] for c in range(2)] for r in range(2)]  # B⁻¹ S
+    C = [[X[r][0] * Bi[c][0] + X[r][1] * Bi[c][1] for c in range(2)] for r in range(2)]  # B⁻¹ S B⁻ᵀ
+    p, q, r = C[0][0], 0.5 * (C[0][1] + C[1][0]), C[1][1]
     phi = 0.5 * torch.atan2(2 * q, p - r)
     mid, rad = 0.5 * (p + r), torch.sqrt((0.5 * (p - r)) ** 2 + q * q)
     lam1, lam2 = mid + rad, mid - rad
-    cp, sp = torch.cos(phi)[:, None], torch.sin(phi)[:, None]
-    tu = cp * t1 + sp * t2
-    tv = -sp * t1 + cp * t2  # = n x t_u, so [t_u t_v n] is a rotation
-    R = torch.stack([tu, tv, n], -1)
+    cp, sp = torch.cos(phi), torch.sin(phi)
+    tu = [cp * x + sp * y for x, y in zip(t1, t2)]
+    tv = [-sp * x + cp * y for x, y in zip(t1, t2)]  # = n x t_u, so [t_u t_v n] is a rotation
+    R = torch.stack([torch.stack(tu, -1), torch.stack(tv, -1), n], -1)
     lam1 = lam1.clamp_min(_tiny(lam1))
     log_s = 0.5 * torch.log(torch.stack([lam1, lam2.clamp_min(1e-12 * lam1)], -1))
     ok = ok & _finite(log_s)
@@ -280,11 +299,11 @@ def _whitening(S: Tensor) -> Tensor:
     return torch.stack([1 / l00, -l10 / (l00 * l11), 1 / l11], -1)
 
 
-def _parallax_ok(vis: Tensor, dirs: Tensor, cos_par: float) -> Tensor:
-    """vis [K, N], unit dirs [K, N, 3] -> [N]: some pair of used views wider than the minimum parallax."""
+def _parallax_ok(vis: Tensor, dirs: list, cos_par: float) -> Tensor:
+    """vis [K, N], unit dirs (3 components [K, N]) -> [N]: some pair of used views wider than the minimum parallax."""
     wide = torch.zeros_like(vis[0])
     for l, k in combinations(range(vis.shape[0]), 2):
-        wide = wide | (vis[l] & vis[k] & ((dirs[l] * dirs[k]).sum(-1) < cos_par))
+        wide = wide | (vis[l] & vis[k] & ((dirs[0][l] * dirs[0][k] + dirs[1][l] * dirs[1][k] + dirs[2][l] * dirs[2][k]) < cos_par))
     return wide
 
 
@@ -323,8 +342,8 @@ def setup_problem(means2d: Tensor, covs2d: Tensor, affines: Tensor, valid: Tenso
 
     # observed rays: near-parallel rays (incl. zero baseline with equal pixels) are ill-posed
     xn = (m - c[:, None]) / f[:, None]  # [K, N, 2] normalised coordinates
-    dirs_cam = torch.cat([xn, torch.ones_like(xn[..., :1])], -1)
-    rays = _normalize((Rcw.transpose(1, 2)[:, None] * dirs_cam[:, :, None, :]).sum(-1))  # world [K, N, 3]
+    x, y = xn[..., 0], xn[..., 1]
+    rays = _unit3([Rcw[:, 0, j, None] * x + Rcw[:, 1, j, None] * y + Rcw[:, 2, j, None] for j in range(3)])  # world, [K, N] each
     ok = ok & _parallax_ok(vis, rays, cos_par)
 
     # initialisation: DLT mean, affine normal, back-projected in-plane frame
@@ -419,7 +438,7 @@ def finish_problem(ok: Tensor, vis: Tensor, obs: Tensor, S3: Tensor, ref: Tensor
     m_obs = obs[:2].permute(1, 2, 0)  # [K, N, 2]
     objective = (_hellinger2(uv.transpose(0, 1).to(_F64), S_hat.transpose(0, 1).to(_F64), m_obs.to(_F64), S3.to(_F64)) * vis).sum(0)
     z = z.T  # [K, N]
-    point_rays = _normalize(mu[None] - centres[:, None])  # [K, N, 3]
+    point_rays = _unit3([mu[:, j] - centres[:, j, None] for j in range(3)])  # [K, N] each
     z_ref = _pick(ref, z)  # [N]
     f_ref = _pick(ref, f[:, None].expand(-1, mu.shape[0], -1)).prod(-1).sqrt()  # [N] geometric-mean focal length
     fronto = z_ref * s_ref.clamp_min(0).sqrt() / f_ref  # [N] metres: the splat's extent back-projected face-on (trace >= largest eigenvalue)
