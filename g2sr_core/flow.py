@@ -97,12 +97,14 @@ WINDOW_BOXES = 3
 
 @functools.lru_cache(maxsize=16)
 def box_widths(sigma: float) -> tuple[int, ...]:
-    """Odd widths of the WINDOW_BOXES boxes whose cascade has a std closest to sigma (px, > 0)."""
+    """Odd widths of the WINDOW_BOXES boxes whose cascade has the std closest to sigma (px, > 0): m boxes of
+    the odd width at or below the ideal one, the others 2 px wider (sigma 5: 9, 11, 11, std 5.16 against the
+    truncated Gaussian's 4.95; 9, 9, 11 has 4.83 and flagged 0.2 points more of a 7-Scenes pair)."""
     n = WINDOW_BOXES
     lo = int(math.sqrt(12.0 * sigma * sigma / n + 1.0))
-    lo -= 1 - lo % 2  # the odd width at or below the ideal one
-    m = round((12.0 * sigma * sigma - n * lo * lo - 4 * n * lo - 3 * n) / (-4.0 * lo - 4.0))  # boxes of width lo
-    m = min(max(m, 0), n)
+    lo -= 1 - lo % 2
+    std = lambda m: math.sqrt((m * lo * lo + (n - m) * (lo + 2) ** 2 - n) / 12.0)  # noqa: E731 (a box of width w: (w² - 1) / 12)
+    m = min(range(n + 1), key=lambda m: (abs(std(m) - sigma), m))
     return (lo,) * m + (lo + 2,) * (n - m)
 
 
