@@ -209,8 +209,8 @@ def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[
 
 # The initialisation below works on components: vectors and small matrices as Python lists of [N]
 # tensors, as ``lm_kernels`` does. Compiled with dynamic shapes, a [N, 2, 3]-shaped product or sum
-# becomes a masked vector loop over its tiny trailing dims for every splat; in components the set-up is
-# one loop over the splats (normals + in-plane frame 14.3 -> ~2 ms on a 2-view demo window, README).
+# becomes a masked vector loop over its tiny trailing dims for every splat; in components each step is a
+# plain loop over the splats (normals + in-plane frame 14.3 -> 2.4 ms on a 2-view demo window, README).
 
 def _unit3(v: list) -> list:
     """v / |v| of a 3-vector of [N] tensors (|v| clamped to the dtype's tiny, as ``_normalize``)."""
