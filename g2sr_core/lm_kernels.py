@@ -23,7 +23,7 @@ from g2sr_core.geometry import SURFEL_EPS_RATIO
 _INV_SQRT8 = 1.0 / math.sqrt(8.0)
 
 
-def _dot3(x: list, y: list) -> Tensor:
+def dot3(x: list, y: list) -> Tensor:
     return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
 
 
@@ -69,7 +69,7 @@ def normal_equations(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Te
     cx = math.sqrt(2.0) * cc
     du, dv = u_hat - m0, v_hat - m1
     cmw00, cmw10, cmw11 = cm * w00, cm * w10, cm * w11
-    r = [cmw00 * du, cmw10 * du + cmw11 * dv, cc * (_dot3(N0, N0) - 1), cc * (_dot3(N1, N1) - 1), cx * _dot3(N0, N1)]
+    r = [cmw00 * du, cmw10 * du + cmw11 * dv, cc * (dot3(N0, N0) - 1), cc * (dot3(N1, N1) - 1), cx * dot3(N0, N1)]
 
     # Jacobian rows over the 8 columns (None = structurally zero)
     J0 = [a_ * (Rc[0][j] - xi * Rc[2][j]) for j in range(3)]
@@ -77,8 +77,8 @@ def normal_equations(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Te
     row_m0 = [cmw00 * J0[j] for j in range(3)] + [None] * 5
     row_m1 = [cmw10 * J0[j] + cmw11 * J1[j] for j in range(3)] + [None] * 5
     # E wrt the camera-frame mean (J depends on x_c), then chained through x_c = R_cw μ
-    al0, al1 = _dot3(N0, Q), _dot3(N1, Q)
-    b00, b01, b10, b11 = _dot3(N0, M0), _dot3(N0, M1), _dot3(N1, M0), _dot3(N1, M1)
+    al0, al1 = dot3(N0, Q), dot3(N1, Q)
+    b00, b01, b10, b11 = dot3(N0, M0), dot3(N0, M1), dot3(N1, M0), dot3(N1, M1)
     ai, bi = a_ * iz, b_ * iz
     p00x, p00z = -ai * al0, -iz * b00 + xi * ai * al0
     p01y, p01z = -bi * al0, -iz * b01 + yi * bi * al0
@@ -113,7 +113,7 @@ def normal_equations(obs: Tensor, usedf: Tensor, Rcw: Tensor, tcw: Tensor, f: Te
     H = torch.stack([torch.stack([Hu[min(i, j), max(i, j)] for j in range(8)], -1) for i in range(8)], -2)
     g = torch.stack([sum_terms([row[i] * rr for row, rr in zip(rows, r) if row[i] is not None]).sum(0) for i in range(8)], -1)
     cost = sum_terms([rr * rr for rr in r]).sum(0)
-    S_hat = torch.stack([_dot3(M0, M0).T, _dot3(M1, M1).T, _dot3(M0, M1).T], -1)
+    S_hat = torch.stack([dot3(M0, M0).T, dot3(M1, M1).T, dot3(M0, M1).T], -1)
     # z contiguous like lm_iteration's own z: a transposed view would compile lm_iteration twice (strides are guarded)
     return H, g, cost, z.T.contiguous(), torch.stack([u_hat.T, v_hat.T], -1), S_hat
 

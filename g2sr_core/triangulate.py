@@ -32,7 +32,7 @@ from torch import Tensor
 
 from g2sr_core.geometry import rotmat_to_quat
 from g2sr_core.compiled import Kernels
-from g2sr_core.lm_kernels import lm_iteration, normal_equations, sum_terms
+from g2sr_core.lm_kernels import dot3, lm_iteration, normal_equations, sum_terms
 from g2sr_core.types import Camera, Surfels, put_rows, take_rows
 
 _F64 = torch.float64
@@ -197,7 +197,8 @@ def _dlt(xn: Tensor, Rcw: Tensor, tcw: Tensor, w: Tensor, ok: Tensor) -> tuple[T
 def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
     """World Jacobians of the projection at X [N, 3] for every view -> Jw [K, N, 2, 3], z [K, N]."""
     Rc = [[Rcw[:, i, j, None] for j in range(3)] for i in range(3)]  # [K, 1]
-    xc = [Rc[i][0] * X[:, 0] + Rc[i][1] * X[:, 1] + Rc[i][2] * X[:, 2] + tcw[:, i, None] for i in range(3)]  # [K, N]
+    Xc = [X[:, j] for j in range(3)]
+    xc = [dot3(Rc[i], Xc) + tcw[:, i, None] for i in range(3)]  # [K, N]
     z = xc[2]
     iz = 1.0 / torch.where(z.abs() < _tiny(z), torch.full_like(z, _tiny(z)), z)
     ax, ay = f[:, 0, None] * iz, f[:, 1, None] * iz
@@ -214,7 +215,7 @@ def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[
 
 def _unit3(v: list) -> list:
     """v / |v| of a 3-vector of [N] tensors (|v| clamped to the dtype's tiny, as ``_normalize``)."""
-    inv = 1.0 / (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().clamp_min(_tiny(v[0]))
+    inv = 1.0 / dot3(v, v).sqrt().clamp_min(_tiny(v[0]))
     return [x * inv for x in v]
 
 
@@ -250,11 +251,11 @@ def _init_normals(Jw: Tensor, A: Tensor, w: Tensor, view_dir: Tensor) -> Tensor:
         start, best = [torch.where(larger, x, y) for x, y in zip(d, start)], torch.where(larger, norm, best)
     v = _unit3(start)
     for _ in range(4):
-        v = _unit3([M[i][0] * v[0] + M[i][1] * v[1] + M[i][2] * v[2] for i in range(3)])
+        v = _unit3([dot3(M[i], v) for i in range(3)])
     vd = [view_dir[:, j] for j in range(3)]
-    degenerate = ~((v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() > 0.5)
+    degenerate = ~(dot3(v, v).sqrt() > 0.5)
     v = [torch.where(degenerate, y, x) for x, y in zip(v, vd)]
-    flip = (v[0] * vd[0] + v[1] * vd[1] + v[2] * vd[2]) < 0
+    flip = dot3(v, vd) < 0
     return torch.stack([torch.where(flip, -x, x) for x in v], -1)
 
 
@@ -268,7 +269,7 @@ def _init_inplane(n: Tensor, J_ref: Tensor, S_ref: Tensor) -> tuple[Tensor, Tens
     t1 = _unit3(_cross3(nv, [torch.where(use_x, one, zero), torch.where(use_x, zero, one), zero]))
     t2 = _cross3(nv, t1)
     J = [[J_ref[:, r, j] for j in range(3)] for r in range(2)]
-    B = [[J[r][0] * t[0] + J[r][1] * t[1] + J[r][2] * t[2] for t in (t1, t2)] for r in range(2)]  # [2][2]
+    B = [[dot3(J[r], t) for t in (t1, t2)] for r in range(2)]  # [2][2]
     dB = B[0][0] * B[1][1] - B[0][1] * B[1][0]
     ok = dB.abs() > 1e-9 * (B[0][0] * B[0][0] + B[0][1] * B[0][1] + B[1][0] * B[1][0] + B[1][1] * B[1][1])  # grazing views make B singular
     B = [[torch.where(ok, B[r][c], one if r == c else zero) for c in range(2)] for r in range(2)]
@@ -303,7 +304,7 @@ def _parallax_ok(vis: Tensor, dirs: list, cos_par: float) -> Tensor:
     """vis [K, N], unit dirs (3 components [K, N]) -> [N]: some pair of used views wider than the minimum parallax."""
     wide = torch.zeros_like(vis[0])
     for l, k in combinations(range(vis.shape[0]), 2):
-        wide = wide | (vis[l] & vis[k] & ((dirs[0][l] * dirs[0][k] + dirs[1][l] * dirs[1][k] + dirs[2][l] * dirs[2][k]) < cos_par))
+        wide = wide | (vis[l] & vis[k] & (dot3([d[l] for d in dirs], [d[k] for d in dirs]) < cos_par))
     return wide
 
 
