@@ -25,30 +25,23 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
 
 
 def rotmat_to_quat(R: Tensor) -> Tensor:
-    """R: [..., 3, 3] -> q: [..., 4] (w, x, y, z), w >= 0. Branch-free (all four candidates)."""
-    m = R
-    t = torch.stack(
-        [
-            1 + m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2],
-            1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-            1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
-            1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
-        ],
-        dim=-1,
-    )  # [..., 4] = 4 * (w², x², y², z²)
-    cand = torch.stack(
-        [
-            torch.stack([t[..., 0], m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-            torch.stack([m[..., 2, 1] - m[..., 1, 2], t[..., 1], m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0]], -1),
-            torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] + m[..., 0, 1], t[..., 2], m[..., 2, 1] + m[..., 1, 2]], -1),
-            torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] + m[..., 1, 2], t[..., 3]], -1),
-        ],
-        dim=-2,
-    )  # [..., 4 candidates, 4]
-    best = t.argmax(dim=-1, keepdim=True)  # [..., 1]
-    q = torch.gather(cand, -2, best.unsqueeze(-1).expand(best.shape + (4,))).squeeze(-2)
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return torch.where(q[..., :1] < 0, -q, q)
+    """R: [..., 3, 3] -> q: [..., 4] (w, x, y, z), w >= 0. Branch-free: all four candidates, the one
+    with the largest 4·(w², x², y², z²) kept (the first on a tie). In components, so that compiled with
+    dynamic shapes it is one loop over the batch (``triangulate.finish_problem``)."""
+    m = [[R[..., i, j] for j in range(3)] for i in range(3)]
+    t = [1 + m[0][0] + m[1][1] + m[2][2], 1 + m[0][0] - m[1][1] - m[2][2],
+         1 - m[0][0] + m[1][1] - m[2][2], 1 - m[0][0] - m[1][1] + m[2][2]]  # 4 * (w², x², y², z²)
+    a, b, c = m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]  # 4w·(x, y, z)
+    d, e, g = m[1][0] + m[0][1], m[0][2] + m[2][0], m[2][1] + m[1][2]  # 4·(xy, xz, yz)
+    cands = [[t[0], a, b, c], [a, t[1], d, e], [b, d, t[2], g], [c, e, g, t[3]]]
+    q, best = cands[0], t[0]
+    for tk, cand in zip(t[1:], cands[1:]):
+        take = tk > best
+        q = [torch.where(take, x, y) for x, y in zip(cand, q)]
+        best = torch.where(take, tk, best)
+    inv = 1.0 / (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt().clamp_min(1e-12)
+    sign = torch.where(q[0] < 0, -inv, inv)
+    return torch.stack([x * sign for x in q], -1)
 
 
 def skew(w: Tensor) -> Tensor:

@@ -414,14 +414,14 @@ def _levenberg_marquardt(kernels: Kernels, obs: Tensor, usedf: Tensor, cams: tup
     return mu, R, log_s, converged, z, uv, S_hat
 
 
-def _hellinger2(mu_a: Tensor, S_a: Tensor, mu_b: Tensor, S_b: Tensor) -> Tensor:
-    """Squared Hellinger distance between 2D Gaussians, covariances as (00, 11, 01):
-    [..., 2], [..., 3] (twice) -> [...]."""
-    det = lambda S: S[..., 0] * S[..., 1] - S[..., 2] * S[..., 2]  # noqa: E731
-    Sm = 0.5 * (S_a + S_b)
-    d0, d1 = (mu_a - mu_b).unbind(-1)
-    quad = (d0 * d0 * Sm[..., 1] - 2 * d0 * d1 * Sm[..., 2] + d1 * d1 * Sm[..., 0]) / det(Sm)
-    bc = (det(S_a).clamp_min(0) * det(S_b).clamp_min(0)).pow(0.25) / det(Sm).sqrt() * torch.exp(-quad / 8)
+def _hellinger2(mu_a: list, S_a: list, mu_b: list, S_b: list) -> Tensor:
+    """Squared Hellinger distance between 2D Gaussians in components: means (u, v) and covariances
+    (00, 11, 01), lists of [...] tensors -> [...]."""
+    det = lambda S: S[0] * S[1] - S[2] * S[2]  # noqa: E731
+    Sm = [0.5 * (x + y) for x, y in zip(S_a, S_b)]
+    d0, d1 = mu_a[0] - mu_b[0], mu_a[1] - mu_b[1]
+    quad = (d0 * d0 * Sm[1] - 2 * d0 * d1 * Sm[2] + d1 * d1 * Sm[0]) / det(Sm)
+    bc = (det(S_a).clamp_min(0) * det(S_b).clamp_min(0)).sqrt().sqrt() / det(Sm).sqrt() * torch.exp(-quad / 8)
     return 1 - bc
 
 
@@ -429,37 +429,45 @@ def finish_problem(ok: Tensor, vis: Tensor, obs: Tensor, S3: Tensor, ref: Tensor
                    mu: Tensor, R: Tensor, log_s: Tensor, converged: Tensor, z: Tensor, uv: Tensor, S_hat: Tensor,
                    f: Tensor, centres: Tensor, origin: Tensor, colors: Tensor, opacities: Tensor,
                    max_objective: float, max_stretch: float, min_depth: float, cos_par: float):
-    """Exact objective, final validity and the output rows; one kernel.
+    """Exact objective, final validity and the output rows; one kernel, in components as the set-up.
 
     ``setup_problem``'s outputs, the LM's (z [N, K], uv [N, K, 2], Ŝ [N, K, 3]), f [K, 2] and
     centres [K, 3] of the solve frame, whose world position is origin [3] (float64) -> means [N, 3]
     (float64, world), quats [N, 4], scales [N, 2], colors [N, 3], opacities [N], valid [N],
     objective [N]; invalid rows zero with quaternion (1, 0, 0, 0).
     """
-    m_obs = obs[:2].permute(1, 2, 0)  # [K, N, 2]
-    objective = (_hellinger2(uv.transpose(0, 1).to(_F64), S_hat.transpose(0, 1).to(_F64), m_obs.to(_F64), S3.to(_F64)) * vis).sum(0)
-    z = z.T  # [K, N]
-    point_rays = _unit3([mu[:, j] - centres[:, j, None] for j in range(3)])  # [K, N] each
-    z_ref = _pick(ref, z)  # [N]
-    f_ref = _pick(ref, f[:, None].expand(-1, mu.shape[0], -1)).prod(-1).sqrt()  # [N] geometric-mean focal length
+    K = vis.shape[0]
+    f64 = lambda t: t.to(_F64)  # noqa: E731
+    objective = sum_terms([
+        _hellinger2([f64(uv[:, k, i]) for i in range(2)], [f64(S_hat[:, k, i]) for i in range(3)],
+                    [f64(obs[i, k]) for i in range(2)], [f64(S3[k, :, i]) for i in range(3)]) * vis[k]
+        for k in range(K)])  # [N]
+    m = [mu[:, j] for j in range(3)]
+    point_rays = [_unit3([m[j] - centres[k, j] for j in range(3)]) for k in range(K)]  # K x 3 x [N]
+    refk = [ref[k].to(mu.dtype) for k in range(K)]
+    z_ref = sum_terms([refk[k] * z[:, k] for k in range(K)])  # [N]
+    f_ref = sum_terms([refk[k] * (f[k, 0] * f[k, 1]).sqrt() for k in range(K)])  # [N] geometric-mean focal length
     fronto = z_ref * s_ref.clamp_min(0).sqrt() / f_ref  # [N] metres: the splat's extent back-projected face-on (trace >= largest eigenvalue)
-    scales = torch.exp(log_s)  # [N, 2]
+    s_u, s_v = torch.exp(log_s[:, 0]), torch.exp(log_s[:, 1])  # [N]
+    in_front = ok
+    for k in range(K):
+        in_front = in_front & ~(vis[k] & ~(z[:, k] > min_depth))
     valid = (
-        ok
+        in_front
         & converged
         & (objective <= max_objective)
-        & (scales.amax(-1) <= max_stretch * fronto)
-        & ~(vis & ~(z > min_depth)).any(0)
-        & _parallax_ok(vis, point_rays, cos_par)
+        & (torch.maximum(s_u, s_v) <= max_stretch * fronto)
+        & _parallax_ok(vis, [[point_rays[k][j] for k in range(K)] for j in range(3)], cos_par)
         & _finite(mu)
         & _finite(log_s)
         & torch.isfinite(objective)
     )
-    v1 = valid[:, None]
-    quats = torch.where(v1, rotmat_to_quat(R), torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=R.dtype, device=R.device))
-    zero = lambda t: torch.where(v1 if t.ndim > 1 else valid, t, torch.zeros_like(t))  # noqa: E731
-    return (zero(mu.to(_F64) + origin), quats, zero(scales), zero(colors.to(_F64)), zero(opacities.to(_F64)),
-            valid, zero(objective))
+    q = rotmat_to_quat(R)  # [N, 4]
+    zero = lambda t: torch.where(valid, t, 0.0)  # noqa: E731  [N] -> [N]
+    rows = lambda cols: torch.stack([zero(c) for c in cols], -1)  # noqa: E731
+    quats = torch.stack([torch.where(valid, q[:, 0], 1.0)] + [zero(q[:, i]) for i in range(1, 4)], -1)
+    return (rows([f64(m[j]) + origin[j] for j in range(3)]), quats, rows([s_u, s_v]), rows([f64(colors[:, i]) for i in range(3)]),
+            zero(f64(opacities)), valid, zero(objective))
 
 
 def triangulate_surfels(
