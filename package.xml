@@ -26,13 +26,13 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
-  <!-- torch, open3d, rosbags (and the tests' mcap) have no rosdep keys everywhere: pip install them (README). -->
+  <!-- torch, open3d, rosbags and mcap have no rosdep keys everywhere: pip install them (README). -->
   <exec_depend>python3-pytorch-pip</exec_depend>
   <exec_depend>python3-open3d-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-mcap-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
-  <test_depend>python3-mcap-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -26,6 +26,7 @@ setup(
         "opencv-python-headless>=4.8,<6",
         "open3d>=0.18,<0.21",
         "rosbags>=0.10,<0.12",
+        "mcap>=1.1,<2",  # g2sr-recover-bag streams damaged recordings (rosbags needs the index)
         "tqdm>=4.60,<5",
         "filelock>=3.12,<5",  # the kernel store's lock across processes (g2sr_core.compiled)
         "PyYAML>=6,<7",  # g2sr-compile-kernels reads the node's parameters file
@@ -35,8 +36,8 @@ setup(
         "ros": ["ros-jazzy-rclpy[fastrtps]>=7,<8", "ros-jazzy-common-interfaces>=5,<6"],
         # g2sr-refine-poses: COLMAP structure-from-motion (CPU wheels on PyPI)
         "refine": ["pycolmap>=3.12,<5"],
-        # mcap: an independent MCAP writer the bag tests read back through rosbags (the product reads and writes with rosbags)
-        "test": ["pytest>=8,<10", "pycolmap>=3.12,<5", "mcap>=1.1,<2", "mcap-ros2-support>=0.5,<1"],
+        # mcap-ros2-support: an independent MCAP writer the bag tests read back through rosbags
+        "test": ["pytest>=8,<10", "pycolmap>=3.12,<5", "mcap-ros2-support>=0.5,<1"],
     },
     entry_points={
         "console_scripts": [
@@ -44,6 +45,7 @@ setup(
             "g2sr-replay = g2sr_ros.replay:main",
             "g2sr-make-bag = g2sr_ros.make_bag:main",
             "g2sr-play = g2sr_ros.play:main",
+            "g2sr-recover-bag = g2sr_ros.recover_bag:main",
             "g2sr-bench = g2sr_ros.bench:main",
             "g2sr-bench-rounds = g2sr_ros.bench_rounds:main",
             "g2sr-compile-kernels = g2sr_ros.compile_kernels:main",

@@ -41,6 +41,16 @@ def msgtype_of(msg) -> str:
     return f"{parts[0]}/{parts[1]}/{cls.__name__}"
 
 
+def _looks_like_mcap(path: Path) -> bool:
+    """A lone MCAP file, or a directory holding one."""
+    files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
+    try:
+        with open(files[0], "rb") as fh:
+            return fh.read(5) == b"\x89MCAP"
+    except (OSError, IndexError):
+        return False
+
+
 class BagReader:
     """Context manager over a bag: ``with BagReader(path) as bag: for topic, typ, t_ns, msg in bag.messages(): ...``."""
 
@@ -54,7 +64,11 @@ class BagReader:
             self._reader = AnyReader([self.path], default_typestore=_TYPESTORE)
             self._reader.open()
         except Exception as err:  # rosbags raises several error types (even FileNotFoundError for a dir without metadata.yaml)
-            raise ValueError(f"cannot open bag {self.path}: {err}") from err
+            hint = ""
+            if _looks_like_mcap(self.path):
+                hint = (f" (a recording that was cut off has no index; `g2sr-recover-bag {self.path} NEW_BAG` copies "
+                        "its readable messages into a new bag)")
+            raise ValueError(f"cannot open bag {self.path}: {err}{hint}") from err
 
     def __enter__(self) -> "BagReader":
         return self
@@ -114,8 +128,9 @@ class BagWriter:
     default; ros2 bag, Foxglove and rosbags all read it).
     """
 
-    def __init__(self, path: str | Path, overwrite: bool = False, compress: bool = True):
+    def __init__(self, path: str | Path, overwrite: bool = False, compress: bool = True, typestore=None):
         self.path = Path(path)
+        self.typestore = _TYPESTORE if typestore is None else typestore  # the message types it can record
         self.overwrite = overwrite
         self.check_target(self.path, overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -213,25 +228,27 @@ class BagWriter:
         finally:
             shutil.rmtree(self._staging, ignore_errors=True)
 
-    def _connection(self, topic: str, msgtype: str):
+    def _connection(self, topic: str, msgtype: str, offered_qos_profiles=()):
         conn = self._connections.get(topic)
         if conn is None:
             problem = topic_name_problem(topic)
             if problem is not None:
                 raise ValueError(f"cannot record it: {problem}")
-            if msgtype not in _TYPESTORE.fielddefs:
+            if msgtype not in self.typestore.fielddefs:
                 raise ValueError(f"message type {msgtype} is not in the Jazzy typestore; cannot record it")
-            conn = self._writer.add_connection(topic, msgtype, typestore=_TYPESTORE)
+            conn = self._writer.add_connection(topic, msgtype, typestore=self.typestore,
+                                               offered_qos_profiles=offered_qos_profiles)
             self._connections[topic] = conn
         elif conn.msgtype != msgtype:
             raise ValueError(f"topic {topic} already carries {conn.msgtype}, cannot write a {msgtype}")
         return conn
 
-    def write_raw(self, topic: str, msgtype: str, data: bytes, stamp_ns: int) -> None:
-        """Write CDR bytes as they are (e.g. copied from another bag)."""
+    def write_raw(self, topic: str, msgtype: str, data: bytes, stamp_ns: int, offered_qos_profiles=()) -> None:
+        """Write CDR bytes as they are (e.g. copied from another bag). ``offered_qos_profiles`` (rosbags
+        ``Qos``) are recorded for the topic with its first message."""
         if self._writer is None:
             raise ValueError(f"BagWriter {self.path} is closed")
-        self._writer.write(self._connection(topic, msgtype), int(stamp_ns), bytes(data))
+        self._writer.write(self._connection(topic, msgtype, offered_qos_profiles), int(stamp_ns), bytes(data))
         self.counts[topic] = self.counts.get(topic, 0) + 1
 
     def write(self, topic: str, msg, stamp_ns: int) -> None:

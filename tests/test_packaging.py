@@ -23,6 +23,7 @@ MODULES = {
     "cv2": ("opencv-python-headless", "", "python3-opencv"),
     "open3d": ("open3d", "", "python3-open3d-pip"),
     "rosbags": ("rosbags", "", "python3-rosbags-pip"),
+    "mcap": ("mcap", "", "python3-mcap-pip"),  # g2sr-recover-bag
     "tqdm": ("tqdm", "", "python3-tqdm"),
     "filelock": ("filelock", "", "python3-filelock"),
     "yaml": ("PyYAML", "", "python3-yaml"),
@@ -80,9 +81,9 @@ def test_every_imported_package_is_declared_for_pip_and_rosdep():
 def test_test_only_packages_are_not_product_requirements():
     required, extras = _setup_requirements()
     imported = set(_imported_modules())
-    for pip_name in ("mcap", "mcap-ros2-support", "pytest"):
+    for pip_name in ("mcap-ros2-support", "pytest"):
         assert pip_name not in required and pip_name in extras["test"]
-    assert "mcap" not in imported and "mcap_ros2" not in imported
+    assert "mcap_ros2" not in imported and "pytest" not in imported
 
 
 def test_make_install_checks_for_every_system_library_open3d_loads():

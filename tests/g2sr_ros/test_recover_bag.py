@@ -1,0 +1,161 @@
+"""g2sr-recover-bag: cut-off and damaged MCAP recordings give back every message they still hold."""
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from g2sr_ros.bagio import BagReader, BagWriter
+from g2sr_ros.recover_bag import main as recover_main
+from g2sr_ros.recover_bag import recover_mcap
+from msg_adapters import color_to_image_msg
+
+T0 = 1_700_000_000_000_000_000
+IMAGE = "/camera/color/image_raw"
+
+
+def write_images(path: Path, n: int = 20) -> list[tuple[str, int, bytes]]:
+    """A bag of n 256x256 noise images (incompressible: ~200 KB each, so several MCAP chunks) ->
+    [(topic, log time, CDR bytes)] as the bag holds them."""
+    rng = np.random.default_rng(0)
+    with BagWriter(path) as w:
+        for i in range(n):
+            t = T0 + i * 100_000_000
+            w.write(IMAGE, color_to_image_msg(rng.integers(0, 256, (256, 256, 3), dtype=np.uint8), t, "cam"), t)
+    return read_all(path)
+
+
+def read_all(path: Path) -> list[tuple[str, int, bytes]]:
+    with BagReader(path) as r:
+        out = [(topic, t, data) for topic, _, t, data in r.raw_messages()]
+        assert r.read_error is None
+    return out
+
+
+def the_mcap(bag: Path) -> Path:
+    (f,) = bag.glob("*.mcap")
+    return f
+
+
+def chunk_spans(path: Path) -> list[tuple[int, int, int, int]]:
+    """(start offset, length, first and last log time) of each chunk, from the intact file's index."""
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    return [(c.chunk_start_offset, c.chunk_length, c.message_start_time, c.message_end_time) for c in summary.chunk_indexes]
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_cut_off_recording_is_refused_with_a_hint_then_recovered_up_to_the_cut(tmp_path):
+    msgs = write_images(tmp_path / "rec")
+    f = the_mcap(tmp_path / "rec")
+    spans = chunk_spans(f)
+    assert len(spans) >= 3
+    # cut inside the third chunk: the first two survive whole
+    start, length, _, _ = spans[2]
+    os.truncate(f, start + length // 2)
+    (tmp_path / "rec" / "metadata.yaml").unlink()  # the recorder died before writing it, too
+    digest = sha(f)
+    with pytest.raises(ValueError, match="g2sr-recover-bag"):
+        BagReader(f)
+
+    report = recover_mcap(tmp_path / "rec", tmp_path / "fixed")
+    got = read_all(tmp_path / "fixed")
+    assert report.chunks == 2 and report.chunks_damaged == 0
+    assert len(report.stopped) == 1 and "cut off" in report.stopped[0]
+    assert 0 < len(got) < len(msgs) and report.messages == len(got) == report.per_topic[IMAGE]
+    assert got == msgs[: len(got)]  # the same topics, log times and bytes, in order
+    assert sha(f) == digest  # the source is only read
+
+
+def test_damaged_chunk_is_skipped_and_the_chunks_after_it_are_kept(tmp_path):
+    msgs = write_images(tmp_path / "rec")
+    f = the_mcap(tmp_path / "rec")
+    spans = chunk_spans(f)
+    start, length, t_first, t_last = spans[1]
+    data = bytearray(f.read_bytes())
+    # The second chunk's third message record header (opcode 5, its length): zstd keeps noise as raw
+    # blocks, so it is there verbatim. Zeroed, that record and the rest of its chunk cannot be framed.
+    header = bytes([5]) + (len(msgs[0][2]) + 22).to_bytes(8, "little")  # the data + channel id, sequence, two times
+    at = start
+    for _ in range(3):
+        at = data.index(header, at + 1, start + length)
+    data[at:at + 9] = bytes(9)
+    f.write_bytes(bytes(data))
+    first = sum(1 for _, t, _ in msgs if t < t_first)  # the first chunk's messages
+    second = sum(1 for _, t, _ in msgs if t_first <= t <= t_last)
+
+    report = recover_mcap(f, tmp_path / "fixed")
+    got = read_all(tmp_path / "fixed")
+    assert report.chunks_damaged == 1 and report.chunks == len(spans) - 1
+    assert report.stopped == []  # the file still ends with its summary
+    assert report.messages == len(got) == len(msgs) - (second - 2)  # two of the second chunk's messages kept
+    assert got == msgs[:first + 2] + msgs[first + second:]  # the same bytes; the later chunks are all there
+
+
+def test_complete_recording_round_trips_with_its_qos_and_a_type_jazzy_lacks(tmp_path):
+    store = get_typestore(Stores.ROS2_JAZZY)
+    msgdef = "float64 value\nstring unit\n"
+    store.register(get_types_from_msg(msgdef, "my_pkg/msg/Reading"))
+    reading = store.types["my_pkg/msg/Reading"]
+    qos = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL, QosTime(0, 0),
+              QosTime(0, 0), QosLiveliness.AUTOMATIC, QosTime(0, 0), False)
+    src = tmp_path / "rec"
+    w = Writer(src, version=9, storage_plugin=StoragePlugin.MCAP)
+    w.open()
+    conn = w.add_connection("/sensor/reading", "my_pkg/msg/Reading", typestore=store, offered_qos_profiles=[qos])
+    sent = [(T0 + i, store.serialize_cdr(reading(value=0.5 * i, unit="m"), "my_pkg/msg/Reading")) for i in range(5)]
+    for t, data in sent:
+        w.write(conn, t, data)
+    w.close()
+
+    report = recover_mcap(src, tmp_path / "fixed")
+    assert report.messages == 5 and report.stopped == [] and report.chunks_damaged == 0
+    with BagReader(tmp_path / "fixed") as r:
+        (c,) = r._reader.connections
+        assert c.topic == "/sensor/reading" and c.msgtype == "my_pkg/msg/Reading"
+        assert c.ext.offered_qos_profiles == [qos]
+        got = list(r.messages())
+    assert [(t, m.value, m.unit) for _, _, t, m in got] == [(T0 + i, 0.5 * i, "m") for i in range(5)]
+
+
+def test_refusals_name_the_problem(tmp_path, capsys):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a recording at all")
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        recover_mcap(junk, tmp_path / "out")
+    with pytest.raises(FileNotFoundError):
+        recover_mcap(tmp_path / "nope.mcap", tmp_path / "out")
+    (tmp_path / "empty_dir").mkdir()
+    with pytest.raises(ValueError, match="no .mcap file"):
+        recover_mcap(tmp_path / "empty_dir", tmp_path / "out")
+
+    write_images(tmp_path / "rec", n=2)
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "notes.txt").write_text("mine")
+    assert recover_main([str(tmp_path / "rec"), str(tmp_path / "taken")]) == 1
+    assert "--overwrite" in capsys.readouterr().err
+    assert (tmp_path / "taken" / "notes.txt").read_text() == "mine"  # never replaced: not a bag
+
+    # only the header survived: nothing to recover, and no bag is left behind
+    f = the_mcap(tmp_path / "rec")
+    os.truncate(f, 40)
+    with pytest.raises(ValueError, match="no message"):
+        recover_mcap(f, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # nor a staging folder
+
+
+def test_cli_reports_what_it_recovered(tmp_path, capsys):
+    msgs = write_images(tmp_path / "rec", n=3)
+    assert recover_main([str(tmp_path / "rec"), str(tmp_path / "fixed")]) == 0
+    out = capsys.readouterr().out
+    assert f"recovered {len(msgs)} messages" in out and f"{IMAGE}: {len(msgs)}" in out
+    assert read_all(tmp_path / "fixed") == msgs
