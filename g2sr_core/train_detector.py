@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 import sys
 import time
@@ -26,6 +25,7 @@ from torch import Tensor
 
 from g2sr_core.detect import (GridDetector, LearnedDetector, SplatDetectorNet, decode_splats, load_detector_net,
                               save_detector_weights)
+from g2sr_core.files import json_text, write_text_atomically
 from g2sr_core.raster2d import rasterize_splats2d
 
 EVAL_SIZE = (384, 512)  # (H, W)
@@ -362,8 +362,8 @@ def main(argv: list[str] | None = None) -> int:
         res = evaluate(net, [load_frame(p) for p in sel], args.device)
         res.update({"frames": [p.name for p in sel], "size_hw": list(EVAL_SIZE), "order": "fixed (index)",
                     "train_info": info(step)})
-        eval_path.write_text(json.dumps(res, indent=2))
-        print(json.dumps({k: res[k] for k in ("learned", "grid")}, indent=2), flush=True)
+        write_text_atomically(eval_path, json_text(res))
+        print(json_text({k: res[k] for k in ("learned", "grid")}), end="", flush=True)
     return 0
 
 

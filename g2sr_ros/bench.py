@@ -15,7 +15,6 @@ flow-triangulation baseline.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -27,7 +26,7 @@ import torch
 
 from g2sr_core.compiled import use_persistent_compile_cache
 from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
-from g2sr_core.files import check_result_file, write_text_atomically
+from g2sr_core.files import check_result_file, json_text, write_text_atomically
 from g2sr_core.detect import weights_file
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
 from g2sr_core.profiling import PeakMemory, median
@@ -223,7 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print_report(r)
     if a.json:
-        write_text_atomically(a.json, json.dumps(r, indent=2) + "\n")
+        write_text_atomically(a.json, json_text(r))
     return 0
 
 

@@ -12,14 +12,13 @@ topic (16UC1 mm or 32FC1 m, registered to the colour camera, as ``g2sr-make-bag`
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from g2sr_core.files import check_result_file, write_text_atomically
+from g2sr_core.files import check_result_file, json_text, write_text_atomically
 from g2sr_core.flow import FlowConfig, build_flow
 from g2sr_core.pose_check import flow_pose_consistency
 from g2sr_ros.cli_args import image_side
@@ -82,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{r['frames'][0]:>5}-{r['frames'][1]:<6}  {r['points']:>7}  {r['median_px']:>9.2f}  {r['p90_px']:>7.2f}  {r['median_motion_px']:>9.1f}")
     print(f"median over pairs: {result['median_px']:.2f} px (consistent data: a few tenths)")
     if a.json is not None:
-        write_text_atomically(a.json, json.dumps(result, indent=2) + "\n")
+        write_text_atomically(a.json, json_text(result))
     return 0
 
 

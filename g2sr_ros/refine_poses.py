@@ -24,7 +24,6 @@ layout: line i = frame i's colour-camera-to-world 4x4, row-major; pass it to
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import tempfile
@@ -34,7 +33,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from g2sr_core.files import check_result_file, write_text_atomically
+from g2sr_core.files import check_result_file, json_text, write_text_atomically
 from g2sr_ros.make_bag import (Source, _extrinsic_arg, _intrinsics_arg, _K_from_values, _pose_ok, color_pose, detect_layout,
                                 load_g2sr, load_tum)
 
@@ -298,7 +297,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"  colour intrinsics: --intrinsics {','.join(f'{v:.2f}' for v in summary['intrinsics'])}")
     print(f"  written: {a.out}")
     if a.json is not None:
-        write_text_atomically(a.json, json.dumps(summary, indent=2) + "\n")
+        write_text_atomically(a.json, json_text(summary))
     return 0
 
 
