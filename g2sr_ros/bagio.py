@@ -80,6 +80,11 @@ class BagReader:
         if self._reader.stack is not None:
             self._reader.close()
 
+    @property
+    def is_ros1(self) -> bool:
+        """A ROS 1 bag: ``raw_messages`` are then ROS 1 serialised, not CDR (``messages`` decodes both)."""
+        return not self._reader.is2
+
     def topics(self) -> dict[str, str]:
         """topic -> msgtype (``sensor_msgs/msg/Image``)."""
         return {c.topic: c.msgtype for c in self._reader.connections}
@@ -95,7 +100,7 @@ class BagReader:
         return [c for c in self._reader.connections if c.topic in wanted]
 
     def raw_messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, int, bytes]]:
-        """(topic, msgtype, log_time_ns, CDR bytes) in log-time order."""
+        """(topic, msgtype, log_time_ns, CDR bytes; ROS 1 serialised in a ROS 1 bag) in log-time order."""
         conns = self._connections(topics)
         if not conns:
             return

@@ -85,6 +85,9 @@ def play_bag(
     undecodable = Counter() if undecodable is None else undecodable
     publishers: dict[str, tuple[object, type] | None] = {}
     with BagReader(bag) as reader:
+        if reader.is_ros1:  # rclpy publishes CDR; every message would otherwise be counted undecodable
+            raise ValueError(f"{bag} is a ROS 1 bag, whose messages rclpy cannot publish; convert it first: rosbags-convert "
+                             f"--src {bag} --dst NEW_BAG --dst-storage mcap --dst-typestore ros2_jazzy")
         available = reader.topics()
         if topics is not None and (missing := sorted(set(topics) - set(available))):
             log.warning("topics not in %s: %s", bag, ", ".join(missing))

@@ -2,6 +2,7 @@
 import os
 import sys
 import shutil
+import subprocess
 import threading
 from collections import Counter
 import time
@@ -12,6 +13,7 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
+from geometry_msgs.msg import PoseStamped as RclpyPoseStamped
 from sensor_msgs.msg import CameraInfo
 
 from g2sr_ros.bagio import BagReader, BagWriter, msgtype_of
@@ -385,3 +387,31 @@ def test_play_skips_a_garbled_message_and_refuses_a_bad_remap(tmp_path, capsys):
     assert "published 4 messages" in out and "undecodable on /camera/pose: 1" in out
     assert play_main([str(path), "--remap", "/camera/pose:=not a topic"]) == 2
     assert "cannot publish /camera/pose [geometry_msgs/msg/PoseStamped] as 'not a topic'" in capsys.readouterr().err
+
+
+def test_a_ros1_bag_is_read_and_play_names_the_conversion_it_needs(tmp_path, capsys):
+    from rosbags.rosbag1 import Writer as Ros1Writer
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    Pose, PoseStamped = ts.types["geometry_msgs/msg/Pose"], ts.types["geometry_msgs/msg/PoseStamped"]
+    Point, Quaternion = ts.types["geometry_msgs/msg/Point"], ts.types["geometry_msgs/msg/Quaternion"]
+    path = tmp_path / "old.bag"
+    with Ros1Writer(path) as w:
+        conn = w.add_connection("/camera/pose", "geometry_msgs/msg/PoseStamped", typestore=ts)
+        for i in range(3):
+            msg = PoseStamped(Header(i, Time(1_700_000_000 + i, 0), "map"), Pose(Point(float(i), 0.0, 0.0), Quaternion(0.0, 0.0, 0.0, 1.0)))
+            w.write(conn, T0 + i, ts.serialize_ros1(msg, "geometry_msgs/msg/PoseStamped"))
+    with BagReader(path) as r:  # what replay reads: decoded messages, whatever the bag's ROS version
+        assert r.is_ros1
+        assert [pose_to_matrix(m)[0, 3] for _, _, _, m in r.messages()] == [0.0, 1.0, 2.0]
+    # play publishes the stored bytes, which rclpy cannot take from a ROS 1 bag: refused, naming the fix
+    assert play_main([str(path), "--rate", "1000"]) == 2
+    err = capsys.readouterr().err
+    assert "ROS 1 bag" in err and "rosbags-convert" in err
+    converted = tmp_path / "converted"
+    subprocess.run([sys.executable, "-m", "rosbags.convert", "--src", str(path), "--dst", str(converted), "--dst-storage",
+                    "mcap", "--dst-typestore", "ros2_jazzy"], check=True, capture_output=True)
+    with BagReader(converted) as r:
+        assert not r.is_ros1
+        assert [deserialize_message(d, RclpyPoseStamped).pose.position.x for _, _, _, d in r.raw_messages()] == [0.0, 1.0, 2.0]
