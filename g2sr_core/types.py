@@ -5,6 +5,7 @@ import numbers
 from dataclasses import dataclass, fields, replace
 from typing import Optional
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -102,21 +103,22 @@ def camera_problem(cam: Camera) -> str | None:
         return f"K must be [3, 3] and T_world_cam [4, 4], got {tuple(K.shape)}, {tuple(T.shape)}"
     if not all(isinstance(n, numbers.Integral) and not isinstance(n, bool) and n > 0 for n in (cam.width, cam.height)):
         return f"width and height must be positive integers, got {cam.width!r} x {cam.height!r}"
-    K64, T64 = K.detach().to("cpu", torch.float64), T.detach().to("cpu", torch.float64)
-    if not (torch.isfinite(K64).all() and torch.isfinite(T64).all()):
+    # numpy on the host: ~20 checks on 3x3 and 4x4 values, each a torch op of ~15 us (0.4 ms a camera, 0.05 in numpy)
+    K64, T64 = K.detach().to("cpu", torch.float64).numpy(), T.detach().to("cpu", torch.float64).numpy()
+    if not (np.isfinite(K64).all() and np.isfinite(T64).all()):
         return "non-finite intrinsics or pose"
     if not (K64[0, 0] > 0 and K64[1, 1] > 0):
         return f"focal lengths must be positive, got fx {float(K64[0, 0]):g}, fy {float(K64[1, 1]):g}"
-    if K64[1, 0] != 0 or (K64[2] - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)).abs().max() > 1e-6:
+    if K64[1, 0] != 0 or np.abs(K64[2] - (0.0, 0.0, 1.0)).max() > 1e-6:
         return f"K is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (transposed?): {K64.tolist()}"
     skew = skew_problem(float(K64[0, 0]), float(K64[0, 1]))
     if skew is not None:
         return f"K has {skew}"
     R = T64[:3, :3]
-    bottom = (T64[3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).abs().max()
-    if bottom > RIGID_TOLERANCE or (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max() > RIGID_TOLERANCE:
+    bottom = np.abs(T64[3] - (0.0, 0.0, 0.0, 1.0)).max()
+    if bottom > RIGID_TOLERANCE or np.abs(R.T @ R - np.eye(3)).max() > RIGID_TOLERANCE:
         return f"T_world_cam is not a rigid transform [[R, t], [0, 0, 0, 1]] (transposed?): {T64.tolist()}"
-    if torch.linalg.det(R) < 0:
+    if np.linalg.det(R) < 0:
         return "T_world_cam's rotation is a reflection (det -1): a left-handed frame"
     return None
 
