@@ -26,7 +26,7 @@ setup(
         "opencv-python-headless>=4.8,<6",
         "open3d>=0.18,<0.21",
         "rosbags>=0.10,<0.12",
-        "mcap>=1.1,<2",  # g2sr-recover-bag streams damaged recordings (rosbags needs the index)
+        "mcap>=1.3,<2",  # g2sr-recover-bag streams damaged recordings (rosbags needs the index); 1.3: record_size_limit
         "tqdm>=4.60,<5",
         "filelock>=3.12,<5",  # the kernel store's lock across processes (g2sr_core.compiled)
         "PyYAML>=6,<7",  # g2sr-compile-kernels reads the node's parameters file

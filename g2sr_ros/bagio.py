@@ -22,6 +22,7 @@ _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 # A fully qualified ROS 2 topic name: '/'-separated tokens of letters, digits and underscores, none empty or
 # starting with a digit (ros2 bag play and rclpy refuse others)
 _TOPIC_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")
+MCAP_MAGIC = b"\x89MCAP"  # how an MCAP file starts (then the format's version and "\r\n")
 
 
 def topic_name_problem(name: str) -> str | None:
@@ -46,7 +47,7 @@ def _looks_like_mcap(path: Path) -> bool:
     files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
     try:
         with open(files[0], "rb") as fh:
-            return fh.read(5) == b"\x89MCAP"
+            return fh.read(len(MCAP_MAGIC)) == MCAP_MAGIC
     except (OSError, IndexError):
         return False
 
@@ -163,7 +164,7 @@ class BagWriter:
             return False
         with open(p, "rb") as fh:
             head = fh.read(16)
-        return head.startswith(b"\x89MCAP") or head.startswith(b"SQLite format 3\x00")
+        return head.startswith(MCAP_MAGIC) or head.startswith(b"SQLite format 3\x00")
 
     @classmethod
     def check_target(cls, path: str | Path, overwrite: bool, overwrite_flag: str = "overwrite=True") -> None:

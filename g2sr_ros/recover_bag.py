@@ -20,25 +20,22 @@ import argparse
 import logging
 import struct
 import sys
-from io import BytesIO
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Sequence
 
-from mcap.exceptions import EndOfFile, McapError
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from rosbags.rosbag2.metadata import parse_qos
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from g2sr_ros.bagio import BagWriter
+from g2sr_ros.bagio import MCAP_MAGIC, BagWriter
 
 log = logging.getLogger("g2sr-recover-bag")
-
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
-
 
 @dataclass
 class RecoveryReport:
@@ -71,7 +68,7 @@ def mcap_files(src: Path) -> list[Path]:
     if not src.is_file():
         raise FileNotFoundError(f"{src} does not exist")
     with open(src, "rb") as fh:
-        if fh.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+        if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise ValueError(f"{src} is not an MCAP file (no MCAP magic at its start)")
     return [src]
 

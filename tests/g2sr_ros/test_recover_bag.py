@@ -100,6 +100,21 @@ def test_damaged_chunk_is_skipped_and_the_chunks_after_it_are_kept(tmp_path):
     assert got == msgs[:first + 2] + msgs[first + second:]  # the same bytes; the later chunks are all there
 
 
+def test_a_garbled_record_length_stops_the_scan_there_without_allocating_it(tmp_path):
+    msgs = write_images(tmp_path / "rec")
+    f = the_mcap(tmp_path / "rec")
+    spans = chunk_spans(f)
+    start, _, t_first, _ = spans[2]
+    data = bytearray(f.read_bytes())
+    assert data[start] == 0x06  # the third chunk's record header: opcode, then its length
+    data[start + 1:start + 9] = (2**62).to_bytes(8, "little")  # 4 EiB: read as is, a MemoryError
+    f.write_bytes(bytes(data))
+
+    report = recover_mcap(f, tmp_path / "fixed")
+    assert len(report.stopped) == 1 and "unreadable from byte" in report.stopped[0]
+    assert read_all(tmp_path / "fixed") == [m for m in msgs if m[1] < t_first]  # the chunks before it, whole
+
+
 def test_complete_recording_round_trips_with_its_qos_and_a_type_jazzy_lacks(tmp_path):
     store = get_typestore(Stores.ROS2_JAZZY)
     msgdef = "float64 value\nstring unit\n"
