@@ -49,14 +49,19 @@ def chunk_spans(path: Path) -> list[tuple[int, int, int, int]]:
     return [(c.chunk_start_offset, c.chunk_length, c.message_start_time, c.message_end_time) for c in summary.chunk_indexes]
 
 
+def recording(tmp_path: Path) -> tuple[list, Path, list]:
+    """write_images' messages, its bag's MCAP file and that file's chunk_spans."""
+    msgs = write_images(tmp_path / "rec")
+    f = the_mcap(tmp_path / "rec")
+    return msgs, f, chunk_spans(f)
+
+
 def sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def test_cut_off_recording_is_refused_with_a_hint_then_recovered_up_to_the_cut(tmp_path):
-    msgs = write_images(tmp_path / "rec")
-    f = the_mcap(tmp_path / "rec")
-    spans = chunk_spans(f)
+    msgs, f, spans = recording(tmp_path)
     assert len(spans) >= 3
     # cut inside the third chunk: the first two survive whole
     start, length, _, _ = spans[2]
@@ -76,9 +81,7 @@ def test_cut_off_recording_is_refused_with_a_hint_then_recovered_up_to_the_cut(t
 
 
 def test_damaged_chunk_is_skipped_and_the_chunks_after_it_are_kept(tmp_path):
-    msgs = write_images(tmp_path / "rec")
-    f = the_mcap(tmp_path / "rec")
-    spans = chunk_spans(f)
+    msgs, f, spans = recording(tmp_path)
     start, length, t_first, t_last = spans[1]
     data = bytearray(f.read_bytes())
     # The second chunk's third message record header (opcode 5, its length): zstd keeps noise as raw
@@ -101,9 +104,7 @@ def test_damaged_chunk_is_skipped_and_the_chunks_after_it_are_kept(tmp_path):
 
 
 def test_a_garbled_record_length_stops_the_scan_there_without_allocating_it(tmp_path):
-    msgs = write_images(tmp_path / "rec")
-    f = the_mcap(tmp_path / "rec")
-    spans = chunk_spans(f)
+    msgs, f, spans = recording(tmp_path)
     start, _, t_first, _ = spans[2]
     data = bytearray(f.read_bytes())
     assert data[start] == 0x06  # the third chunk's record header: opcode, then its length
