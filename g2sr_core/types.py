@@ -82,6 +82,20 @@ RIGID_TOLERANCE = 1e-3
 MAX_SKEW_RATIO = 1e-3
 
 
+# Largest fx, fy, |cx|, |cy| accepted, in pixels: a 10,000-px image at a 0.06 degree field of view. Beyond, no
+# camera: fx = 1e300 passed every other check, then overflowed float32 in the solver (every splat invalid)
+MAX_INTRINSIC_PX = 1e7
+
+
+def intrinsics_range_problem(fx: float, fy: float, cx: float, cy: float) -> str | None:
+    """What is wrong with intrinsics beyond MAX_INTRINSIC_PX, or None (camera_problem's, msg_adapters'
+    pinhole_problem's and g2sr-make-bag's one wording)."""
+    if max(abs(fx), abs(fy), abs(cx), abs(cy)) <= MAX_INTRINSIC_PX:
+        return None
+    return (f"intrinsics fx {fx:g}, fy {fy:g}, cx {cx:g}, cy {cy:g} px beyond {MAX_INTRINSIC_PX:g} px, which no camera has "
+            "(a 10,000-px image at a 0.06 degree field of view)")
+
+
 def skew_problem(fx: float, skew: float) -> str | None:
     """What is wrong with a camera's skew K[0, 1] beyond MAX_SKEW_RATIO fx, or None (camera_problem's and
     msg_adapters' pinhole_problem's one wording)."""
@@ -93,7 +107,7 @@ def skew_problem(fx: float, skew: float) -> str | None:
 
 def camera_problem(cam: Camera) -> str | None:
     """What makes ``cam`` no pinhole camera with a rigid pose, or None: K [3, 3] finite with fx, fy > 0,
-    K[1, 0] = 0, no skew (|K[0, 1]| <= MAX_SKEW_RATIO fx) and last row (0, 0, 1); T_world_cam [4, 4] finite with bottom row (0, 0, 0, 1) and a
+    K[1, 0] = 0, no skew (|K[0, 1]| <= MAX_SKEW_RATIO fx), fx, fy, |cx|, |cy| <= MAX_INTRINSIC_PX and last row (0, 0, 1); T_world_cam [4, 4] finite with bottom row (0, 0, 0, 1) and a
     right-handed rotation; width and height positive integers. A transposed K or pose, a scaled K or a
     mirrored rotation otherwise reconstruct silently wrong (at 64-109 % AbsRel)."""
     K, T = cam.K, cam.T_world_cam
@@ -114,6 +128,9 @@ def camera_problem(cam: Camera) -> str | None:
     skew = skew_problem(float(K64[0, 0]), float(K64[0, 1]))
     if skew is not None:
         return f"K has {skew}"
+    beyond = intrinsics_range_problem(*(float(K64[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2))))
+    if beyond is not None:
+        return f"K has {beyond}"
     R = T64[:3, :3]
     bottom = np.abs(T64[3] - (0.0, 0.0, 0.0, 1.0)).max()
     if bottom > RIGID_TOLERANCE or np.abs(R.T @ R - np.eye(3)).max() > RIGID_TOLERANCE:

@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from g2sr_core.types import intrinsics_range_problem
 from g2sr_ros.bagio import BagWriter
 from g2sr_ros.cli_args import at_least, topic_name
 from g2sr_ros.demo_bag import COLOR_TOPIC, BagFrame, write_frames_to_bag
@@ -354,6 +355,9 @@ def _intrinsics_arg(text: str) -> tuple[float, float, float, float]:
         vals = ()
     if len(vals) != 4 or not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
         raise argparse.ArgumentTypeError(f"wants fx,fy,cx,cy: finite, with positive focal lengths, got {text!r}")
+    beyond = intrinsics_range_problem(*vals)
+    if beyond is not None:
+        raise argparse.ArgumentTypeError(f"{text!r}: {beyond}")
     return vals  # type: ignore[return-value]
 
 

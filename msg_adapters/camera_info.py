@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from sensor_msgs.msg import CameraInfo
 
-from g2sr_core.types import skew_problem
+from g2sr_core.types import intrinsics_range_problem, skew_problem
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.time import make_header
 
@@ -24,7 +24,7 @@ def _field(msg, *names):
 
 def pinhole_problem(K: np.ndarray, width: int | None = None, height: int | None = None) -> str | None:
     """What makes K [3, 3] no pinhole camera matrix (finite, fx and fy > 0, zero below the diagonal,
-    K[2, 2] = 1, no skew beyond MAX_SKEW_RATIO fx) or, given the image size, none of that image (the principal point outside it: the
+    K[2, 2] = 1, no skew beyond MAX_SKEW_RATIO fx, nothing beyond MAX_INTRINSIC_PX) or, given the image size, none of that image (the principal point outside it: the
     intrinsics of another resolution, e.g. a binned driver's), or None. One check for what is read
     (CameraInfo) and what is written (g2sr-make-bag)."""
     K = np.asarray(K, dtype=np.float64)
@@ -41,6 +41,9 @@ def pinhole_problem(K: np.ndarray, width: int | None = None, height: int | None 
     skew = skew_problem(float(K[0, 0]), float(K[0, 1]))
     if skew is not None:
         return f"has {skew}"
+    beyond = intrinsics_range_problem(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    if beyond is not None:
+        return f"has {beyond}"
     if width is not None and height is not None and not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height):
         return (f"puts the principal point ({K[0, 2]:g}, {K[1, 2]:g}) outside the {width}x{height} image: "
                 "the intrinsics are for another image size")

@@ -44,6 +44,9 @@ def test_a_pinhole_camera_with_a_rigid_pose_passes():
         (Camera(K * torch.tensor([[-1.0], [1.0], [1.0]]), T, 128, 96), "focal lengths must be positive"),
         (Camera(K, T * float("nan"), 128, 96), "non-finite"),
         (Camera(K + torch.tensor([[0.0, 0.2, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]), T, 128, 96), "skew of 0.2 px"),
+        # finite in float64, infinite in the solver's float32
+        (Camera(K * torch.tensor([[1e298], [1.0], [1.0]], dtype=torch.float64), T, 128, 96), "beyond 1e\\+07 px"),
+        (Camera(K + torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -1e8], [0.0, 0.0, 0.0]]), T, 128, 96), "cy -1e\\+08"),
     ],
 )
 def test_cameras_that_would_reconstruct_garbage_are_named(cam, match):

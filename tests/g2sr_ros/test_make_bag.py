@@ -170,6 +170,9 @@ def test_tum_layout(tum_folder, tmp_path, capsys):
     np.testing.assert_allclose(Ki, [[100, 0, 15], [0, 101, 11], [0, 0, 1]])
     with pytest.raises(SystemExit):
         main([str(tum_folder), str(tmp_path / "b3"), "--intrinsics", "1,2,3"])
+    with pytest.raises(SystemExit):  # finite, positive, and no camera's
+        main([str(tum_folder), str(tmp_path / "b3"), "--intrinsics", "1e300,1e300,15,11"])
+    assert "beyond 1e+07 px" in capsys.readouterr().err and not (tmp_path / "b3").exists()
 
 
 def stand_in_frames(n=3):

@@ -40,6 +40,8 @@ def test_distortion_is_accepted_and_ros1_spelling_works():
         (np.r_[K.reshape(-1)[:2], -3.0, K.reshape(-1)[3:]], (640, 480), "principal point"),
         # a skewed camera: every projection here models none (0.3 px per 100 px off-centre at this skew)
         (np.r_[K.reshape(-1)[0], 1.5, K.reshape(-1)[2:]], (640, 480), "skew of 1.5 px"),
+        # finite, and beyond any camera: float32 (the solver's) overflows at 3.4e38
+        (np.r_[1e300, K.reshape(-1)[1:]], (640, 480), "beyond 1e\\+07 px"),
     ],
 )
 def test_bad_camera_info(k, size, match):
