@@ -655,11 +655,6 @@ class G2srNode(Node):
             # for a window slowed by it (up to ~25 s), only for a window of compiled kernels to finish
             self._worker.join(timeout=1.0 if self._compiling else 30.0)
 
-    def threads_still_running(self) -> bool:
-        """The compile thread, or a worker that outlived its join (compiling, or in a window slowed by a
-        compile), still runs after destroy_node: a compile cannot be interrupted (see main)."""
-        return any(t is not None and t.is_alive() for t in (self._compile_thread, self._worker))
-
     def destroy_node(self) -> None:
         self._stop_worker()
         with self._map_lock:
@@ -696,13 +691,18 @@ def main(args: list[str] | None = None) -> int:
         pool = getattr(executor, "_executor", None)  # its ThreadPoolExecutor: rclpy has no public drain
         if pool is not None:
             pool.shutdown(wait=True)
-        executor.shutdown()
-        if node is not None:
+        if node is None:
+            executor.shutdown()
+        else:
+            # No Executor.shutdown() after a spin: it destroys the executor's SIGINT guard condition, which
+            # rclpy's signal thread may still be triggering right after a SIGINT (a segfault in ~3 % of
+            # stops, in shutdown() or moments later). The process leaves by os._exit below, so nothing is lost.
             node.destroy_node()
         rclpy.try_shutdown()
-    if node is not None and node.threads_still_running():
-        # stopped while compiling (SIGINT in the first seconds): the interpreter's exit under a running
-        # compile aborts (SIGABRT); ROS is shut down and nothing unsaved remains, so leave at once
+    if node is not None:
+        # stopped (SIGINT, or the context shut down): ROS is shut down and nothing unsaved remains. Leave
+        # without the interpreter's teardown, which would destroy that guard condition after all, and
+        # which aborts (SIGABRT) under a compile still running (a SIGINT in the first seconds)
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)
