@@ -41,7 +41,7 @@ setup(
     },
     entry_points={
         "console_scripts": [
-            "g2sr-node = g2sr_ros.node:main",
+            "g2sr-node = g2sr_ros.node:cli",
             "g2sr-replay = g2sr_ros.replay:main",
             "g2sr-make-bag = g2sr_ros.make_bag:main",
             "g2sr-play = g2sr_ros.play:main",

@@ -663,8 +663,9 @@ class G2srNode(Node):
         super().destroy_node()
 
 
-def main(args: list[str] | None = None) -> int:
-    """``g2sr-node`` / ``python -m g2sr_ros.node``: 0 on a clean stop (SIGINT), 2 on a bad configuration."""
+def run_node(args: list[str] | None = None) -> tuple[int, MultiThreadedExecutor]:
+    """Run the node until it is stopped -> (0 on a clean stop (SIGINT), 2 on a bad configuration; the
+    executor, which the caller keeps until its process leaves: see ``cli``)."""
     use_persistent_compile_cache()
     rclpy.init(args=args)
     node: G2srNode | None = None
@@ -674,7 +675,7 @@ def main(args: list[str] | None = None) -> int:
             node = G2srNode()
         except (ValueError, OSError) as err:  # bad parameters, missing or unreadable detector weights
             print(f"g2sr: invalid configuration: {err}", file=sys.stderr)
-            return 2
+            return 2, executor
         node.get_logger().info(f"g2sr ready: {node.describe()}")  # after construction: SIGINT from here is clean
         executor.add_node(node)
         executor.spin()
@@ -696,18 +697,27 @@ def main(args: list[str] | None = None) -> int:
         else:
             # No Executor.shutdown() after a spin: it destroys the executor's SIGINT guard condition, which
             # rclpy's signal thread may still be triggering right after a SIGINT (a segfault in ~3 % of
-            # stops, in shutdown() or moments later). The process leaves by os._exit below, so nothing is lost.
+            # stops, in shutdown() or moments later). ``cli`` leaves by os._exit with the executor alive.
             node.destroy_node()
         rclpy.try_shutdown()
-    if node is not None:
-        # stopped (SIGINT, or the context shut down): ROS is shut down and nothing unsaved remains. Leave
-        # without the interpreter's teardown, which would destroy that guard condition after all, and
-        # which aborts (SIGABRT) under a compile still running (a SIGINT in the first seconds)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
-    return 0
+    return 0, executor
+
+
+def main(args: list[str] | None = None) -> int:
+    """``run_node`` in-process (tests, embedding): its status; the executor is released on return."""
+    return run_node(args)[0]
+
+
+def cli() -> None:
+    """``g2sr-node`` / ``python -m g2sr_ros.node``: exit status 0 on a clean stop (SIGINT), 2 on a bad
+    configuration. ROS is shut down and nothing unsaved remains when ``run_node`` returns, so the process
+    leaves without the interpreter's teardown: that would destroy the executor's SIGINT guard condition
+    after all, and it aborts (SIGABRT) under a compile still running (a SIGINT in the first seconds)."""
+    status, executor = run_node()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)  # ``executor`` is still referenced here
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()
