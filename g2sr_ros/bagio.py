@@ -42,14 +42,24 @@ def msgtype_of(msg) -> str:
     return f"{parts[0]}/{parts[1]}/{cls.__name__}"
 
 
+def starts_as_mcap(path: Path) -> bool:
+    """The file at path begins with the MCAP magic (False where it cannot be read)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError:
+        return False
+
+
+def dir_mcap_files(path: Path) -> list[Path]:
+    """The ``.mcap`` files of a rosbag2 directory, in name order (its split files' order)."""
+    return sorted(p for p in path.iterdir() if p.is_file() and p.suffix == ".mcap")
+
+
 def _looks_like_mcap(path: Path) -> bool:
     """A lone MCAP file, or a directory holding one."""
-    files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
-    try:
-        with open(files[0], "rb") as fh:
-            return fh.read(len(MCAP_MAGIC)) == MCAP_MAGIC
-    except (OSError, IndexError):
-        return False
+    files = dir_mcap_files(path) if path.is_dir() else [path]
+    return bool(files) and starts_as_mcap(files[0])
 
 
 class BagReader:

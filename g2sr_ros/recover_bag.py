@@ -33,7 +33,7 @@ from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from rosbags.rosbag2.metadata import parse_qos
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from g2sr_ros.bagio import MCAP_MAGIC, BagWriter
+from g2sr_ros.bagio import BagWriter, dir_mcap_files, starts_as_mcap
 
 log = logging.getLogger("g2sr-recover-bag")
 
@@ -61,15 +61,14 @@ class RecoveryReport:
 def mcap_files(src: Path) -> list[Path]:
     """The MCAP files of a lone file or a rosbag2 directory (name order); ValueError when there are none."""
     if src.is_dir():
-        files = sorted(p for p in src.iterdir() if p.is_file() and p.suffix == ".mcap")
+        files = dir_mcap_files(src)
         if not files:
             raise ValueError(f"{src} holds no .mcap file (an sqlite3 bag cannot be recovered by this tool)")
         return files
     if not src.is_file():
         raise FileNotFoundError(f"{src} does not exist")
-    with open(src, "rb") as fh:
-        if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise ValueError(f"{src} is not an MCAP file (no MCAP magic at its start)")
+    if not starts_as_mcap(src):
+        raise ValueError(f"{src} is not an MCAP file (no MCAP magic at its start)")
     return [src]
 
 
@@ -80,6 +79,7 @@ class _Copier:
         self.writer, self.report = writer, report
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
+        self.qos: dict[int, list] = {}  # channel id -> its parsed offered_qos_profiles (a YAML parse: once)
         self.registered: set[str] = set()
 
     def _skip(self, why: str) -> None:
@@ -110,7 +110,9 @@ class _Copier:
         except Exception:  # noqa: BLE001 - damaged bytes: without CRCs (rosbags writes none) only decoding shows it
             return self._skip(f"their {msgtype} CDR does not deserialise")
         try:
-            qos = parse_qos(channel.metadata.get("offered_qos_profiles", ""))
+            qos = self.qos.get(msg.channel_id)
+            if qos is None:
+                qos = self.qos[msg.channel_id] = parse_qos(channel.metadata.get("offered_qos_profiles", ""))
             self.writer.write_raw(channel.topic, msgtype, msg.data, msg.log_time, offered_qos_profiles=qos)
         except Exception as err:  # noqa: BLE001 - one bad channel must not cost the others
             return self._skip(f"cannot record {channel.topic} ({err})")
