@@ -270,18 +270,20 @@ class SplatDetectorNet(nn.Module):
             tokens = torch.cat([tokens, new], dim=1)
             tokens = torch.cat([tokens[:, :t], self.steps[t](new, tokens)], dim=1)  # [M, t+1, dim]
         raw = self.head(tokens).reshape(B, Hb * Wb, T, PARAMS_PER_SPLAT) + self.token_prior  # [B, Hb*Wb, T, 10]
-        return (raw + self._colour_skip(images)).reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT)
+        skip = F.pad(_colour_logit(self._cell_colours(images)), (6, PARAMS_PER_SPLAT - 9))  # [B, Hb*Wb, T, 10]
+        return (raw + skip).reshape(B, Hb, Wb, T, PARAMS_PER_SPLAT)
 
-    def _colour_skip(self, images: Tensor) -> Tensor:
-        """images [B, 3, H, W] -> [B, Hb*Wb, T, 10]: the logit of each sub-cell's mean colour (area
-        interpolation = box mean) in the colour channels, zeros elsewhere."""
-        B, T, gx, gy = images.shape[0], self.splats_per_block, self.gx, self.gy
-        Hb, Wb = images.shape[-2] // self.block_size, images.shape[-1] // self.block_size
-        cells = F.interpolate(images, size=(Hb * gy, Wb * gx), mode="area").clamp(0.02, 0.98)
-        cells = cells.reshape(B, 3, Hb, gy, Wb, gx).permute(0, 2, 4, 3, 5, 1).reshape(B, Hb * Wb, T, 3)
-        logit = torch.log(cells) - torch.log1p(-cells)
-        zeros = logit.new_zeros(B, Hb * Wb, T, 6)
-        return torch.cat([zeros, logit, zeros[..., :1]], -1)
+    def _cell_colours(self, images: Tensor) -> Tensor:
+        """images [B, 3, H, W] -> [B, Hb*Wb, T, 3]: each sub-cell's mean colour (the colour skip's input).
+        Whole-pixel cells (s = 8, T = 4: 4x4) by a box pool, 2x faster than area interpolation, which
+        gives the same box means and handles fractional cells."""
+        B, T, gx, gy, s = images.shape[0], self.splats_per_block, self.gx, self.gy, self.block_size
+        Hb, Wb = images.shape[-2] // s, images.shape[-1] // s
+        if s % gx == 0 and s % gy == 0:
+            cells = F.avg_pool2d(images, (s // gy, s // gx))
+        else:
+            cells = F.interpolate(images, size=(Hb * gy, Wb * gx), mode="area")
+        return cells.reshape(B, 3, Hb, gy, Wb, gx).permute(0, 2, 4, 3, 5, 1).reshape(B, Hb * Wb, T, 3)
 
     def infer_blocks(self, image: Tensor, keep: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Inference on one image [1, 3, H, W] -> raw splat parameters [m, T, 10] of the blocks that keep
@@ -303,8 +305,16 @@ class SplatDetectorNet(nn.Module):
             idx = keep.to(feat.device).reshape(-1).nonzero()[:, 0]
             feat = feat.index_select(0, idx)
         raw = self.kernels.run(_decode_tokens, feat.shape[0], self, feat) + self.token_prior  # [m, T, 10]
-        skip = self._colour_skip(image)[0]  # [M, T, 10]
-        return raw + (skip if keep is None else skip.index_select(0, idx)), idx
+        cells = self._cell_colours(image)[0]  # [M, T, 3]
+        # the colour skip of the kept blocks only, into the colour channels (the others' skip is zero)
+        raw[..., 6:9] += _colour_logit(cells if keep is None else cells.index_select(0, idx))
+        return raw, idx
+
+
+def _colour_logit(cells: Tensor) -> Tensor:
+    """The colour skip: the logit of mean colours [..., 3], clamped to [0.02, 0.98] first."""
+    cells = cells.clamp(0.02, 0.98)
+    return torch.log(cells) - torch.log1p(-cells)
 
 
 def _encode_images(net: SplatDetectorNet, images: Tensor) -> Tensor:

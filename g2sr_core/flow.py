@@ -353,20 +353,22 @@ def flow_forward_backward(estimator: FlowEstimator, image0: Tensor, image1: Tens
     return flows_forward_backward(estimator, [(image0, image1)])[0]
 
 
-def flows_forward_backward(estimator: FlowEstimator, pairs: Sequence[tuple[Tensor, Tensor]]) -> list[tuple[Tensor, Tensor]]:
-    """flow_forward_backward of each (image0, image1) pair -> [(fwd, bwd), ...] in the pairs' order.
+def flows_forward_backward(estimator: FlowEstimator, pairs: Sequence[tuple[Tensor, Tensor]],
+                           device: torch.device | str | None = None) -> list[tuple[Tensor, Tensor]]:
+    """flow_forward_backward of each (image0, image1) pair -> [(fwd, bwd), ...] in the pairs' order, on
+    ``device`` (None: the images').
 
     For DIS (bare or photometrically checked) each image's grey version is made once on the CPU,
     where DIS runs whatever the images' device (an image shared by two pairs, e.g. the middle view of
     3-view pairs, too), and all directions of all pairs queue on a small thread pool, so no core idles
-    while the last direction of a pair finishes; the flows return to the images' device. Other
-    estimators are called twice per pair.
+    while the last direction of a pair finishes; the flows then move to ``device`` (``"cpu"``: they stay
+    where DIS made them). Other estimators are called twice per pair.
     """
     for image0, image1 in pairs:
         check_pair(image0, image1, "flow_forward_backward")
     parts = _fast_parts(estimator)
     if parts is None:
-        return [(estimator(a, b), estimator(b, a)) for a, b in pairs]
+        return [(estimator(a, b).to(device or a.device), estimator(b, a).to(device or a.device)) for a, b in pairs]
     dis, check = parts
     greys: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id(image) -> (float grey, uint8 grey)
     for im in (im for pair in pairs for im in pair):
@@ -379,7 +381,7 @@ def flows_forward_backward(estimator: FlowEstimator, pairs: Sequence[tuple[Tenso
         flow = dis.calc_grey(ua, ub)
         if check is not None:
             flow = check.check_np(ga, gb, flow)
-        return torch.from_numpy(flow).to(a.device)
+        return torch.from_numpy(flow).to(device or a.device)
 
     directions = [d for a, b in pairs for d in ((a, b), (b, a))]
     if PARALLEL_FORWARD_BACKWARD:

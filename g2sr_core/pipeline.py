@@ -13,7 +13,7 @@ from torch import Tensor
 
 from g2sr_core.detect import DetectorConfig, build_detector
 from g2sr_core.flow import FlowConfig, build_flow, flows_forward_backward
-from g2sr_core.image import fit_to_multiple, to_rgb_float
+from g2sr_core.image import fit_to_multiple, image_std, to_rgb_float
 from g2sr_core.render import render_surfels
 from g2sr_core.track import BORDER_MARGIN_PX, track_splats, trackable_blocks
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
@@ -276,7 +276,7 @@ class Reconstructor:
             problems = [(0, list(range(1, len(imgs))))] if joint else [(0, [1]), (1, [2])]
             parts: list[Surfels | None] = [None] * len(problems)
             new_parts, todo, n_det, n_trk = [], [], 0, 0
-            uniform = [float(im.std()) < UNIFORM_VIEW_STD for im in imgs]
+            uniform = [image_std(im) < UNIFORM_VIEW_STD for im in imgs]
             for p, (ref_i, others) in enumerate(problems):
                 key = None if keys is None else (keys[ref_i], tuple(keys[k] for k in others))
                 if any(uniform[k] for k in (ref_i, *others)):
@@ -290,11 +290,13 @@ class Reconstructor:
                     todo.append((p, key, ref_i, others))
             with timer("flow"):  # every view pair of every problem at once: the flow pool stays busy
                 pairs = [(ref_i, k) for _, _, ref_i, others in todo for k in others]
-                flows = dict(zip(pairs, flows_forward_backward(self.flow, [(imgs[r], imgs[k]) for r, k in pairs])))
+                # on the host, where DIS makes them and trackable_blocks reads them; then to the device once
+                host_flows = dict(zip(pairs, flows_forward_backward(self.flow, [(imgs[r], imgs[k]) for r, k in pairs], "cpu")))
+                flows = {p: (f.to(self.device), b.to(self.device)) for p, (f, b) in host_flows.items()}
             with timer("detect"):
                 # only in the blocks where some splat can track into some other view (the rest would be
                 # decoded to be dropped: ~24 % of the blocks of a 7-Scenes pair)
-                blocks = [torch.stack([trackable_blocks(flows[(ref_i, k)][0], self.config.block_size, self.config.border_margin_px)
+                blocks = [torch.stack([trackable_blocks(host_flows[(ref_i, k)][0], self.config.block_size, self.config.border_margin_px)
                                        for k in others]).any(0) for _, _, ref_i, others in todo]
                 refs = self._detect([imgs[ref_i] for _, _, ref_i, _ in todo], blocks)
             for (p, key, ref_i, others), ref in zip(todo, refs):

@@ -246,6 +246,29 @@ def test_fast_inference_path_equals_module_path(s, T, shipped):
     det.means.add_(0.0)
 
 
+@pytest.mark.parametrize("s,T", [(8, 4), (4, 2), (6, 4), (16, 3)])
+def test_cell_colours_are_each_sub_cells_mean_colour(s, T):
+    """The colour skip's input: splat t of a block gets the mean colour of its sub-cell (row t // gx, column
+    t % gx of the block's gy x gx grid); whole-pixel cells by a box pool, fractional ones (16 px / 3) by
+    area interpolation."""
+    torch.manual_seed(3)
+    net = SplatDetectorNet(s, T)
+    img = torch.rand(2, 3, 5 * s, 7 * s)
+    cells = net._cell_colours(img)  # [B, Hb*Wb, T, 3]
+    assert cells.shape == (2, 5 * 7, T, 3)
+    gx, gy = net.gx, net.gy
+    for b, row, col, t in [(0, 0, 0, 0), (1, 4, 6, T - 1), (1, 2, 3, T // 2)]:
+        got = cells[b, row * 7 + col, t]
+        if s % gx == 0 and s % gy == 0:
+            h, w = s // gy, s // gx
+            y0, x0 = row * s + (t // gx) * h, col * s + (t % gx) * w
+            want = img[b, :, y0:y0 + h, x0:x0 + w].mean((1, 2))
+        else:
+            area = torch.nn.functional.interpolate(img, size=(5 * gy, 7 * gx), mode="area")
+            want = area[b, :, row * gy + t // gx, col * gx + t % gx]
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+
+
 def test_compiled_encoder_and_decoder_match_eager(compiling):
     CK = compiling
     net = load_detector_net(default_weights_path(8, 4))

@@ -196,6 +196,24 @@ def test_registry_is_pluggable(monkeypatch):
     assert calls == ["constant", "constant"] and fwd.shape == (8, 9, 2)
 
 
+def test_flows_go_to_the_device_asked_for(monkeypatch):
+    """device=None: the images' device; otherwise the given one (the pipeline keeps DIS's flows on the host
+    for trackable_blocks and moves them once), for DIS and for any other estimator."""
+    from g2sr_core.flow import flows_forward_backward
+
+    a, b = _shifted_pair(2.0, 1.0, seed=4)
+    dis = build_flow(FlowConfig())
+    (fwd, bwd), = flows_forward_backward(dis, [(a, b)])
+    assert fwd.device.type == bwd.device.type == "cpu"
+    (mf, mb), = flows_forward_backward(dis, [(a, b)], device="meta")
+    assert mf.device.type == mb.device.type == "meta" and mf.shape == fwd.shape
+
+    monkeypatch.setitem(flow_mod.FLOW_ESTIMATORS, "ones", lambda config: lambda i0, i1: torch.ones(i0.shape[1], i0.shape[2], 2))
+    other = build_flow(FlowConfig(method="ones", photometric_max=None))
+    (of, ob), = flows_forward_backward(other, [(a, b)], device="meta")
+    assert of.device.type == ob.device.type == "meta"
+
+
 def test_several_pairs_at_once_match_one_pair_at_a_time(monkeypatch):
     """flows_forward_backward (3-view: a middle image shared by two pairs) = flow_forward_backward per pair."""
     from g2sr_core.flow import flows_forward_backward

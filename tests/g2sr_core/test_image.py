@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from g2sr_core.geometry import look_at, project_points
-from g2sr_core.image import fit_to_multiple, resize_and_crop, to_rgb_float
+from g2sr_core.image import fit_to_multiple, image_std, resize_and_crop, to_rgb_float
 from g2sr_core.types import Camera
 
 
@@ -192,3 +192,11 @@ def test_to_rgb_float_leaves_its_input_alone(kind):
         np.testing.assert_array_equal(image, before)
     else:
         assert torch.equal(image, before)
+
+
+@pytest.mark.parametrize("image", [torch.rand(3, 48, 64), torch.full((3, 8, 8), 0.25), torch.rand(3, 7, 5) * 1e-3,
+                                   torch.rand(1, 4, 4), torch.rand(3, 6, 4, dtype=torch.float64)])
+def test_image_std_is_the_std_over_every_channel_and_pixel(image):
+    """The pipeline's uniform-view test: Tensor.std (unbiased) over the whole image, OpenCV's on the CPU."""
+    assert image_std(image) == pytest.approx(float(image.std()), rel=1e-6, abs=1e-9)
+    assert image_std(image[:, ::2]) == pytest.approx(float(image[:, ::2].std()), rel=1e-6, abs=1e-9)  # not contiguous
