@@ -1,6 +1,7 @@
 """Detect–track–triangulate: 2 or 3 posed RGB images -> metric surfels (DESIGN.md, "The method")."""
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
@@ -71,12 +72,15 @@ class ReconstructorConfig:
                              f"pixel at most), got {self.block_size}, {self.splats_per_block}")
         if self.three_view_mode not in THREE_VIEW_MODES:
             raise ValueError(f"three_view_mode must be one of {THREE_VIEW_MODES}, got {self.three_view_mode!r}")
-        if self.fb_threshold_px <= 0:
-            raise ValueError(f"fb_threshold_px must be > 0, got {self.fb_threshold_px}")
+        # written as "not in range" so that NaN fails too (it would fail every track, silently)
+        if not 0 < self.fb_threshold_px < math.inf:
+            raise ValueError(f"fb_threshold_px must be > 0 and finite, got {self.fb_threshold_px}")
         if self.flow_finest_scale is not None and self.flow_finest_scale < 0:
             raise ValueError(f"flow_finest_scale must be None or >= 0, got {self.flow_finest_scale}")
-        if self.border_margin_px < 0:
-            raise ValueError(f"border_margin_px must be >= 0, got {self.border_margin_px}")
+        if not 0 <= self.border_margin_px < math.inf:
+            raise ValueError(f"border_margin_px must be >= 0 and finite, got {self.border_margin_px}")
+        if not 0 <= self.min_splat_opacity < 1:
+            raise ValueError(f"min_splat_opacity must be in [0, 1), got {self.min_splat_opacity}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device {self.device!r} requested but CUDA is not available")
         self.triangulation.validate()
@@ -234,6 +238,9 @@ class Reconstructor:
                                  "the float32 maths cannot resolve millimetres there; use a local map frame near the robot")
             t = to_rgb_float(img, device=self.device)  # [3, H, W]
             t, c = fit_to_multiple(t, cam.to(self.device), self.config.block_size)
+            if 2 * self.config.border_margin_px > min(c.width, c.height) - 1:
+                raise ValueError(f"border_margin_px {self.config.border_margin_px:g} leaves no pixel of a {c.width}x{c.height} "
+                                 f"image to track (at most {(min(c.width, c.height) - 1) / 2:g} px for this size)")
             if out_imgs and t.shape != out_imgs[0].shape:
                 raise ValueError(f"view {i} is {w}x{h} but view 0 is {int(images[0].shape[1])}x{int(images[0].shape[0])}: "
                                  "the views of a window must have one size")

@@ -117,9 +117,15 @@ def test_bad_windows_raise_clear_errors(frames, reconstructor):
         reconstructor.reconstruct([f0.rgb, f1.rgb], [cams[0], Camera(cams[1].K.T.contiguous(), cams[1].T_world_cam, W, H)])
     with pytest.raises(ValueError, match="view 0: T_world_cam is not a rigid transform"):
         reconstructor.reconstruct([f0.rgb, f1.rgb], [Camera(cams[0].K, cams[0].T_world_cam.T.contiguous(), W, H), cams[1]])
-    with pytest.raises(ValueError, match="DIS flow cannot work on 8x8 images"):  # cropped to the 8-px block
-        reconstructor.reconstruct([f0.rgb[:15, :15], f1.rgb[:15, :15]],
-                                  [Camera(c.K, c.T_world_cam, 15, 15) for c in cams])
+    tiny = [Camera(c.K, c.T_world_cam, 15, 15) for c in cams]
+    # cropped to the 8-px block: no pixel is 8 px (the default margin) from both borders
+    with pytest.raises(ValueError, match="border_margin_px 8 leaves no pixel of a 8x8 image to track"):
+        reconstructor.reconstruct([f0.rgb[:15, :15], f1.rgb[:15, :15]], tiny)
+    with pytest.raises(ValueError, match="DIS flow cannot work on 8x8 images"):  # where the margin allows it
+        Reconstructor(ReconstructorConfig(detector="grid", border_margin_px=0.0)).reconstruct([f0.rgb[:15, :15], f1.rgb[:15, :15]], tiny)
+    huge = Reconstructor(ReconstructorConfig(detector="grid", border_margin_px=1e300))  # finite: valid as a setting
+    with pytest.raises(ValueError, match=f"border_margin_px 1e\\+300 leaves no pixel of a {W}x{H} image to track \\(at most"):
+        huge.reconstruct([f0.rgb, f1.rgb], cams)
 
 
 def test_a_uniform_view_gives_no_surfels(frames, reconstructor):
@@ -202,6 +208,12 @@ def test_a_window_where_nothing_tracks_gives_no_surfels_and_no_error(frames, rec
         ({"three_view_mode": "all"}, "three_view_mode must be"),
         ({"fb_threshold_px": 0.0}, "fb_threshold_px"),
         ({"border_margin_px": -1.0}, "border_margin_px"),
+        ({"border_margin_px": math.nan}, "border_margin_px must be >= 0 and finite"),
+        ({"border_margin_px": math.inf}, "border_margin_px must be >= 0 and finite"),
+        ({"fb_threshold_px": math.nan}, "fb_threshold_px must be > 0 and finite"),
+        ({"min_splat_opacity": -0.1}, "min_splat_opacity must be in"),
+        ({"min_splat_opacity": 1.0}, "min_splat_opacity must be in"),
+        ({"min_splat_opacity": math.nan}, "min_splat_opacity must be in"),
         ({"block_size": 1}, "block_size"),
         ({"block_size": 100000}, "block_size must be 2..64"),
         ({"block_size": 8, "splats_per_block": 65}, "splats_per_block 1..block_size"),
