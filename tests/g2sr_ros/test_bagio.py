@@ -291,10 +291,10 @@ def test_play_publishes_to_a_subscriber(tmp_path, monkeypatch, capsys):
         while (len(images) < 4 or len(poses) < 4) and time.monotonic() < deadline:
             time.sleep(0.05)
     finally:
-        ex.shutdown()
+        ex.shutdown()  # stops the spin; the node is destroyed only after the spinning thread has left it
+        spinner.join(timeout=5)
         node.destroy_node()
         rclpy.shutdown(context=ctx)
-        spinner.join(timeout=5)
     assert rc == 0
     assert len(images) == 4 and len(poses) == 4
     assert np.array_equal(decode_color(images[2]), RGB)
@@ -343,6 +343,7 @@ def test_play_waits_for_a_subscriber_before_the_first_message(tmp_path, caplog):
         assert "no subscriber after 0.3 s on /camera/color/camera_info" in caplog.text
     finally:
         executor.shutdown()
+        spinner.join(timeout=5)  # as above: the spinning thread leaves the listener before it is destroyed
         player.destroy_node()
         listener.destroy_node()
         rclpy.shutdown(context=ctx)
