@@ -299,7 +299,7 @@ class Reconstructor:
                 pairs = [(ref_i, k) for _, _, ref_i, others in todo for k in others]
                 # on the host, where DIS makes them and trackable_blocks reads them; then to the device once
                 host_flows = dict(zip(pairs, flows_forward_backward(self.flow, [(imgs[r], imgs[k]) for r, k in pairs], "cpu")))
-                flows = {p: (f.to(self.device), b.to(self.device)) for p, (f, b) in host_flows.items()}
+                flows = {pair: (f.to(self.device), b.to(self.device)) for pair, (f, b) in host_flows.items()}
             with timer("detect"):
                 # only in the blocks where some splat can track into some other view (the rest would be
                 # decoded to be dropped: ~24 % of the blocks of a 7-Scenes pair)
