@@ -16,7 +16,8 @@ g2sr:
     T_pose_camera: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     input_qos: sensor_data        # [restart] sensor_data (best effort) | reliable | system_default
     input_qos_depth: 10           # [restart] subscription history depth (1..10000); raise it on a loaded machine: a full queue
-                                  #   overwrites frames the node has not taken yet, and DDS reports no loss
+                                  #   overwrites frames the node has not taken yet; DDS reports no loss, the node counts
+                                  #   them from the sequence-number gaps (drop_image_lost etc. in /diagnostics)
     world_frame: map              # [restart] frame of ~/splats, ~/map_splats, ~/mesh (REP 105); poses must be in it (others dropped, counted)
 
     # ---------------------------------------------------------------- synchronisation and poses

@@ -43,6 +43,7 @@ from g2sr_ros.map_store import MapStore
 from g2sr_ros.node_config import PARAMETER_NAMES, READ_ONLY, RECONSTRUCTOR_FIELDS, TSDF_FIELDS, NodeConfig, unknown_parameters
 from g2sr_ros.pose_buffer import PoseBuffer
 from g2sr_ros.sync import ApproxTimeSync, Pair
+from g2sr_ros.transport_loss import PublicationGaps
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import decode_color, depth_to_image_msg
@@ -151,9 +152,9 @@ class G2srNode(Node):
         qos_in = _qos_in(cfg)
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
         pose_type = Odometry if cfg.pose_type == "odometry" else PoseStamped
-        self._sub_image = self.create_subscription(image_type, "image", self._on_image, qos_in)
-        self._sub_info = self.create_subscription(CameraInfo, "camera_info", self._on_info, qos_in)
-        self._sub_pose = self.create_subscription(pose_type, "pose", self._on_pose, qos_in)
+        self._sub_image = self._subscribe(image_type, "image", self._on_image, qos_in)
+        self._sub_info = self._subscribe(CameraInfo, "camera_info", self._on_info, qos_in)
+        self._sub_pose = self._subscribe(pose_type, "pose", self._on_pose, qos_in)
         self.pub_splats = self.create_publisher(PointCloud2, "~/splats", _QOS_OUT)
         self.pub_map = self.create_publisher(PointCloud2, "~/map_splats", _QOS_LATCHED)
         self.pub_depth = self.create_publisher(Image, "~/depth", _QOS_OUT)
@@ -254,6 +255,23 @@ class G2srNode(Node):
         self.get_logger().info(f"parameters updated: {', '.join(sorted(changed))}")
 
     # ------------------------------------------------------------------ input callbacks
+    def _subscribe(self, msg_type, topic: str, handle, qos: QoSProfile):
+        """A subscription whose messages go to handle(msg), the ones lost before they arrived counted as
+        ``{topic}_lost`` (``PublicationGaps``: a KEEP_LAST history overwritten, a best-effort sample lost)."""
+        gaps, sub = PublicationGaps(), None
+
+        def received(msg, info) -> None:  # two parameters: rclpy passes the message info
+            lost = gaps.observe(info.get("publication_sequence_number"), sub.get_publisher_count())
+            if lost:
+                with self._lock:
+                    self.drops[f"{topic}_lost"] += lost
+                self.get_logger().warning(f"{lost} {topic} message(s) lost before they reached the node (input_qos_depth "
+                                          f"{self.config.input_qos_depth}: a loaded machine?)", throttle_duration_sec=5.0)
+            handle(msg)
+
+        sub = self.create_subscription(msg_type, topic, received, qos)
+        return sub
+
     def _on_image(self, msg) -> None:
         now = time.monotonic()
         with self._lock:

@@ -133,6 +133,16 @@ class Rig:
         while self._spinning.is_set():  # not executor.spin(): only executor.shutdown() ends that (see close)
             self.executor.spin_once(timeout_sec=0.1)
 
+    def pause_spinning(self):
+        """Stop taking messages (a starved executor): the node's reader histories fill up meanwhile."""
+        self._spinning.clear()
+        self._spin.join(timeout=5.0)
+
+    def resume_spinning(self):
+        self._spinning.set()
+        self._spin = threading.Thread(target=self._spin_loop, daemon=True)
+        self._spin.start()
+
     def _record(self, key, msg):
         with self._lock:
             self.got[key].append(msg)
@@ -498,6 +508,26 @@ def test_stalled_sync_warns_naming_topics_and_counts(rig_factory, frames):
     d = rig.diag(lambda d: int(d["images_received"]) == 3)
     assert rig.got["diag"][-1].status[0].level == DiagnosticStatus.WARN
     assert d["camera_infos_received"] == "0" and d["frames_synced"] == "0"
+
+
+def test_messages_a_full_reader_history_overwrote_are_counted(rig_factory, frames):
+    """KEEP_LAST: messages that arrive while the executor takes none overwrite each other without any DDS
+    event; the gap in their publication sequence numbers is counted and logged."""
+    rig = rig_factory({"input_qos_depth": 2, "mesh_enabled": False})
+    f = frames[0]
+    rig.pub_pose.publish(matrix_to_pose_stamped(f.T_world_cam @ rig.T_cam_pose, f.stamp_ns, "map"))
+    assert rig.wait(lambda: rig.node.counts["pose"] == 1, 10.0), rig.state()
+    rig.pause_spinning()
+    for k in range(1, 21):
+        rig.pub_pose.publish(matrix_to_pose_stamped(f.T_world_cam @ rig.T_cam_pose, f.stamp_ns + k * 1_000_000, "map"))
+    time.sleep(0.5)  # delivered into the node's depth-2 history, which keeps the last two
+    rig.resume_spinning()
+    n = rig.node
+    # every pose either arrived or is counted lost (18 when all 20 reached the history before it was read)
+    assert rig.wait(lambda: n.counts["pose"] + n.drops["pose_lost"] == 21, 10.0), rig.state()
+    assert n.drops["pose_lost"] >= 1 and n.drops["image_lost"] == 0, rig.state()
+    lost = str(n.drops["pose_lost"])
+    assert rig.diag(lambda d: d.get("drop_pose_lost") == lost)
 
 
 class SlowReconstructor:
