@@ -265,8 +265,9 @@ class G2srNode(Node):
             if lost:
                 with self._lock:
                     self.drops[f"{topic}_lost"] += lost
-                self.get_logger().warning(f"{lost} {topic} message(s) lost before they reached the node (input_qos_depth "
-                                          f"{self.config.input_qos_depth}: a loaded machine?)", throttle_duration_sec=5.0)
+                self.get_logger().warning(f"{lost} {topic} message(s) lost before they reached the node: its input history "
+                                          f"(input_qos_depth {self.config.input_qos_depth}) overflowed on a loaded machine, or "
+                                          "best-effort samples were lost on the network", throttle_duration_sec=5.0)
             handle(msg)
 
         sub = self.create_subscription(msg_type, topic, received, qos)

@@ -68,17 +68,23 @@ def play_bag(
     published: Optional[Counter] = None,
     wait_for_subscribers_s: float = 0.0,
     undecodable: Optional[Counter] = None,
+    wait_for_acked_s: float = 5.0,
 ) -> Counter:
     """Publish ``bag`` on ``node``; counts messages per output topic into ``published`` (returned; it
     stays valid when Ctrl-C interrupts) and garbled ones, skipped, per bag topic into ``undecodable``.
     Stops early when ``should_stop()`` is true.
     wait_for_subscribers_s: wait up to that long, before the start delay, until every topic has a
     subscriber (discovery across processes takes a moment; a reliable subscriber that has not matched
-    yet misses the first messages)."""
+    yet misses the first messages).
+    wait_for_acked_s: at the end, wait up to that long until every subscriber has acknowledged what was
+    published (reliable QoS; 0: not at all, as ``ros2 bag play --wait-for-all-acked``): a publisher destroyed
+    straight after its last message drops what is still in flight (one image of 16 in a loaded test run)."""
     from rclpy.serialization import deserialize_message
 
     if not rate > 0:
         raise ValueError(f"--rate must be positive, got {rate}")
+    if not wait_for_acked_s >= 0:
+        raise ValueError(f"--wait-for-all-acked must be >= 0 seconds, got {wait_for_acked_s}")
     remap = remap or {}
     profile = _qos(qos)
     published = Counter() if published is None else published
@@ -139,7 +145,23 @@ def play_bag(
                 published[remap.get(topic, topic)] += 1
             if not loop or t_first is None:
                 break
+        _wait_for_acked({remap.get(t, t): publishers[t][0] for t in wanted if published[remap.get(t, t)]}, wait_for_acked_s)
     return published
+
+
+def _wait_for_acked(publishers: dict, timeout_s: float) -> None:
+    """Wait up to timeout_s in all until every subscriber acknowledged each publisher's messages (reliable QoS;
+    best effort returns at once); a topic whose messages were not all acknowledged is named."""
+    from rclpy.duration import Duration
+
+    if timeout_s <= 0:
+        return
+    deadline = time.monotonic() + timeout_s
+    unacked = [topic for topic, pub in publishers.items()
+               if not pub.wait_for_all_acked(Duration(nanoseconds=int(max(deadline - time.monotonic(), 0.0) * 1e9)))]
+    if unacked:
+        log.warning("messages on %s not acknowledged by every subscriber within %.1f s: they may not all have arrived",
+                    ", ".join(sorted(unacked)), timeout_s)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -153,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--qos", choices=("reliable", "sensor"), default="reliable")
     p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
                    help="first wait up to SECONDS until every topic has a subscriber")
+    p.add_argument("--wait-for-all-acked", type=float, default=5.0, metavar="SECONDS",
+                   help="at the end, wait up to SECONDS until every subscriber acknowledged the messages (reliable QoS; 0: no wait)")
     return p
 
 
@@ -176,7 +200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         play_bag(node, a.bag, a.rate, a.loop, a.topics, remap, a.start_delay, a.qos,
                  should_stop=lambda: not context.ok(), published=published, wait_for_subscribers_s=a.wait_for_subscribers,
-                 undecodable=undecodable)
+                 undecodable=undecodable, wait_for_acked_s=a.wait_for_all_acked)
     except KeyboardInterrupt:
         interrupted = True
     except (FileNotFoundError, ValueError) as err:

@@ -304,6 +304,38 @@ def test_play_publishes_to_a_subscriber(tmp_path, monkeypatch, capsys):
     assert "/remapped/image: 4" in out and "/camera/pose: 4" in out and "camera_info" not in out
 
 
+def test_play_waits_until_its_messages_are_acknowledged_and_names_those_that_are_not(tmp_path, caplog, monkeypatch):
+    """g2sr-play leaves only once every subscriber has acknowledged what it published (reliable QoS), at most
+    wait_for_acked_s: a publisher destroyed straight after its last message dropped an image still in flight."""
+    import logging
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.publisher import Publisher
+
+    from g2sr_ros.play import play_bag
+
+    write_mcap_dir(tmp_path / "bag", sample_messages(2))
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=230 + os.getpid() % 20)
+    node = rclpy.create_node("play_ack_test", context=ctx)
+    waits = []
+    try:
+        play_bag(node, tmp_path / "bag", rate=50.0, topics=["/camera/pose"], wait_for_acked_s=2.0)  # the real wait
+        monkeypatch.setattr(Publisher, "wait_for_all_acked", lambda self, timeout: waits.append(timeout.nanoseconds) or False)
+        with caplog.at_level(logging.WARNING, logger="g2sr-play"):
+            play_bag(node, tmp_path / "bag", rate=50.0, topics=["/camera/pose"], wait_for_acked_s=2.0)
+        assert "messages on /camera/pose not acknowledged by every subscriber within 2.0 s" in caplog.text
+        assert len(waits) == 1 and 0 < waits[0] <= 2_000_000_000
+        play_bag(node, tmp_path / "bag", rate=50.0, topics=["/camera/pose"], wait_for_acked_s=0.0)
+        assert len(waits) == 1  # 0: no wait
+        with pytest.raises(ValueError, match="wait-for-all-acked"):
+            play_bag(node, tmp_path / "bag", wait_for_acked_s=float("nan"))
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
 def test_play_waits_for_a_subscriber_before_the_first_message(tmp_path, caplog):
     import logging
 
