@@ -78,7 +78,8 @@ def play_bag(
     yet misses the first messages).
     wait_for_acked_s: at the end, wait up to that long until every subscriber has acknowledged what was
     published (reliable QoS; 0: not at all, as ``ros2 bag play --wait-for-all-acked``): a publisher destroyed
-    straight after its last message drops what is still in flight (one image of 16 in a loaded test run)."""
+    straight after its last message drops what is still in flight (the likely cause of an image missing in a
+    loaded test run)."""
     from rclpy.serialization import deserialize_message
 
     if not rate > 0:
