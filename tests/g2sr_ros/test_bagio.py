@@ -317,7 +317,7 @@ def test_play_waits_until_its_messages_are_acknowledged_and_names_those_that_are
 
     write_mcap_dir(tmp_path / "bag", sample_messages(2))
     ctx = Context()
-    rclpy.init(context=ctx, domain_id=230 + os.getpid() % 20)
+    rclpy.init(context=ctx, domain_id=205 + os.getpid() % 25)  # Fast DDS takes domains 0..232 (its ports); beyond, the process exits
     node = rclpy.create_node("play_ack_test", context=ctx)
     waits = []
     try:
