@@ -22,7 +22,7 @@ _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 # A fully qualified ROS 2 topic name: '/'-separated tokens of letters, digits and underscores, none empty or
 # starting with a digit (ros2 bag play and rclpy refuse others)
 _TOPIC_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")
-MCAP_MAGIC = b"\x89MCAP"  # how an MCAP file starts (then the format's version and "\r\n")
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # how an MCAP file starts: the spec's 8-byte magic, major version 0
 
 
 def topic_name_problem(name: str) -> str | None:
