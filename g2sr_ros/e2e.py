@@ -23,6 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
+from g2sr_ros.ros_domain import domain_id_problem
+
 IMAGE_TOPIC = "/camera/color/image_raw"
 NODE_TOPIC_REMAPS = ["-r", f"image:={IMAGE_TOPIC}", "-r", "camera_info:=/camera/color/camera_info",
                      "-r", "pose:=/camera/pose"]
@@ -71,6 +73,9 @@ def run_e2e(bag: Path, rate: float = 1.0, params: Sequence[str] = (), domain_id:
     env = dict(os.environ)
     if domain_id is not None:
         env["ROS_DOMAIN_ID"] = str(domain_id)
+    problem = domain_id_problem(domain_id, env)
+    if problem is not None:
+        raise ValueError(problem)
     result = E2EResult(rate)
     ctx = Context()
     # not sys.argv: '-p key:=value' there would read as a remap rule. The domain goes to this context
@@ -192,6 +197,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         a.params = ["image_transport:=compressed", *a.params]  # the demo bag's colour is JPEG
     # reliable input: frames the node cannot keep up with are dropped in its queue, where they are counted
     a.params = ["input_qos:=reliable", *a.params]
+    problem = domain_id_problem(a.domain_id)
+    if problem is not None:
+        print(f"g2sr_ros.e2e: error: {problem}", file=sys.stderr)
+        return 2
     ok = True
     for rate in a.rate:
         r = run_e2e(a.bag, rate, a.params, a.domain_id, at_start=a.at_start)

@@ -42,6 +42,7 @@ from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.map_store import MapStore
 from g2sr_ros.node_config import PARAMETER_NAMES, READ_ONLY, RECONSTRUCTOR_FIELDS, TSDF_FIELDS, NodeConfig, unknown_parameters
 from g2sr_ros.pose_buffer import PoseBuffer
+from g2sr_ros.ros_domain import domain_id_problem
 from g2sr_ros.sync import ApproxTimeSync, Pair
 from g2sr_ros.transport_loss import PublicationGaps
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
@@ -682,9 +683,13 @@ class G2srNode(Node):
         super().destroy_node()
 
 
-def run_node(args: list[str] | None = None) -> tuple[int, MultiThreadedExecutor]:
+def run_node(args: list[str] | None = None) -> tuple[int, MultiThreadedExecutor | None]:
     """Run the node until it is stopped -> (0 on a clean stop (SIGINT), 2 on a bad configuration; the
-    executor, which the caller keeps until its process leaves: see ``cli``)."""
+    executor, which the caller keeps until its process leaves: see ``cli``; None when ROS never started)."""
+    problem = domain_id_problem()
+    if problem is not None:  # Fast DDS would exit the process from inside node creation, unexplained
+        print(f"g2sr: invalid configuration: {problem}", file=sys.stderr)
+        return 2, None
     use_persistent_compile_cache()
     rclpy.init(args=args)
     node: G2srNode | None = None

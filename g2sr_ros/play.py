@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional, Sequence
 
 from g2sr_ros.bagio import BagReader
+from g2sr_ros.ros_domain import domain_id_problem
 
 log = logging.getLogger("g2sr-play")
 
@@ -191,6 +192,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         remap = parse_remaps(a.remap)
     except ValueError as err:
         print(f"g2sr-play: error: {err}", file=sys.stderr)
+        return 2
+    problem = domain_id_problem()
+    if problem is not None:  # Fast DDS would exit the process from inside node creation, unexplained
+        print(f"g2sr-play: error: {problem}", file=sys.stderr)
         return 2
     context = Context()  # private context: embedding callers (tests, launch files) keep their own
     rclpy.init(args=[], context=context)  # not sys.argv: '--remap FROM:=TO' there would read as a ROS remap rule
