@@ -8,10 +8,15 @@ from __future__ import annotations
 import logging
 import re
 import shutil
+import struct
 import tempfile
+import zlib
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from mcap.opcode import Opcode
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -54,6 +59,38 @@ def starts_as_mcap(path: Path) -> bool:
 def dir_mcap_files(path: Path) -> list[Path]:
     """The ``.mcap`` files of a rosbag2 directory, in name order (its split files' order)."""
     return sorted(p for p in path.iterdir() if p.is_file() and p.suffix == ".mcap")
+
+
+# A Chunk record: opcode (1 byte), record length (8), message start and end times (8 each), uncompressed
+# size (8), then the CRC-32 of the uncompressed records (4; 0 = not computed) - the MCAP spec's layout
+_CHUNK_CRC_OFFSET = 1 + 8 + 8 + 8 + 8
+
+
+def seal_chunk_crcs(path: Path) -> int:
+    """Write the CRC-32 of every chunk of the MCAP file at ``path`` that has none -> chunks sealed.
+
+    rosbags writes 0 ("not computed") in every chunk's CRC field, so neither its reader nor
+    ``g2sr-recover-bag`` could tell a changed byte in a chunk: a damaged image or pose would replay as
+    garbage. The MCAP library parses the file; each chunk's header is checked against the record it
+    parsed before its CRC field is written in place."""
+    patches: list[tuple[int, bytes, int]] = []  # (record offset, its header fields as the file must hold them, CRC)
+    with open(path, "r+b") as fh:
+        start = len(MCAP_MAGIC)
+        for record in StreamReader(fh, emit_chunks=True, record_size_limit=path.stat().st_size).records:
+            end = fh.tell()  # the reader reads no further than the record it hands out
+            if isinstance(record, Chunk) and record.uncompressed_crc == 0:
+                stream, size = get_chunk_data_stream(record)
+                fields = struct.pack("<QQQI", record.message_start_time, record.message_end_time, record.uncompressed_size, 0)
+                patches.append((start, fields, zlib.crc32(stream.read(size))))
+            start = end
+        for at, fields, crc in patches:
+            fh.seek(at)
+            head = fh.read(_CHUNK_CRC_OFFSET + 4)
+            if head[:1] != bytes([Opcode.CHUNK]) or head[9:] != fields:
+                raise ValueError(f"{path}: the chunk parsed at byte {at} is not there; its CRC is left unset")
+            fh.seek(at + _CHUNK_CRC_OFFSET)
+            fh.write(struct.pack("<I", crc))
+    return len(patches)
 
 
 def _looks_like_mcap(path: Path) -> bool:
@@ -119,7 +156,10 @@ class BagReader:
             for conn, t_ns, data in self._reader.messages(connections=conns):
                 yield conn.topic, conn.msgtype, int(t_ns), bytes(data)
         except Exception as err:  # a damaged chunk: stop here instead of killing the consumer
-            self.read_error = f"{self.path}: storage read failed after some messages: {err}"
+            hint = ""
+            if _looks_like_mcap(self.path):
+                hint = f" (`g2sr-recover-bag {self.path} NEW_BAG` copies the readable messages into a new bag)"
+            self.read_error = f"{self.path}: storage read failed after some messages: {err}{hint}"
             log.warning(self.read_error)
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, int, object]]:
@@ -141,7 +181,8 @@ class BagWriter:
     moved to ``path`` by ``close()``: until then a bag already there (``overwrite``) is untouched, and a
     write that fails or is ``discard()``-ed (the ``with`` block raised) leaves it as it was, with no
     half-written bag in its place. ``compress`` zstd-compresses MCAP chunks (the MCAP library's own
-    default; ros2 bag, Foxglove and rosbags all read it).
+    default; ros2 bag, Foxglove and rosbags all read it). Before the move every chunk gets its CRC
+    (``seal_chunk_crcs``), so that a byte changed on disk later is an error, not a replayed message.
     """
 
     def __init__(self, path: str | Path, overwrite: bool = False, compress: bool = True, typestore=None):
@@ -212,8 +253,13 @@ class BagWriter:
         keep_staging = False
         try:
             writer.close()
-            self.check_target(self.path, self.overwrite)  # again: something may have appeared since
             new, old = self._staging / self.path.name, None
+            for mcap_file in dir_mcap_files(new):
+                try:
+                    seal_chunk_crcs(mcap_file)
+                except Exception as err:  # noqa: BLE001 - CRC 0 means "not computed": the bag is whole without them
+                    log.warning("%s: its chunks keep no CRC (%s)", self.path, err)
+            self.check_target(self.path, self.overwrite)  # again: something may have appeared since
             if self.path.exists() or self.path.is_symlink():
                 old = self._staging / "replaced"
                 self.path.rename(old)

@@ -6,9 +6,10 @@ A recording that was cut off (power loss, ``kill -9``, a full disk) has no summa
 so indexed readers (rosbags, and with it ``g2sr-replay`` and ``g2sr-play``) refuse it. This reads SRC
 front to back with the MCAP library's stream reader, as ``mcap recover`` does: every message of every
 intact chunk (and every message outside chunks) goes into OUT, a rosbag2 directory with MCAP storage,
-with its topic, type, log time, CDR bytes and the QoS its topic was recorded with. A chunk whose CRC or
-compression is damaged, or whose records stop making sense, is read up to the damage and counted; a
-message that does not deserialise is left out and counted; the scan stops at a record the file ends inside.
+with its topic, type, log time, CDR bytes and the QoS its topic was recorded with. A chunk whose
+compression is damaged, or whose records stop making sense, is read up to the damage and counted; one
+whose CRC fails while its records parse is copied whole and counted apart (a byte of a message changed);
+a message that does not deserialise is left out and counted; the scan stops at a record the file ends inside.
 
 SRC is a lone ``.mcap`` file or a rosbag2 directory (its ``.mcap`` files in name order; its
 ``metadata.yaml`` may be missing). SRC is only read; OUT is written beside its place and moved there
@@ -20,6 +21,7 @@ import argparse
 import logging
 import struct
 import sys
+import zlib
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -44,7 +46,8 @@ class RecoveryReport:
     messages: int = 0  # copied into the new bag
     per_topic: dict[str, int] = field(default_factory=dict)
     chunks: int = 0  # chunks read intact
-    chunks_damaged: int = 0  # chunks read up to a damage (a CRC mismatch or undecompressible: none of it)
+    chunks_damaged: int = 0  # chunks read up to a damage (undecompressible: none of it)
+    chunks_checksum_failed: int = 0  # chunks whose CRC fails though every record parses: all kept, one may be changed
     skipped: dict[str, int] = field(default_factory=dict)  # reason -> messages not copied
     stopped: list[str] = field(default_factory=list)  # per source file that did not end cleanly: why
 
@@ -53,6 +56,9 @@ class RecoveryReport:
         lines += [f"  {topic}: {n}" for topic, n in sorted(self.per_topic.items())]
         if self.chunks_damaged:
             lines.append(f"  {self.chunks_damaged} damaged chunks: their messages from the damage on are lost")
+        if self.chunks_checksum_failed:
+            lines.append(f"  {self.chunks_checksum_failed} chunks whose CRC fails though every record parses: their messages "
+                         "are copied, and a byte of one of them may have changed")
         lines += [f"  {n} messages not copied: {why}" for why, n in sorted(self.skipped.items())]
         lines += [f"  {why}" for why in self.stopped]
         return "\n".join(lines)
@@ -138,14 +144,30 @@ def _chunk_records(chunk: Chunk) -> tuple[list, str | None]:
 
     Strict where the MCAP library's own ``breakup_chunk`` is lenient: it skips unknown opcodes and
     reads past the chunk's end silently, so a damaged record header there would cost the rest of the
-    chunk unnoticed (rosbags writes no chunk CRC, and zstd stores noise-like data uncompressed)."""
+    chunk unnoticed (zstd stores noise-like data uncompressed, so its bytes are there verbatim). A chunk
+    whose CRC fails while every record parses keeps them all (``CHECKSUM_ONLY``): the changed byte lies
+    in some message's data, which nothing here can point to, and dropping the chunk would lose the rest."""
     try:
-        stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+        stream, n = get_chunk_data_stream(chunk)
         data = stream.read(n)
-    except Exception as err:  # noqa: BLE001 - a CRC mismatch, a zstd/lz4 error
+    except Exception as err:  # noqa: BLE001 - a zstd/lz4 error
         return [], f"cannot decompress it ({err})"
     if n != chunk.uncompressed_size:
         return [], f"it decompresses to {n} bytes, its header says {chunk.uncompressed_size}"
+    records, damage = _parse_chunk(chunk, data)
+    if damage is None and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        # every record still parses: a changed byte inside a message's data, which no record shows
+        return records, CHECKSUM_ONLY
+    return records, damage
+
+
+# _chunk_records' damage when only the chunk's CRC fails: its records are all kept, one may hold a changed byte
+CHECKSUM_ONLY = "its CRC does not match its bytes, though every record parses"
+
+
+def _parse_chunk(chunk: Chunk, data: bytes) -> tuple[list, str | None]:
+    """The records of a chunk's uncompressed bytes up to the first damage -> (records, the damage or None)."""
+    n = len(data)
     records, pos = [], 0
     while pos < n:
         if n - pos < 9:
@@ -183,6 +205,11 @@ def _copy_file(path: Path, copier: _Copier, report: RecoveryReport) -> None:
                 inner, damage = _chunk_records(rec)
                 if damage is None:
                     report.chunks += 1
+                elif damage == CHECKSUM_ONLY:
+                    report.chunks_checksum_failed += 1
+                    log.warning("%s: the chunk of log times %d-%d ns: %s; its %d records are kept, and a byte of one "
+                                "of its messages may have changed", path, rec.message_start_time, rec.message_end_time,
+                                damage, len(inner))
                 else:
                     report.chunks_damaged += 1
                     log.warning("%s: a damaged chunk (log times %d-%d ns): %s; its %d records before the damage are kept",

@@ -1,16 +1,19 @@
 """g2sr-recover-bag: cut-off and damaged MCAP recordings give back every message they still hold."""
 import hashlib
 import os
+import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from g2sr_ros.bagio import BagReader, BagWriter
+from g2sr_ros.bagio import BagReader, BagWriter, seal_chunk_crcs
 from g2sr_ros.recover_bag import main as recover_main
 from g2sr_ros.recover_bag import recover_mcap
 from msg_adapters import color_to_image_msg
@@ -101,6 +104,62 @@ def test_damaged_chunk_is_skipped_and_the_chunks_after_it_are_kept(tmp_path):
     assert report.stopped == []  # the file still ends with its summary
     assert report.messages == len(got) == len(msgs) - (second - 2)  # two of the second chunk's messages kept
     assert got == msgs[:first + 2] + msgs[first + second:]  # the same bytes; the later chunks are all there
+
+
+def chunk_crcs(path: Path) -> list[tuple[int, int]]:
+    """(stored CRC, CRC of the uncompressed records) of each chunk of the MCAP file at path."""
+    with open(path, "rb") as fh:
+        chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
+    out = []
+    for c in chunks:
+        stream, n = get_chunk_data_stream(c)
+        out.append((c.uncompressed_crc, zlib.crc32(stream.read(n))))
+    return out
+
+
+@pytest.mark.parametrize("compress", [True, False])
+def test_bags_we_write_carry_chunk_crcs(tmp_path, compress):
+    with BagWriter(tmp_path / "b", compress=compress) as w:
+        for i in range(3):
+            w.write(IMAGE, color_to_image_msg(np.full((8, 8, 3), i, np.uint8), T0 + i, "cam"), T0 + i)
+    f = the_mcap(tmp_path / "b")
+    crcs = chunk_crcs(f)
+    assert crcs and all(stored != 0 and stored == actual for stored, actual in crcs)  # rosbags alone writes 0
+    assert seal_chunk_crcs(f) == 0  # nothing left to seal
+
+
+def test_a_bag_whose_crcs_cannot_be_written_is_still_kept(tmp_path, monkeypatch, caplog):
+    import g2sr_ros.bagio as bagio
+
+    def fail(path):
+        raise ValueError("the chunk parsed at byte 8 is not there")
+
+    monkeypatch.setattr(bagio, "seal_chunk_crcs", fail)
+    msgs = write_images(tmp_path / "rec", n=3)
+    assert len(msgs) == 3 and all(stored == 0 for stored, _ in chunk_crcs(the_mcap(tmp_path / "rec")))
+    assert "keep no CRC" in caplog.text
+
+
+def test_a_changed_byte_is_caught_by_its_chunk_crc_and_recovery_keeps_every_message(tmp_path):
+    msgs, f, spans = recording(tmp_path)
+    start, length, _, _ = spans[1]
+    data = bytearray(f.read_bytes())
+    data[start + length // 2] ^= 0x10  # inside an image's pixels (zstd keeps noise verbatim): every record still parses
+    f.write_bytes(bytes(data))
+
+    with BagReader(f) as r:  # before the CRCs, this replayed a changed image without a word
+        got = [(topic, t, d) for topic, _, t, d in r.raw_messages()]
+        assert r.read_error is not None and "checksum" in r.read_error and "g2sr-recover-bag" in r.read_error
+    assert 0 < len(got) < len(msgs) and got == msgs[: len(got)]  # what came before the chunk
+
+    report = recover_mcap(f, tmp_path / "fixed")
+    fixed = read_all(tmp_path / "fixed")
+    assert report.chunks_checksum_failed == 1 and report.chunks_damaged == 0 and report.chunks == len(spans) - 1
+    assert report.messages == len(fixed) == len(msgs)  # nothing is dropped for one changed byte
+    changed = [(a, b) for a, b in zip(msgs, fixed) if a != b]
+    assert len(changed) == 1 and changed[0][0][:2] == changed[0][1][:2]  # one message, same topic and time
+    assert sum(x != y for x, y in zip(changed[0][0][2], changed[0][1][2])) == 1  # its one changed byte
+    assert "CRC fails" in report.summary()
 
 
 def test_a_garbled_record_length_stops_the_scan_there_without_allocating_it(tmp_path):
