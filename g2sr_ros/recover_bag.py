@@ -139,6 +139,10 @@ class _Copier:
 _CHUNK_RECORDS = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message}  # all a chunk may hold
 
 
+# _chunk_records' damage when only the chunk's CRC fails: its records are all kept, one may hold a changed byte
+CHECKSUM_ONLY = "its CRC does not match its bytes, though every record parses"
+
+
 def _chunk_records(chunk: Chunk) -> tuple[list, str | None]:
     """The records of a chunk up to the first damage -> (records, what the damage is or None).
 
@@ -159,10 +163,6 @@ def _chunk_records(chunk: Chunk) -> tuple[list, str | None]:
         # every record still parses: a changed byte inside a message's data, which no record shows
         return records, CHECKSUM_ONLY
     return records, damage
-
-
-# _chunk_records' damage when only the chunk's CRC fails: its records are all kept, one may hold a changed byte
-CHECKSUM_ONLY = "its CRC does not match its bytes, though every record parses"
 
 
 def _parse_chunk(chunk: Chunk, data: bytes) -> tuple[list, str | None]:
