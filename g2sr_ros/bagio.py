@@ -99,6 +99,19 @@ def _looks_like_mcap(path: Path) -> bool:
     return bool(files) and starts_as_mcap(files[0])
 
 
+def _no_metadata_reason(path: Path) -> str:
+    """Why a directory without metadata.yaml cannot be read as a bag, and what can be done instead."""
+    files = dir_mcap_files(path)
+    if not files:
+        return "the directory has no metadata.yaml and no .mcap file: it is not a rosbag2 bag"
+    # rosbag2 writes metadata.yaml when a recording closes: a killed recorder leaves only the storage
+    what = "the directory has no metadata.yaml (rosbag2 writes it when a recording closes)"
+    recover = f"`g2sr-recover-bag {path} NEW_BAG` copies what it holds into a new bag"
+    if len(files) == 1:
+        return f"{what}; its MCAP file can be read on its own ({files[0]}), or {recover}"
+    return f"{what}; it holds {len(files)} split MCAP files: {recover}"
+
+
 class BagReader:
     """Context manager over a bag: ``with BagReader(path) as bag: for topic, typ, t_ns, msg in bag.messages(): ...``."""
 
@@ -106,6 +119,8 @@ class BagReader:
         self.path = Path(path)
         if not self.path.exists():
             raise FileNotFoundError(f"bag {self.path} does not exist")
+        if self.path.is_dir() and not (self.path / "metadata.yaml").is_file():
+            raise ValueError(f"cannot open bag {self.path}: {_no_metadata_reason(self.path)}")
         self.decode_errors = 0
         self.read_error: str | None = None  # set when the storage itself failed mid-iteration
         try:

@@ -131,8 +131,24 @@ def test_missing_and_corrupt_bags(tmp_path):
         BagReader(bad_dir)
     empty_dir = tmp_path / "empty_dir"
     empty_dir.mkdir()
-    with pytest.raises(ValueError, match="empty_dir"):
+    with pytest.raises(ValueError, match="empty_dir: .*no metadata.yaml and no .mcap file: it is not a rosbag2 bag"):
         BagReader(empty_dir)
+
+
+def test_a_bag_directory_without_metadata_names_its_mcap_file_and_the_recovery(tmp_path):
+    # rosbag2 writes metadata.yaml when a recording closes: a killed recorder leaves only its MCAP file
+    msgs = sample_messages()
+    write_mcap_dir(tmp_path / "bag", msgs)
+    (tmp_path / "bag" / "metadata.yaml").unlink()
+    (mcap,) = (tmp_path / "bag").glob("*.mcap")
+    with pytest.raises(ValueError) as err:
+        BagReader(tmp_path / "bag")
+    assert "has no metadata.yaml" in str(err.value) and str(mcap) in str(err.value)
+    assert f"g2sr-recover-bag {tmp_path / 'bag'} NEW_BAG" in str(err.value)
+    check_contents(mcap, msgs)  # the file the message names reads whole
+    shutil.copy(mcap, tmp_path / "bag" / "split_1.mcap")
+    with pytest.raises(ValueError, match="it holds 2 split MCAP files: `g2sr-recover-bag "):
+        BagReader(tmp_path / "bag")
 
 
 def test_truncated_message_is_counted_not_raised(tmp_path):
