@@ -7,6 +7,7 @@ Open3D re-uses freed block buffers without clearing them).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,13 +31,15 @@ class TsdfConfig:
     initial_block_count: int = 2_000  # hash map capacity to start with (~20 MB; it grows on demand)
 
     def validate(self) -> None:
-        if not (self.voxel_size > 0 and self.sdf_trunc >= self.voxel_size and self.max_depth_m > 0):
+        # finite too: an infinite voxel integrated nothing and the mesh was silently left out
+        finite = all(math.isfinite(v) for v in (self.voxel_size, self.sdf_trunc, self.max_depth_m))
+        if not (finite and self.voxel_size > 0 and self.sdf_trunc >= self.voxel_size and self.max_depth_m > 0):
             raise ValueError(
-                f"TsdfConfig needs voxel_size > 0, sdf_trunc >= voxel_size, max_depth_m > 0; "
+                f"TsdfConfig needs finite voxel_size > 0, sdf_trunc >= voxel_size, max_depth_m > 0; "
                 f"got {self.voxel_size}, {self.sdf_trunc}, {self.max_depth_m}"
             )
-        if self.clear_radius_m is not None and self.clear_radius_m <= 0:
-            raise ValueError(f"clear_radius_m must be > 0 or None, got {self.clear_radius_m}")
+        if self.clear_radius_m is not None and not (math.isfinite(self.clear_radius_m) and self.clear_radius_m > 0):
+            raise ValueError(f"clear_radius_m must be finite and > 0, or None; got {self.clear_radius_m}")
 
 
 class TsdfMap:

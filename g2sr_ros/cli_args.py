@@ -2,11 +2,15 @@
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Callable
 
 
 # Image sides beyond this are a typo, not a camera (100000 x 100000 ended in a MemoryError traceback)
 MAX_IMAGE_SIDE = 16384
+# Longest duration a tool or node parameter takes (a year): durations become integer nanoseconds, where
+# 1e300 s overflowed
+MAX_DURATION_S = 3.2e7
 
 
 def at_least(minimum: int, maximum: int | None = None) -> Callable[[str], int]:
@@ -23,6 +27,25 @@ def at_least(minimum: int, maximum: int | None = None) -> Callable[[str], int]:
         return value
 
     parse.__name__ = f"integer >= {minimum}" if maximum is None else f"integer in {minimum}..{maximum}"  # argparse names the type
+    return parse
+
+
+def finite_number(minimum: float, maximum: float, above_minimum: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite float in minimum..maximum (above_minimum: > minimum), e.g. a wait in
+    seconds (inf reached time.sleep and rclpy's Duration as an OverflowError traceback)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        low_ok = value > minimum if above_minimum else value >= minimum
+        if not (math.isfinite(value) and low_ok and value <= maximum):
+            raise argparse.ArgumentTypeError(f"expected a finite number {bounds}, got {text}")
+        return value
+
+    bounds = f"{'>' if above_minimum else '>='} {minimum:g} and <= {maximum:g}"
+    parse.__name__ = "number"
     return parse
 
 

@@ -23,6 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
+from g2sr_ros.cli_args import finite_number
 from g2sr_ros.ros_domain import domain_id_problem
 
 IMAGE_TOPIC = "/camera/color/image_raw"
@@ -185,7 +186,7 @@ def print_result(r: E2EResult, out=None) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m g2sr_ros.e2e", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bag", type=Path, default=None, help="bag to play (default: the demo bag)")
-    p.add_argument("--rate", type=float, nargs="+", default=[1.0], help="playback rates to try, one run each")
+    p.add_argument("--rate", type=finite_number(0.0, 1e6, above_minimum=True), nargs="+", default=[1.0], help="playback rates to try, one run each")
     p.add_argument("-p", dest="params", action="append", default=[], help="node parameter key:=value")
     p.add_argument("--domain-id", type=int, default=None)
     p.add_argument("--at-start", action="store_true", help="play as soon as the node is up, while it compiles its kernels")

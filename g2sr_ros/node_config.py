@@ -17,6 +17,7 @@ import torch
 from g2sr_core.geometry import quat_to_rotmat
 from g2sr_core.pipeline import MAX_BLOCK_SIZE, MAX_WORLD_COORDINATE_M
 from g2sr_core.tsdf import MESH_BLOCK_KEY_LIMIT
+from g2sr_ros.cli_args import MAX_DURATION_S
 from msg_adapters.pointcloud import MAX_SPLAT_POINTS
 
 IMAGE_TRANSPORTS = ("raw", "compressed")
@@ -25,9 +26,6 @@ INPUT_QOS = ("sensor_data", "reliable", "system_default")
 DETECTORS = ("learned", "grid")
 THREE_VIEW_MODES = ("joint", "pairs")
 MAP_DROP_POLICIES = ("oldest", "farthest")
-
-# Longest duration parameter (a year): durations become integer nanoseconds, where 1e300 s overflowed.
-MAX_DURATION_S = 3.2e7
 
 # Smallest mesh block whose keys hold a map twice the cameras' reach from the origin (mesh_blocks' packing)
 MIN_MESH_BLOCK_M = 2 * MAX_WORLD_COORDINATE_M / MESH_BLOCK_KEY_LIMIT

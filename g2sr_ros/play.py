@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import math
 import sys
 import time
 from collections import Counter
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional, Sequence
 
 from g2sr_ros.bagio import BagReader
+from g2sr_ros.cli_args import MAX_DURATION_S, finite_number
 from g2sr_ros.ros_domain import domain_id_problem
 
 log = logging.getLogger("g2sr-play")
@@ -83,10 +85,12 @@ def play_bag(
     loaded test run)."""
     from rclpy.serialization import deserialize_message
 
-    if not rate > 0:
-        raise ValueError(f"--rate must be positive, got {rate}")
-    if not wait_for_acked_s >= 0:
-        raise ValueError(f"--wait-for-all-acked must be >= 0 seconds, got {wait_for_acked_s}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"--rate must be positive and finite, got {rate}")
+    for flag, seconds in (("--start-delay", start_delay), ("--wait-for-subscribers", wait_for_subscribers_s),
+                          ("--wait-for-all-acked", wait_for_acked_s)):
+        if not 0 <= seconds <= MAX_DURATION_S:  # NaN fails too; inf reached time.sleep / Duration as OverflowError
+            raise ValueError(f"{flag} must be 0..{MAX_DURATION_S:g} seconds, got {seconds}")
     remap = remap or {}
     profile = _qos(qos)
     published = Counter() if published is None else published
@@ -166,18 +170,21 @@ def _wait_for_acked(publishers: dict, timeout_s: float) -> None:
                     ", ".join(sorted(unacked)), timeout_s)
 
 
+_seconds = finite_number(0.0, MAX_DURATION_S)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="g2sr-play", description=__doc__.splitlines()[0])
     p.add_argument("bag", type=Path)
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
+    p.add_argument("--rate", type=finite_number(0.0, 1e6, above_minimum=True), default=1.0, help="playback speed factor")
     p.add_argument("--loop", action="store_true", help="start again at the end")
     p.add_argument("--topics", nargs="+", default=None, help="only these topics")
     p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
-    p.add_argument("--start-delay", type=float, default=0.5, help="seconds to wait before the first message")
+    p.add_argument("--start-delay", type=_seconds, default=0.5, help="seconds to wait before the first message")
     p.add_argument("--qos", choices=("reliable", "sensor"), default="reliable")
-    p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
+    p.add_argument("--wait-for-subscribers", type=_seconds, default=0.0, metavar="SECONDS",
                    help="first wait up to SECONDS until every topic has a subscriber")
-    p.add_argument("--wait-for-all-acked", type=float, default=5.0, metavar="SECONDS",
+    p.add_argument("--wait-for-all-acked", type=_seconds, default=5.0, metavar="SECONDS",
                    help="at the end, wait up to SECONDS until every subscriber acknowledged the messages (reliable QoS; 0: no wait)")
     return p
 

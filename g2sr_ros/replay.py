@@ -34,7 +34,7 @@ from g2sr_core.render import RenderConfig, render_surfels
 from g2sr_core.tsdf import TsdfConfig, TsdfMap, write_mesh_ply
 from g2sr_core.types import Camera, Surfels
 from g2sr_ros.bagio import BagReader, BagWriter
-from g2sr_ros.cli_args import at_least, image_side
+from g2sr_ros.cli_args import at_least, finite_number, image_side
 from g2sr_ros.keyframes import Keyframe, KeyframeWindow
 from g2sr_ros.node_config import NodeConfig
 from g2sr_ros.pose_buffer import PoseBuffer
@@ -489,7 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="any reconstruction setting, e.g. fb_threshold_px=2 or triangulation.min_parallax_deg=1 (repeatable)")
     p.add_argument("--map-every", type=at_least(1), default=None, help="add every n-th window to splats.ply/mesh.ply (default: context gap)")
-    p.add_argument("--voxel-size", type=float, default=TsdfConfig.voxel_size)
+    p.add_argument("--voxel-size", type=finite_number(0.0, 10.0, above_minimum=True), default=TsdfConfig.voxel_size,
+                   help="TSDF voxel edge in metres (the truncation is 4 voxels)")
     p.add_argument("--no-output-bag", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 
@@ -100,6 +102,12 @@ def test_reset_and_bad_input():
         m.integrate(np.full((H, W), 2000, np.uint16), np.zeros((H, W, 3), np.uint8), K, T)
     with pytest.raises(ValueError, match="sdf_trunc"):
         TsdfMap(TsdfConfig(voxel_size=0.05, sdf_trunc=0.01))
+    for bad in (dict(voxel_size=math.inf, sdf_trunc=math.inf), dict(max_depth_m=math.nan), dict(max_depth_m=math.inf)):
+        with pytest.raises(ValueError, match="TsdfConfig needs finite"):
+            TsdfMap(TsdfConfig(**bad))
+    for radius in (math.inf, math.nan, 0.0):
+        with pytest.raises(ValueError, match="clear_radius_m must be finite and > 0"):
+            TsdfMap(TsdfConfig(clear_radius_m=radius))
 
 
 def _fused_mesh():

@@ -1,4 +1,5 @@
 """BagReader/BagWriter over MCAP directories, sqlite3 bags and lone .mcap files; g2sr-play end to end."""
+import math
 import os
 import sys
 import shutil
@@ -18,7 +19,7 @@ from sensor_msgs.msg import CameraInfo
 
 from g2sr_ros.bagio import BagReader, BagWriter, msgtype_of
 from g2sr_ros.play import main as play_main
-from g2sr_ros.play import parse_remaps, resolve_msg_class
+from g2sr_ros.play import parse_remaps, play_bag, resolve_msg_class
 from msg_adapters import camera_info_msg, color_to_image_msg, decode_color, matrix_to_pose_stamped, pose_to_matrix, stamp_to_ns
 
 RGB = np.random.default_rng(0).integers(0, 256, (8, 6, 3), dtype=np.uint8)
@@ -436,6 +437,23 @@ def test_play_skips_a_garbled_message_and_refuses_a_bad_remap(tmp_path, capsys):
     assert "published 4 messages" in out and "undecodable on /camera/pose: 1" in out
     assert play_main([str(path), "--remap", "/camera/pose:=not a topic"]) == 2
     assert "cannot publish /camera/pose [geometry_msgs/msg/PoseStamped] as 'not a topic'" in capsys.readouterr().err
+
+
+
+def test_play_refuses_a_wait_or_rate_it_cannot_keep(tmp_path, capsys):
+    # inf reached time.sleep and rclpy's Duration as OverflowError tracebacks; a negative delay was ignored
+    bag = tmp_path / "nope"  # never opened: the values are refused first
+    for flag, value in (("--start-delay", "inf"), ("--start-delay", "-1"), ("--wait-for-all-acked", "inf"),
+                        ("--wait-for-subscribers", "nan"), ("--rate", "0"), ("--rate", "inf")):
+        with pytest.raises(SystemExit) as exit_info:
+            play_main([str(bag), flag, value])
+        assert exit_info.value.code == 2 and f"{flag}: expected a finite number" in capsys.readouterr().err
+    for kwargs in (dict(start_delay=math.inf), dict(wait_for_subscribers_s=-1.0), dict(wait_for_acked_s=math.nan),
+                   dict(start_delay=1e30)):
+        with pytest.raises(ValueError, match="must be 0..3.2e\\+07 seconds"):
+            play_bag(None, bag, **kwargs)
+    with pytest.raises(ValueError, match="--rate must be positive and finite"):
+        play_bag(None, bag, rate=math.inf)
 
 
 def test_a_ros1_bag_is_read_and_play_names_the_conversion_it_needs(tmp_path, capsys):

@@ -247,6 +247,10 @@ def test_window_stride_thins_keyframe_windows_too_and_counts_are_checked(bag, tm
         with pytest.raises(SystemExit) as exit_info:
             main([str(bag), "--out", str(tmp_path / "c"), flag, value])
         assert exit_info.value.code == 2 and "expected an integer" in capsys.readouterr().err
+    for value in ("inf", "nan", "0", "-0.02"):  # an infinite voxel left the mesh out without a word
+        with pytest.raises(SystemExit) as exit_info:
+            main([str(bag), "--out", str(tmp_path / "c"), "--voxel-size", value])
+        assert exit_info.value.code == 2 and "--voxel-size: expected a finite number > 0 and <= 10" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
     with pytest.raises(ValueError, match="window_stride must be >= 1"):
         run_replay(grid_opts(bag, tmp_path / "d", window_stride=0))
