@@ -99,6 +99,11 @@ def _looks_like_mcap(path: Path) -> bool:
     return bool(files) and starts_as_mcap(files[0])
 
 
+def _recovery(path: Path) -> str:
+    """The command that copies what a damaged or cut-off MCAP bag at ``path`` still holds, as advice."""
+    return f"`g2sr-recover-bag {path} NEW_BAG` copies its readable messages into a new bag"
+
+
 def _no_metadata_reason(path: Path) -> str:
     """Why a directory without metadata.yaml cannot be read as a bag, and what can be done instead."""
     files = dir_mcap_files(path)
@@ -106,7 +111,7 @@ def _no_metadata_reason(path: Path) -> str:
         return "the directory has no metadata.yaml and no .mcap file: it is not a rosbag2 bag"
     # rosbag2 writes metadata.yaml when a recording closes: a killed recorder leaves only the storage
     what = "the directory has no metadata.yaml (rosbag2 writes it when a recording closes)"
-    recover = f"`g2sr-recover-bag {path} NEW_BAG` copies what it holds into a new bag"
+    recover = _recovery(path)
     if len(files) == 1:
         return f"{what}; its MCAP file can be read on its own ({files[0]}), or {recover}"
     return f"{what}; it holds {len(files)} split MCAP files: {recover}"
@@ -129,8 +134,7 @@ class BagReader:
         except Exception as err:  # rosbags raises several error types (even FileNotFoundError for a dir without metadata.yaml)
             hint = ""
             if _looks_like_mcap(self.path):
-                hint = (f" (a recording that was cut off has no index; `g2sr-recover-bag {self.path} NEW_BAG` copies "
-                        "its readable messages into a new bag)")
+                hint = f" (a recording that was cut off has no index; {_recovery(self.path)})"
             raise ValueError(f"cannot open bag {self.path}: {err}{hint}") from err
 
     def __enter__(self) -> "BagReader":
@@ -173,7 +177,7 @@ class BagReader:
         except Exception as err:  # a damaged chunk: stop here instead of killing the consumer
             hint = ""
             if _looks_like_mcap(self.path):
-                hint = f" (`g2sr-recover-bag {self.path} NEW_BAG` copies the readable messages into a new bag)"
+                hint = f" ({_recovery(self.path)})"
             self.read_error = f"{self.path}: storage read failed after some messages: {err}{hint}"
             log.warning(self.read_error)
 

@@ -34,6 +34,8 @@ def finite_number(minimum: float, maximum: float, above_minimum: bool = False) -
     """An argparse type: a finite float in minimum..maximum (above_minimum: > minimum), e.g. a wait in
     seconds (inf reached time.sleep and rclpy's Duration as an OverflowError traceback)."""
 
+    bounds = f"{'>' if above_minimum else '>='} {minimum:g} and <= {maximum:g}"
+
     def parse(text: str) -> float:
         try:
             value = float(text)
@@ -44,7 +46,6 @@ def finite_number(minimum: float, maximum: float, above_minimum: bool = False) -
             raise argparse.ArgumentTypeError(f"expected a finite number {bounds}, got {text}")
         return value
 
-    bounds = f"{'>' if above_minimum else '>='} {minimum:g} and <= {maximum:g}"
     parse.__name__ = "number"
     return parse
 
