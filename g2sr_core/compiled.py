@@ -38,7 +38,7 @@ CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"
 # Inductor's CPU code decides per loop whether to run it on the OpenMP threads from the batch size of the
 # call that compiled it (a loop under min_chunk_size work per thread stays serial). The warm-up's small
 # synthetic window left most LM loops serial for the ~10k-splat windows that follow (triangulation
-# 31-33 vs 22-28 ms per 2-view window, README Performance); dynamic_threads gives every loop nest a
+# 31-33 vs 22-28 ms per 2-view window, docs/performance-log.md); dynamic_threads gives every loop nest a
 # parallel scope whatever the first size was.
 INDUCTOR_OPTIONS = {"cpp.dynamic_threads": True}
 STORE_ENV = "G2SR_KERNEL_STORE"
@@ -230,7 +230,7 @@ class PrecompiledKernel:
     autocast state, constant arguments) accept its arguments; when none does, the arguments compile a
     new program (``torch.compile(...).aot_compile``), which is saved to the store so that the next
     process loads it instead of tracing (15-20 s of Python per start for the kernels of a window,
-    README Performance). A kernel the ahead-of-time path cannot capture falls back to the
+    docs/performance-log.md). A kernel the ahead-of-time path cannot capture falls back to the
     just-in-time ``torch.compile``; a program that cannot be saved still serves this process."""
 
     def __init__(self, fn: Callable, directory: Path):

@@ -91,7 +91,7 @@ def _grey_u8_np(grey: np.ndarray) -> np.ndarray:
 
 # The check's window is a Gaussian of std sigma approximated by three box filters in a row (Kovesi 2010,
 # "Fast almost-Gaussian filtering"): a box costs the same few operations per pixel at any width where a
-# 31-tap Gaussian costs 62, and under load the Gaussian slowed most (README, session 19).
+# 31-tap Gaussian costs 62, and under load the Gaussian slowed most (docs/performance-log.md, session 19).
 WINDOW_BOXES = 3
 
 
@@ -193,7 +193,7 @@ def _scratch(h: int, w: int) -> list[np.ndarray]:
     """Six float32 [H, W] work buffers of the calling thread, kept between calls. Fresh arrays are only
     cheap while the allocator recycles freed ones: where it hands them back to the kernel (a process that
     only computes flow) each check page-faulted ~3,500 times and a pair's flow took 0.91x as long with
-    the buffers (README). They also lower a reconstruction's peak memory by a few MB."""
+    the buffers (docs/performance-log.md). They also lower a reconstruction's peak memory by a few MB."""
     bufs = getattr(_SCRATCH, "bufs", None)
     if bufs is None or bufs[0].shape != (h, w):
         bufs = _SCRATCH.bufs = [np.empty((h, w), np.float32) for _ in range(6)]

@@ -34,7 +34,7 @@ class RenderConfig:
     min_alpha: float = 1.0 / 255.0  # (surfel, pixel) pairs fainter than this are skipped
     tile: int = 8  # tile side in pixels: smaller tiles waste less on surfel boxes, larger ones batch better
     # (surfel slot, pixel) elements per dense batch on CPU: the compiled blend keeps no batch-sized
-    # temporaries, so fewer, larger calls win (README Performance, session 10); ~12 MB transient eagerly
+    # temporaries, so fewer, larger calls win (docs/performance-log.md, session 10); ~12 MB transient eagerly
     chunk_pairs: int = 524_288
     chunk_pairs_cuda: int = 4_194_304  # the same on CUDA, where fewer, larger kernels win
     group_pairs: int = 2_000_000  # (surfel, tile) pairs per depth-ordered surfel group: bounds memory

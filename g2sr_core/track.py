@@ -90,7 +90,7 @@ def trackable_blocks(flow_fwd: Tensor, block_size: int, border_margin_px: float 
     blend of them does too); and every centre of a block fails within ``border_margin_px`` of the
     reference's border.
     The detector skips the False blocks (``Detector.detect(blocks=...)``): ~24 % of the blocks of 7-Scenes
-    pairs (of the ~40 % without a tracked splat), ~8 % on the demo (README, Performance).
+    pairs (of the ~40 % without a tracked splat), ~8 % on the demo (docs/performance-log.md).
     """
     _check_flow(flow_fwd, "trackable_blocks: flow_fwd")
     H, W = flow_fwd.shape[:2]

@@ -17,7 +17,7 @@ by torch.compile where a compiler is available (``TriangulationConfig.compile_ke
 Everything is batched over splats (and over the K ≤ 3 views); no Python loop touches splats.
 Input checks and the reported objective are float64; the solve runs in ``config.precision``
 (float32 by default: the solver streams [K, n]-sized temporaries through memory, and halving
-their size makes it ~1.45x faster on CPU at unchanged replay accuracy, README). Results come back
+their size makes it ~1.45x faster on CPU at unchanged replay accuracy). Results come back
 in the dtype of ``means2d``.
 """
 from __future__ import annotations
@@ -211,7 +211,7 @@ def _project_jacobians(X: Tensor, Rcw: Tensor, tcw: Tensor, f: Tensor) -> tuple[
 # The initialisation below works on components: vectors and small matrices as Python lists of [N]
 # tensors, as ``lm_kernels`` does. Compiled with dynamic shapes, a [N, 2, 3]-shaped product or sum
 # becomes a masked vector loop over its tiny trailing dims for every splat; in components each step is a
-# plain loop over the splats (normals + in-plane frame 14.3 -> 2.4 ms on a 2-view demo window, README).
+# plain loop over the splats (normals + in-plane frame 14.3 -> 2.4 ms on a 2-view demo window, measured in session 19).
 
 def _unit3(v: list) -> list:
     """v / |v| of a 3-vector of [N] tensors (|v| clamped to the dtype's tiny, as ``_normalize``)."""

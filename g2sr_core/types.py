@@ -142,7 +142,7 @@ def camera_problem(cam: Camera) -> str | None:
 
 def take_rows(t: Tensor, idx: Tensor) -> Tensor:
     """t[idx] for non-negative integer indices idx [M] into dim 0 -> [M, ...]. index_select copies whole
-    rows: on CPU 2-3x faster than advanced indexing of an [N, ...] tensor (README Performance, session 15)."""
+    rows: on CPU 2-3x faster than advanced indexing of an [N, ...] tensor (docs/performance-log.md, session 15)."""
     return t.index_select(0, idx.to(t.device))
 
 
