@@ -120,6 +120,9 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor | None = None) -> Tensor:
     eye, target = eye.to(torch.float64), target.to(torch.float64)
     up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64) if up is None else up.to(torch.float64)
     z = target - eye
+    if not (torch.isfinite(z).all() and torch.isfinite(up).all() and z.norm() > 0 and up.norm() > 0):
+        raise ValueError(f"look_at needs finite eye != target and a non-zero up; got eye {eye.tolist()}, "
+                         f"target {target.tolist()}, up {up.tolist()}")  # a NaN rotation otherwise
     z = z / z.norm()
     # y (down) = -up projected off z; x = y × z = z × up keeps the frame right-handed
     x = torch.linalg.cross(z, up)

@@ -150,9 +150,11 @@ class Reconstruction:
 
 
 class _StageTimer:
+    STAGES = ("flow", "detect", "track", "triangulate", "total")
+
     def __init__(self, device: torch.device):
         self.sync = device.type == "cuda"
-        self.ms: dict[str, float] = {}
+        self.ms: dict[str, float] = dict.fromkeys(self.STAGES, 0.0)  # every stage, 0 where a window skips it
 
     @contextmanager
     def __call__(self, name: str) -> Iterator[None]:
@@ -226,23 +228,23 @@ class Reconstructor:
             raise ValueError(f"a window has 2 or 3 views, got {len(images)}")
         out_imgs, out_cams = [], []
         for i, (img, cam) in enumerate(zip(images, cameras)):
-            h, w = int(img.shape[0]), int(img.shape[1])
-            if (w, h) != (cam.width, cam.height):
-                raise ValueError(f"view {i}: image is {w}x{h} but its camera is {cam.width}x{cam.height}")
             problem = camera_problem(cam)
             if problem is not None:
                 raise ValueError(f"view {i}: {problem}")
+            t = to_rgb_float(img, device=self.device)  # [3, H, W], from [H, W, 3] or [3, H, W]
+            h, w = int(t.shape[1]), int(t.shape[2])  # of the image as read: a [3, H, W] one was "W x 3"
+            if (w, h) != (cam.width, cam.height):
+                raise ValueError(f"view {i}: image is {w}x{h} but its camera is {cam.width}x{cam.height}")
             far = float(cam.T_world_cam[:3, 3].abs().max())
             if far > MAX_WORLD_COORDINATE_M:
                 raise ValueError(f"view {i}: camera is {far:.6g} m from the world origin (limit {MAX_WORLD_COORDINATE_M:g} m): "
                                  "the float32 maths cannot resolve millimetres there; use a local map frame near the robot")
-            t = to_rgb_float(img, device=self.device)  # [3, H, W]
             t, c = fit_to_multiple(t, cam.to(self.device), self.config.block_size)
             if 2 * self.config.border_margin_px > min(c.width, c.height) - 1:
                 raise ValueError(f"border_margin_px {self.config.border_margin_px:g} leaves no pixel of a {c.width}x{c.height} "
                                  f"image to track (at most {(min(c.width, c.height) - 1) / 2:g} px for this size)")
-            if out_imgs and t.shape != out_imgs[0].shape:
-                raise ValueError(f"view {i} is {w}x{h} but view 0 is {int(images[0].shape[1])}x{int(images[0].shape[0])}: "
+            if out_imgs and (w, h) != (cameras[0].width, cameras[0].height):
+                raise ValueError(f"view {i} is {w}x{h} but view 0 is {cameras[0].width}x{cameras[0].height}: "
                                  "the views of a window must have one size")
             out_imgs.append(t)
             out_cams.append(c)

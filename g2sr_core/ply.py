@@ -8,6 +8,7 @@ column of R (the surfel normal). Rows with ``valid == False`` are not written.
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -38,12 +39,15 @@ _PLY_TYPES = {
 
 def surfels_to_gs_records(surfels: Surfels) -> np.ndarray:
     """Surfels (valid rows) -> structured array [N] with the 3DGS fields in PLY order."""
+    problem = surfels.shape_problem()
+    if problem is not None:
+        raise ValueError(f"cannot write surfels: {problem}")
     s = surfels.only_valid()
     means = s.means.detach().to("cpu", torch.float64)  # [N, 3]
     quats = s.quats.detach().to("cpu", torch.float64)  # [N, 4] wxyz
     quats = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     normals = quat_to_rotmat(quats)[:, :, 2]  # [N, 3]
-    scales = s.scales.detach().to("cpu", torch.float64).clamp_min(1e-30)  # [N, 2]
+    scales = s.scales.detach().to("cpu", torch.float64).abs().clamp_min(1e-30)  # [N, 2]; |s|, as the renderer reads them
     colors = s.colors.detach().to("cpu", torch.float64)  # [N, 3]
     alpha = s.opacities.detach().to("cpu", torch.float64).clamp(_OPACITY_CLAMP, 1 - _OPACITY_CLAMP)  # [N]
     n = means.shape[0]
@@ -99,11 +103,16 @@ def write_splat_ply(path, surfels: Surfels) -> Path:
     return replace_atomically(path, write)
 
 
+_END_HEADER_LINE = re.compile(rb"^end_header[ \t]*\r?$", re.MULTILINE)
+
+
 def _parse_header(path: Path, raw: bytes) -> tuple[int, int, np.dtype]:
     """-> (byte offset of the vertex data, vertex count, vertex dtype)."""
-    end = raw.find(b"end_header")
-    if not raw.startswith(b"ply") or end < 0:
+    # the end_header *line*: a comment naming it ("data after end_header") misplaced the data by its length
+    match = _END_HEADER_LINE.search(raw)
+    if not raw.startswith(b"ply") or match is None:
         raise ValueError(f"{path}: not a PLY file (missing 'ply' magic or 'end_header')")
+    end = match.start()
     nl = raw.find(b"\n", end)
     if nl < 0:
         raise ValueError(f"{path}: PLY header is not terminated by a newline")

@@ -40,6 +40,20 @@ class RenderConfig:
     group_pairs: int = 2_000_000  # (surfel, tile) pairs per depth-ordered surfel group: bounds memory
     compile_kernels: bool = True  # the per-batch blend through torch.compile (g2sr_core.compiled)
 
+    def validate(self) -> None:
+        # written as "not (x > 0)" so that NaN fails too: a NaN cutoff or opacity rendered a blank image
+        counts = (self.tile, self.chunk_pairs, self.chunk_pairs_cuda, self.group_pairs)
+        if not all(isinstance(c, int) and not isinstance(c, bool) and c > 0 for c in counts):
+            raise ValueError(f"RenderConfig needs integer tile, chunk_pairs(_cuda), group_pairs > 0; got {counts}")
+        if not (math.isfinite(self.sigma_cutoff) and self.sigma_cutoff > 0):
+            raise ValueError(f"RenderConfig needs a finite sigma_cutoff > 0, got {self.sigma_cutoff}")
+        if not (0 < self.min_alpha <= self.max_alpha < 1):
+            raise ValueError(f"RenderConfig needs 0 < min_alpha <= max_alpha < 1, got {self.min_alpha}, {self.max_alpha}")
+        if not (0 <= self.min_opacity <= 1 and math.isfinite(self.near) and self.near >= 0
+                and math.isfinite(self.blur_px2) and self.blur_px2 >= 0):
+            raise ValueError(f"RenderConfig needs min_opacity in [0, 1] and finite near, blur_px2 >= 0; "
+                             f"got {self.min_opacity}, {self.near}, {self.blur_px2}")
+
 
 @dataclass
 class RenderOutput:
@@ -63,10 +77,10 @@ def render_surfels(cam: Camera, surfels: Surfels, config: RenderConfig = RenderC
         raise ValueError(f"render_surfels: {problem}")
     if surfels.means.dtype.is_floating_point and surfels.means.dtype not in (torch.float32, torch.float64):
         raise ValueError(f"render_surfels: surfels must be float32 or float64, got {surfels.means.dtype}")
-    if config.sigma_cutoff <= 0 or min(config.tile, config.chunk_pairs, config.chunk_pairs_cuda, config.group_pairs) <= 0:
-        raise ValueError("RenderConfig needs sigma_cutoff > 0 and tile, chunk_pairs(_cuda), group_pairs > 0")
-    if not 0 < config.min_alpha <= config.max_alpha < 1:
-        raise ValueError("RenderConfig needs 0 < min_alpha <= max_alpha < 1")
+    config.validate()
+    problem = surfels.shape_problem()
+    if problem is not None:
+        raise ValueError(f"render_surfels: {problem}")
     W, H = cam.width, cam.height
     device = surfels.means.device
     dtype = surfels.means.dtype if surfels.means.dtype.is_floating_point else torch.float32

@@ -40,6 +40,16 @@ class TsdfConfig:
             )
         if self.clear_radius_m is not None and not (math.isfinite(self.clear_radius_m) and self.clear_radius_m > 0):
             raise ValueError(f"clear_radius_m must be finite and > 0, or None; got {self.clear_radius_m}")
+        if isinstance(self.initial_block_count, bool) or not isinstance(self.initial_block_count, int) or self.initial_block_count < 1:
+            raise ValueError(f"initial_block_count must be an integer >= 1, got {self.initial_block_count!r}")
+
+
+def _depth_points_world(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """depth [H, W] (0 = none) -> the valid pixels' points in the world, [M, 3] float32."""
+    v, u = np.nonzero(depth)
+    z = depth[v, u].astype(np.float64)
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)  # [M, 3]
+    return np.ascontiguousarray(cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3], dtype=np.float32)
 
 
 class TsdfMap:
@@ -84,15 +94,26 @@ class TsdfMap:
         depth_max = self.config.max_depth_m
         if self.config.clear_radius_m is not None:
             depth_max = min(depth_max, self.config.clear_radius_m)
-        # what Open3D would integrate; with none of it (all beyond depth_max) it raises "No block is touched"
-        depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= depth_max), depth, 0.0).astype(np.float32)
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and abs(np.linalg.det(T[:3, :3]) - 1.0) < 1e-3 and np.allclose(T[3], (0, 0, 0, 1))):
+            raise ValueError(f"K needs fx, fy > 0 and T_world_cam a rigid transform (rotation det 1, last row 0 0 0 1); "
+                             f"got fx {K[0, 0]:g}, fy {K[1, 1]:g}, det {np.linalg.det(T[:3, :3]):.6g}, last row {T[3].tolist()}")
+        # what Open3D would integrate (it keeps depth < depth_max); with none of it it raises "No block is touched"
+        depth = np.where(np.isfinite(depth) & (depth > 0) & (depth < depth_max), depth, 0.0).astype(np.float32)
         if (depth > 0).any():
             d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth)))
             c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0))
             intr = o3c.Tensor(K)
             extr = o3c.Tensor(np.linalg.inv(T))  # Open3D's extrinsic is world -> camera
             trunc_voxels = self.config.sdf_trunc / self.config.voxel_size  # Open3D takes the truncation in voxels
-            blocks = self._vbg.compute_unique_block_coordinates(d, intr, extr, 1.0, depth_max, trunc_voxels)
+            try:
+                blocks = self._vbg.compute_unique_block_coordinates(d, intr, extr, 1.0, depth_max, trunc_voxels)
+            except RuntimeError as err:
+                # Open3D finds the blocks from a subsample of the pixels: sparse depth (a render of a few
+                # surfels, every other row) can miss them all. Then the blocks of every valid pixel's point.
+                if "No block is touched" not in str(err):
+                    raise
+                blocks = self._vbg.compute_unique_block_coordinates(
+                    o3d.t.geometry.PointCloud(o3c.Tensor(_depth_points_world(depth, K, T))), trunc_voxels)
             self._vbg.integrate(blocks, d, c, intr, intr, extr, 1.0, depth_max, trunc_voxels)
         self.frames_integrated += 1
         if self.config.clear_radius_m is not None:
@@ -139,8 +160,8 @@ class TsdfMap:
         key (i, j, k) -> (vertices [V, 3] float32, triangles [F, 3] int32 into those vertices, colours [V, 3] float32).
         ``max_triangles`` caps the total: the mesh is re-sampled by vertex clustering on a coarser grid
         (fast, unlike quadric decimation) until it fits."""
-        if block_size_m <= 0:
-            raise ValueError(f"block_size_m must be > 0, got {block_size_m}")
+        if not (math.isfinite(block_size_m) and block_size_m > 0):  # NaN keys came out as INT64_MIN
+            raise ValueError(f"block_size_m must be finite and > 0, got {block_size_m}")
         mesh = self.extract_mesh()
         if max_triangles is not None:
             mesh = self._cap_triangles(mesh, max_triangles)

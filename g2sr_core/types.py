@@ -110,6 +110,8 @@ def camera_problem(cam: Camera) -> str | None:
     K[1, 0] = 0, no skew (|K[0, 1]| <= MAX_SKEW_RATIO fx), fx, fy, |cx|, |cy| <= MAX_INTRINSIC_PX and last row (0, 0, 1); T_world_cam [4, 4] finite with bottom row (0, 0, 0, 1) and a
     right-handed rotation; width and height positive integers. A transposed K or pose, a scaled K or a
     mirrored rotation otherwise reconstruct silently wrong (at 64-109 % AbsRel)."""
+    if not isinstance(cam, Camera):
+        return f"expected a Camera (Camera.from_arrays builds one from K and a pose), got {type(cam).__name__}"
     K, T = cam.K, cam.T_world_cam
     if not (isinstance(K, Tensor) and isinstance(T, Tensor)):
         return f"K and T_world_cam must be tensors (Camera.from_arrays converts arrays), got {type(K).__name__}, {type(T).__name__}"
@@ -202,6 +204,20 @@ class Surfels:
 
     def __len__(self) -> int:
         return self.means.shape[0]
+
+    def shape_problem(self) -> str | None:
+        """None when every field has the shape documented above, else what differs (the public entry points
+        refuse it: e.g. 3DGS-style [N, 3] scales or [N, 1] opacities failed deep in torch, and a short
+        ``valid`` silently dropped the surfels it did not cover)."""
+        if self.means.ndim != 2 or self.means.shape[1] != 3:
+            return f"means must be [N, 3], got {tuple(self.means.shape)}"
+        n = self.means.shape[0]
+        fields = (("quats", self.quats, (4,)), ("scales", self.scales, (2,)), ("colors", self.colors, (3,)),
+                  ("opacities", self.opacities, ()), ("valid", self.valid, ()), ("residual", self.residual, ()))
+        for name, t, tail in fields:
+            if t is not None and tuple(t.shape) != (n, *tail):
+                return f"{name} must be [{', '.join(['N', *map(str, tail)])}] with N = {n} (means), got {tuple(t.shape)}"
+        return None
 
     @property
     def device(self) -> torch.device:

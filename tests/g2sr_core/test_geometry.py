@@ -165,3 +165,11 @@ def test_look_at_along_the_up_axis_is_still_a_rotation():
     assert torch.isfinite(T).all()
     assert torch.allclose(R.T @ R, torch.eye(3, dtype=F64), atol=1e-12)
     assert torch.allclose(R[:, 2], torch.tensor([0.0, -1.0, 0.0], dtype=F64))
+
+
+def test_look_at_a_target_at_the_eye_or_with_no_up_is_refused():
+    eye = torch.tensor([1.0, 2.0, 3.0], dtype=F64)
+    for target, up in ((eye.clone(), None), (eye + 1, torch.zeros(3, dtype=F64)),
+                       (torch.tensor([math.nan, 0.0, 0.0], dtype=F64), None)):  # each gave a NaN rotation
+        with pytest.raises(ValueError, match="look_at needs finite eye != target and a non-zero up"):
+            look_at(eye, target, up)

@@ -96,6 +96,11 @@ def test_bad_windows_raise_clear_errors(frames, reconstructor):
         reconstructor.reconstruct([f0.rgb, f1.rgb], cams[:1])
     with pytest.raises(ValueError, match="view 1: image is"):
         reconstructor.reconstruct([f0.rgb, f1.rgb[:100]], cams)
+    chw = torch.from_numpy(f1.rgb).permute(2, 0, 1)  # [3, H, W] is accepted, so its size is read as such
+    with pytest.raises(ValueError, match=f"view 1: image is {W}x{H - 8} but its camera is {W}x{H}"):
+        reconstructor.reconstruct([f0.rgb, chw[:, : H - 8]], cams)
+    with pytest.raises(ValueError, match="view 1: expected a Camera .* got tuple"):
+        reconstructor.reconstruct([f0.rgb, f1.rgb], [cams[0], (cams[1].K, cams[1].T_world_cam)])
     small = Camera(cams[1].K, cams[1].T_world_cam, W, H - 8)
     with pytest.raises(ValueError, match="one size"):
         reconstructor.reconstruct([f0.rgb, f1.rgb[: H - 8]], [cams[0], small])
@@ -136,6 +141,8 @@ def test_a_uniform_view_gives_no_surfels(frames, reconstructor):
         flat = np.full_like(f1.rgb, value)
         out = reconstructor.reconstruct([f0.rgb, flat], [_camera(f0), _camera(f1)])
         assert len(out.surfels) == 0 and out.uniform_views == (1,)  # named, so callers can say why the window is empty
+        assert {"detect", "flow", "track", "triangulate", "total"} <= set(out.timings_ms)  # every stage, skipped at 0
+        assert out.timings_ms["triangulate"] == 0.0
         out = reconstructor.reconstruct([flat, flat.copy()], [_camera(f0), _camera(f1)])
         assert len(out.surfels) == 0 and out.uniform_views == (0, 1)
     out = reconstructor.reconstruct([f0.rgb, f1.rgb], [_camera(f0), _camera(f1)])

@@ -90,6 +90,37 @@ def test_foreign_ply_with_extra_properties_and_non_finite_row(tmp_path):
     assert torch.isfinite(s.means).all()  # invalid rows get finite placeholders
 
 
+def test_a_comment_that_names_end_header_does_not_end_the_header(tmp_path):
+    """The first "end_header" substring was taken for the header's end: a comment naming it read the data
+    11 bytes off (every row garbage, no error) or, before the element line, found no vertices."""
+    s = make_surfels(8)
+    records = surfels_to_gs_records(s)
+    props = "".join(f"property float {f}\n" for f in GS_FIELDS)
+    for comment_at in ("after the properties", "before the element"):
+        comment = "comment binary data follows end_header\n"
+        header = ("ply\nformat binary_little_endian 1.0\n" + (comment if comment_at != "after the properties" else "")
+                  + f"element vertex {len(records)}\n" + props + (comment if comment_at == "after the properties" else "")
+                  + "end_header\r\n")
+        path = tmp_path / "commented.ply"
+        path.write_bytes(header.encode() + records.tobytes())
+        back = read_splat_ply(path)
+        assert len(back) == int(s.valid.sum()) and back.valid.all(), comment_at  # the writer keeps the valid rows
+        torch.testing.assert_close(back.means, s.only_valid().means)
+
+
+def test_surfels_of_the_wrong_shape_are_refused_and_negative_scales_keep_their_size(tmp_path):
+    s = make_surfels(6)
+    with pytest.raises(ValueError, match=r"cannot write surfels: scales must be \[N, 2\]"):
+        write_splat_ply(tmp_path / "a.ply", Surfels(**{**vars(s), "scales": torch.full((6, 3), 0.1)}))
+    with pytest.raises(ValueError, match=r"cannot write surfels: means must be \[N, 3\]"):
+        write_splat_ply(tmp_path / "a.ply", Surfels(**{**vars(s), "means": s.means[:, :2]}))
+    assert not (tmp_path / "a.ply").exists()
+    # the renderer reads |s|; the writer clamped -0.05 to 1e-30, a surfel shrunk to nothing
+    flipped = Surfels(**{**vars(s), "scales": -s.scales, "valid": None})
+    back = read_splat_ply(write_splat_ply(tmp_path / "b.ply", flipped))
+    torch.testing.assert_close(back.scales, s.scales, rtol=1e-5, atol=1e-7)
+
+
 def test_rows_that_overflow_float32_are_invalid():
     rec = surfels_to_gs_records(make_surfels(4))  # its three valid rows
     rec = rec.astype([(n, "<f8") for n in rec.dtype.names])  # a double-precision file

@@ -206,10 +206,29 @@ def test_float64_input_keeps_dtype():
 
 
 def test_rejects_bad_config():
-    with pytest.raises(ValueError):
-        render_surfels(_camera(), Surfels.empty(), RenderConfig(sigma_cutoff=0.0))
+    disc = _disc([0.0, 0.0, 2.0], torch.eye(3), 0.2, [0.0, 1.0, 0.0], 0.9)
+    # NaN passed the "<= 0" checks and rendered a blank image; a float tile failed in torch.bincount
+    for bad, match in ((dict(sigma_cutoff=0.0), "sigma_cutoff"), (dict(sigma_cutoff=math.nan), "sigma_cutoff"),
+                       (dict(min_opacity=math.nan), "min_opacity"), (dict(min_opacity=1.5), "min_opacity"),
+                       (dict(near=math.nan), "near"), (dict(tile=8.0), "integer tile"), (dict(group_pairs=0), "integer tile"),
+                       (dict(max_alpha=1.0), "max_alpha")):
+        with pytest.raises(ValueError, match=match):
+            render_surfels(_camera(), disc, RenderConfig(**bad))
     with pytest.raises(ValueError):
         render_surfels(Camera(torch.eye(3), torch.eye(4), 0, 10), Surfels.empty())
+
+
+def test_surfels_of_the_wrong_shape_are_refused_by_name():
+    """3DGS-style [N, 3] scales or [N, 1] opacities failed deep in torch; a short valid mask silently
+    rendered only the surfels it covered."""
+    base = Surfels.cat([_disc([x, 0.0, 2.0], torch.eye(3), 0.1, [0.5, 0.5, 0.5], 0.9) for x in (-0.3, 0.0, 0.3)])
+    for field, value, match in (("scales", torch.full((3, 3), 0.1), r"scales must be \[N, 2\] with N = 3"),
+                                ("opacities", torch.full((3, 1), 0.9), r"opacities must be \[N\]"),
+                                ("valid", torch.ones(2, dtype=torch.bool), r"valid must be \[N\] with N = 3 \(means\), got \(2,\)"),
+                                ("means", torch.zeros(3, 2), r"means must be \[N, 3\]")):
+        bad = Surfels(**{**vars(base), field: value})
+        with pytest.raises(ValueError, match="render_surfels: " + match):
+            render_surfels(_camera(), bad)
 
 
 def test_surfels_from_synthetic_ground_truth_render_a_new_view():

@@ -158,3 +158,43 @@ def test_mesh_blocks_beyond_the_key_range_are_refused():
     with pytest.raises(ValueError, match="blocks of 1.0 m from the origin"):
         m.mesh_blocks(1.0)
     assert len(m.mesh_blocks(10.0)) > 0  # larger blocks fit
+
+
+def test_sparse_depth_is_fused_where_open3d_samples_no_pixel_of_it():
+    """Open3D finds the blocks to touch from a subsample of the pixels and raised "No block is touched"
+    for depth whose valid pixels it skips (a render of a few surfels, every other row): a lost window."""
+    T = cam_at(0.0)
+    dense = plane_depth(T, -2.0)
+    one = np.full((H, W), np.nan, np.float32)
+    one[11, 13] = dense[11, 13]
+    rows = dense.copy()
+    rows[::2] = np.nan
+    for depth in (one, rows):
+        m = TsdfMap(TsdfConfig(voxel_size=0.04, sdf_trunc=0.16))
+        m.integrate(depth, np.full((H, W, 3), 200, np.uint8), K, T)
+        assert m.num_blocks > 0
+    pts = np.asarray(m.extract_mesh().vertices)
+    assert len(pts) > 0 and np.median(plane_distance(pts, -2.0)) < 0.02  # the odd rows still give the plane
+    at_max = TsdfMap(TsdfConfig(voxel_size=0.04, sdf_trunc=0.16, max_depth_m=5.0))
+    at_max.integrate(np.full((H, W), 5.0, np.float32), np.full((H, W, 3), 200, np.uint8), K, T)  # Open3D keeps < max
+    assert at_max.num_blocks == 0
+
+
+def test_a_camera_that_is_not_rigid_or_a_nan_block_size_is_refused():
+    m = TsdfMap(TsdfConfig())
+    depth, rgb = plane_depth(cam_at(0.0), -2.0), np.zeros((H, W, 3), np.uint8)
+    scaled = np.diag([2.0, 2.0, 2.0, 1.0])
+    singular = np.diag([1.0, 1.0, 0.0, 1.0])
+    for T in (scaled, singular):
+        with pytest.raises(ValueError, match="rigid transform"):
+            m.integrate(depth, rgb, K, T)
+    with pytest.raises(ValueError, match="fx, fy > 0"):
+        m.integrate(depth, rgb, np.diag([0.0, 110.0, 1.0]), cam_at(0.0))
+    assert m.num_blocks == 0
+    m.integrate(depth, rgb, K, cam_at(0.0))
+    for size in (math.nan, math.inf, 0.0):
+        with pytest.raises(ValueError, match="block_size_m must be finite and > 0"):
+            m.mesh_blocks(size)  # NaN gave the key (-2097152, 0, 0)
+    for count in (0, -5, 2.5):
+        with pytest.raises(ValueError, match="initial_block_count must be an integer >= 1"):
+            TsdfMap(TsdfConfig(initial_block_count=count))
