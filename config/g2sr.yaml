@@ -12,7 +12,8 @@ g2sr:
                                   #   (their header.frame_id must be world_frame: Odometry in 'odom' needs world_frame: odom)
     # The camera's optical frame (x right, y down, z forward) in the frame the pose messages describe:
     # x y z (metres) qx qy qz qw. Identity when 'pose' already is the optical frame's pose in 'map'.
-    # Example, body frame x-forward/z-up with the camera looking forward: [0, 0, 0, -0.5, 0.5, -0.5, 0.5]
+    # Example, body frame x-forward/z-up with the camera looking forward: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
+    # (floats throughout: rcl refuses a list that mixes integers and floats)
     T_pose_camera: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     input_qos: sensor_data        # [restart] sensor_data (best effort) | reliable | system_default
     input_qos_depth: 10           # [restart] subscription history depth (1..10000); raise it on a loaded machine: a full queue

@@ -47,7 +47,7 @@ from g2sr_ros.sync import ApproxTimeSync, Pair
 from g2sr_ros.transport_loss import PublicationGaps
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
-from msg_adapters.image import decode_color, depth_to_image_msg
+from msg_adapters.image import compressed_image_size, decode_color, depth_to_image_msg
 from msg_adapters.markers import MeshBlockDiff, serialize_mesh_blocks
 from msg_adapters.pointcloud import surfels_to_pointcloud2
 from msg_adapters.pose import pose_to_matrix
@@ -78,6 +78,7 @@ class _Info:
     K: np.ndarray  # [3, 3]
     width: int
     height: int
+    frame_id: str
 
 
 @dataclass
@@ -319,7 +320,7 @@ class G2srNode(Node):
                 self.drops["camera_info_invalid"] += 1
                 self.get_logger().warning(f"camera_info dropped: {err}", throttle_duration_sec=5.0)
                 return
-            self._pending.extend((p, now) for p in self._sync.add_info(stamp, _Info(K, w, h), now))
+            self._pending.extend((p, now) for p in self._sync.add_info(stamp, _Info(K, w, h, msg.header.frame_id), now))
             self._process_pending(now)
 
     def _on_pose(self, msg) -> None:
@@ -368,6 +369,20 @@ class G2srNode(Node):
     def _on_synced_frame(self, pair: Pair, T_world_cam: np.ndarray) -> None:
         self.counts["synced"] += 1
         self._last_synced_s = time.monotonic()
+        info: _Info = pair.info
+        image_frame, info_frame = pair.image.header.frame_id.lstrip("/"), info.frame_id.lstrip("/")
+        if image_frame and info_frame and image_frame != info_frame:
+            # another camera's intrinsics (e.g. a RealSense remapped to its depth camera_info) reconstruct wrong depth
+            self.drops["camera_info_other_frame"] += 1
+            self.get_logger().warning(f"frame dropped: the image is in frame {image_frame!r} but its camera_info in "
+                                      f"{info_frame!r}: remap camera_info to the image's camera", throttle_duration_sec=5.0)
+            return
+        frame_id = image_frame or info_frame
+        if not frame_id:  # depth and camera_info would go out in frame '', which tf cannot place
+            self.drops["no_frame_id"] += 1
+            self.get_logger().warning("frame dropped: neither the image nor its camera_info has a header.frame_id "
+                                      "(the camera's optical frame)", throttle_duration_sec=5.0)
+            return
         decision = self._keyframes.decide(pair.stamp_ns, T_world_cam)
         if decision != "keyframe":
             if decision == "stamp_backwards":
@@ -375,22 +390,25 @@ class G2srNode(Node):
             else:
                 self.counts["no_motion"] += 1
             return
-        info: _Info = pair.info
         try:
-            rgb = decode_color(pair.image)
+            # a compressed image's size from its header first: one claiming a huge size is not decoded
+            size = compressed_image_size(pair.image) if hasattr(pair.image, "format") else None
+            rgb = decode_color(pair.image) if size in (None, (info.width, info.height)) else None
         except MessageDecodeError as err:
             self.drops["image_decode"] += 1
             self.get_logger().warning(f"image dropped: {err}", throttle_duration_sec=5.0)
             return
-        if rgb.shape[:2] != (info.height, info.width):
+        if rgb is not None:
+            size = (rgb.shape[1], rgb.shape[0])
+        if size != (info.width, info.height):
             self.drops["size_mismatch"] += 1
             self.get_logger().warning(
-                f"image dropped: it is {rgb.shape[1]}x{rgb.shape[0]} but its camera_info says {info.width}x{info.height}",
+                f"image dropped: it is {size[0]}x{size[1]} but its camera_info says {info.width}x{info.height}",
                 throttle_duration_sec=5.0,
             )
             return
         self.counts["keyframes"] += 1
-        window = self._keyframes.add(Keyframe(pair.stamp_ns, rgb, info.K, T_world_cam, pair.image.header.frame_id))
+        window = self._keyframes.add(Keyframe(pair.stamp_ns, rgb, info.K, T_world_cam, frame_id))
         if window is not None:
             self._enqueue(_Job(window, time.monotonic(), self._epoch))
 
@@ -691,7 +709,13 @@ def run_node(args: list[str] | None = None) -> tuple[int, MultiThreadedExecutor 
         print(f"g2sr: invalid configuration: {problem}", file=sys.stderr)
         return 2, None
     use_persistent_compile_cache()
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except _rclpy.RCLError as err:  # rcl parses --ros-args: a params file it cannot read or parse, a bad -p value
+        hint = (" (rcl wants every item of a list of one type: write numbers as floats, e.g. [0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0])"
+                if "same type" in str(err) else "")
+        print(f"g2sr: invalid ROS arguments: {' '.join(str(err).split())}{hint}", file=sys.stderr)
+        return 2, None
     node: G2srNode | None = None
     executor = MultiThreadedExecutor(num_threads=2)  # services answer while the subscriptions are busy
     try:

@@ -134,6 +134,8 @@ class NodeConfig:
                 e.append(f"{f.name} must be <= {MAX_DURATION_S:g} s, got {v}")
         if self.keyframe_min_translation_m == 0 and self.keyframe_min_rotation_deg == 0:
             e.append("keyframe_min_translation_m and keyframe_min_rotation_deg cannot both be 0")
+        if self.keyframe_min_rotation_deg > 180:  # no rotation is larger: the test never fired (no keyframe at all without the other)
+            e.append(f"keyframe_min_rotation_deg must be <= 180 (0 disables the test), got {self.keyframe_min_rotation_deg}")
         for n, lo in (("input_qos_depth", 1), ("queue_size", 1), ("block_size", 2), ("splats_per_block", 1),
                       ("max_map_splats", 1), ("max_triangles", 1)):
             if getattr(self, n) < lo:

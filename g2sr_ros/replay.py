@@ -152,7 +152,7 @@ class FrameLoader:
                         if status != "ok":
                             self._drop(f"pose_{status}")
                     elif topic == o.camera_info_topic:
-                        infos.append((stamp, *intrinsics_from_camera_info(msg)))
+                        infos.append((stamp, *intrinsics_from_camera_info(msg), msg.header.frame_id.lstrip("/")))
                     elif topic == o.image_topic:
                         images.append((stamp, msg))
                     else:
@@ -180,7 +180,11 @@ class FrameLoader:
                 self._drop(f"no_pose_{found.status}")
                 continue
             T = found.T_world_cam
-            _, K, w, h = infos[int(np.abs(info_stamps - stamp).argmin())]
+            _, K, w, h, info_frame = infos[int(np.abs(info_stamps - stamp).argmin())]
+            image_frame = msg.header.frame_id.lstrip("/")
+            if image_frame and info_frame and image_frame != info_frame:  # another camera's intrinsics: wrong depth
+                self._drop("camera_info_other_frame", ValueError(f"image in frame {image_frame!r}, camera_info in {info_frame!r}"))
+                continue
             try:
                 rgb = decode_color(msg)
             except MessageDecodeError as err:

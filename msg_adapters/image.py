@@ -65,6 +65,36 @@ def _raw_array(msg, allowed: tuple[str, ...]) -> tuple[np.ndarray, str]:
     return arr.astype(np.dtype(kind).newbyteorder("="), copy=False), encoding
 
 
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers (not DHT, JPG, DAC)
+
+
+def compressed_image_size(msg) -> tuple[int, int] | None:
+    """(width, height) that a PNG or JPEG CompressedImage's header claims, read without decoding; None for
+    other formats or a header that does not parse. Lets a caller that knows the camera's size refuse a
+    mismatch before decoding: a 17 KB JPEG claiming 32767x32767 took 12 s and 6 GB to decode."""
+    buf = as_bytes(msg.data, "CompressedImage.data").tobytes()
+    if buf[:8] == b"\x89PNG\r\n\x1a\n" and buf[12:16] == b"IHDR" and len(buf) >= 24:
+        return int.from_bytes(buf[16:20], "big"), int.from_bytes(buf[20:24], "big")
+    if buf[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= len(buf) and buf[i] == 0xFF:  # marker segments up to the frame header
+        marker = buf[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+        elif marker in _JPEG_SOF:
+            if i + 9 > len(buf):
+                return None
+            return int.from_bytes(buf[i + 7:i + 9], "big"), int.from_bytes(buf[i + 5:i + 7], "big")
+        elif marker == 0xDA:  # scan data before any frame header: not a JPEG OpenCV decodes either
+            return None
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+        else:
+            i += 2 + int.from_bytes(buf[i + 2:i + 4], "big")
+    return None
+
+
 def _imdecode(msg) -> np.ndarray:
     buf = as_bytes(msg.data, "CompressedImage.data")
     if buf.size == 0:

@@ -409,6 +409,21 @@ def test_module_entry_point_takes_ros_args_and_stops_on_sigint(tmp_path):
     assert bad.returncode == 2 and "window_size must be 2 or 3" in bad.stderr
 
 
+def test_ros_arguments_rcl_cannot_parse_are_a_configuration_error(tmp_path, capsys):
+    """rcl refuses a list mixing integers and floats (the yaml's own T_pose_camera example did), a params
+    file it cannot read or a malformed -p: that was a traceback from rclpy.init and exit status 1."""
+    import g2sr_ros.node as N
+
+    mixed = tmp_path / "mixed.yaml"
+    mixed.write_text("g2sr:\n  ros__parameters:\n    T_pose_camera: [0, 0, 0.1, 0, 0, 0, 1]\n")
+    for args in (["--params-file", str(mixed)], ["--params-file", str(tmp_path / "none.yaml")], ["-p", "window_size:=[2"]):
+        assert N.main(["--ros-args", *args]) == 2, args
+        err = capsys.readouterr().err
+        assert "g2sr: invalid ROS arguments: failed to initialize rcl" in err, err
+        assert ("write numbers as floats" in err) == (args[1] == str(mixed)), err  # the hint where it applies
+    assert not rclpy.ok()
+
+
 def test_main_treats_the_sigint_shutdown_race_as_a_clean_stop(monkeypatch):
     """SIGINT shuts the context down; if that lands while the executor builds its wait set, rclpy
     raises RCLError ("context is not valid"): a clean stop. The same error on a live context is not."""
@@ -889,9 +904,14 @@ def direct_node(ctx):
         node.destroy_node()
 
 
-def test_a_corrupt_compressed_image_is_a_counted_drop_and_blocks_no_later_frame(direct_node, frames):
+def test_a_corrupt_compressed_image_is_a_counted_drop_and_blocks_no_later_frame(direct_node, frames, monkeypatch):
     """A JPEG whose header claims 65535 x 65535 pixels (a few flipped bits) made OpenCV raise, not return None: the
     exception left the callback (ending spin()) and the frame stayed pending, re-raising on every callback."""
+    import g2sr_ros.node as node_module
+    from msg_adapters.image import decode_color
+
+    decoded = []
+    monkeypatch.setattr(node_module, "decode_color", lambda msg: decoded.append(msg) or decode_color(msg))
     node = direct_node(image_transport="compressed")
     f = frames[0]
     bad = color_to_compressed_msg(f.rgb, f.stamp_ns, "cam", quality=90)
@@ -902,12 +922,33 @@ def test_a_corrupt_compressed_image_is_a_counted_drop_and_blocks_no_later_frame(
     node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
     node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, "cam"))
     node._on_image(bad)
-    assert node.drops["image_decode"] == 1 and not node._pending
+    # the header's size is compared with the camera_info's before decoding (a decode took 12 s and 6 GB at 32767²)
+    assert node.drops["size_mismatch"] == 1 and not node._pending
     g = frames[2]
     node._on_pose(matrix_to_pose_stamped(g.T_world_cam, g.stamp_ns, "map"))
     node._on_info(camera_info_msg(g.K, W, H, g.stamp_ns, "cam"))
     node._on_image(color_to_compressed_msg(g.rgb, g.stamp_ns, "cam", quality=90))
     assert node.counts["keyframes"] == 1 and not node._pending
+    assert len(decoded) == 1  # the good image only
+
+
+def test_a_camera_info_of_another_frame_or_no_frame_id_at_all_is_a_counted_drop(direct_node, frames):
+    """An image paired with another camera's camera_info (e.g. a RealSense's depth camera) reconstructed wrong
+    depth without a word; with no frame_id anywhere the depth went out in frame ''."""
+    node = direct_node()
+    for k, (image_frame, info_frame) in enumerate((("color_optical", "depth_optical"), ("", ""))):
+        f = frames[k]
+        node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
+        node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, info_frame))
+        node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, image_frame))
+    assert node.drops["camera_info_other_frame"] == 1 and node.drops["no_frame_id"] == 1
+    assert node.counts["keyframes"] == 0 and not node._pending
+    for k, (image_frame, info_frame) in enumerate((("/cam_optical", "cam_optical"), ("", "cam_optical"))):
+        f = (frames[3], frames[-1])[k]  # a leading "/" is the same frame; an image without one takes its camera_info's
+        node._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
+        node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, info_frame))
+        node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, image_frame))
+    assert node.counts["keyframes"] == 2 and [k.frame_id for k in node._keyframes._window] == ["cam_optical"] * 2
 
 
 def test_parameters_that_would_fail_when_applied_are_refused(direct_node, tmp_path, monkeypatch):

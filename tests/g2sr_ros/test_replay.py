@@ -7,7 +7,7 @@ import pytest
 from g2sr_core.ply import read_splat_ply
 from g2sr_core.synthetic import make_sequence
 from g2sr_ros.bagio import BagReader, BagWriter
-from g2sr_ros.demo_bag import BagFrame, write_frames_to_bag
+from g2sr_ros.demo_bag import CAMERA_FRAME, BagFrame, write_frames_to_bag
 from g2sr_ros.replay import ReplayOptions, main, run_replay
 from g2sr_core.pipeline import ReconstructorConfig
 from msg_adapters.camera_info import camera_info_msg
@@ -101,13 +101,20 @@ def test_bad_messages_are_counted_not_fatal(sequence, tmp_path):
             w.write_raw(topic, msgtype, raw, t)
         last = sequence[-1].stamp_ns
         small = np.zeros((H // 2, W // 2, 3), np.uint8)
-        w.write("/camera/color/image_raw", color_to_image_msg(small, sequence[2].stamp_ns + 1000, "cam"), sequence[2].stamp_ns + 1000)
+        w.write("/camera/color/image_raw", color_to_image_msg(small, sequence[2].stamp_ns + 1000, CAMERA_FRAME),
+                sequence[2].stamp_ns + 1000)
         late = last + 2_000_000_000
         w.write("/camera/color/camera_info", camera_info_msg(sequence[0].K, W, H, late, "cam"), late)
         w.write("/camera/color/image_raw", color_to_image_msg(sequence[0].rgb, late, "cam"), late)
+        # another camera's camera_info nearest in time to an image: its intrinsics would give wrong depth
+        other = sequence[4].stamp_ns + 1000
+        K_depth = np.array(sequence[0].K, dtype=float)
+        K_depth[:2] *= 0.7
+        w.write("/camera/color/camera_info", camera_info_msg(K_depth, W, H, other, "depth_optical"), other)
+        w.write("/camera/color/image_raw", color_to_image_msg(sequence[4].rgb, other, CAMERA_FRAME), other)
     summary = run_replay(grid_opts(extra, tmp_path / "out", write_bag=False))
     dropped = summary["dropped"]
-    assert dropped.get("image_size_mismatch") == 1
+    assert dropped.get("image_size_mismatch") == 1 and dropped.get("camera_info_other_frame") == 1
     assert sum(v for k, v in dropped.items() if k.startswith("no_pose")) == 1
     assert summary["frames"] == len(sequence)
     assert summary["windows"] == 5

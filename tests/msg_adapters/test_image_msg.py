@@ -8,7 +8,7 @@ import pytest
 
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import (
-    color_to_compressed_msg, color_to_image_msg, decode_color, decode_depth, depth_to_image_msg,
+    color_to_compressed_msg, color_to_image_msg, compressed_image_size, decode_color, decode_depth, depth_to_image_msg,
 )
 
 RNG = np.random.default_rng(0)
@@ -110,6 +110,29 @@ def test_depth_round_trip_and_invalid_values():
     assert np.isnan(decode_depth(inf)[0, :2]).all() and decode_depth(inf)[0, 2] == 2.0
     be = raw("32FC1", np.array([[1.25, 3.5]], ">f4"), bigendian=True)
     assert np.array_equal(decode_depth(be), np.array([[1.25, 3.5]], np.float32))
+
+
+def claiming(msg, width, height):
+    """The compressed message with its header's size patched (the pixel data unchanged)."""
+    data = bytearray(msg.data)
+    if data[:4] == b"\x89PNG":
+        data[16:24] = struct.pack(">II", width, height)
+    else:
+        i = 2
+        while data[i + 1] not in (0xC0, 0xC1, 0xC2):  # to the frame header, over the other segments
+            i += 2 + struct.unpack(">H", bytes(data[i + 2:i + 4]))[0]
+        data[i + 5:i + 9] = struct.pack(">HH", height, width)
+    return SimpleNamespace(format=msg.format, data=bytes(data))
+
+
+@pytest.mark.parametrize("fmt", ["png", "jpeg"])
+def test_the_size_a_compressed_header_claims_is_read_without_decoding(fmt):
+    msg = color_to_compressed_msg(RGB, 0, "cam", fmt)
+    assert compressed_image_size(msg) == (7, 6)
+    # a 17 KB JPEG claiming 32767x32767 took 12 s and 6 GB to decode: the node compares this size first
+    assert compressed_image_size(claiming(msg, 32767, 32000)) == (32767, 32000)
+    assert compressed_image_size(SimpleNamespace(format=fmt, data=bytes(msg.data)[:3])) is None
+    assert compressed_image_size(SimpleNamespace(format="bmp", data=cv2.imencode(".bmp", RGB)[1].tobytes())) is None
 
 
 def test_compressed_depth_formats():
