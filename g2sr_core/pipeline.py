@@ -18,7 +18,7 @@ from g2sr_core.image import fit_to_multiple, image_std, to_rgb_float
 from g2sr_core.render import render_surfels
 from g2sr_core.track import BORDER_MARGIN_PX, track_splats, trackable_blocks
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
-from g2sr_core.types import Camera, Splats2D, Surfels, as_index, camera_problem
+from g2sr_core.types import Camera, Splats2D, Surfels, as_index, camera_problem, integer_settings_problem
 
 THREE_VIEW_MODES = ("joint", "pairs")
 # Camera centres farther than this from the world origin are refused: cameras, 2D splats and surfels are
@@ -59,6 +59,9 @@ class ReconstructorConfig:
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
 
     def validate(self) -> None:
+        problem = integer_settings_problem(self)
+        if problem is not None:
+            raise ValueError(problem)
         try:
             kind = torch.device(self.device).type
         except (RuntimeError, TypeError):

@@ -33,7 +33,7 @@ from torch import Tensor
 from g2sr_core.geometry import rotmat_to_quat
 from g2sr_core.compiled import Kernels
 from g2sr_core.lm_kernels import dot3, lm_iteration, normal_equations, sum_terms
-from g2sr_core.types import Camera, Surfels, put_rows, take_rows
+from g2sr_core.types import Camera, Surfels, integer_settings_problem, put_rows, take_rows
 
 _F64 = torch.float64
 PRECISIONS = {"float32": torch.float32, "float64": torch.float64}
@@ -76,6 +76,9 @@ class TriangulationConfig:
 
     def validate(self) -> None:
         """ValueError naming the first setting out of its range."""
+        problem = integer_settings_problem(self)
+        if problem is not None:
+            raise ValueError(problem)
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {self.precision!r}")
         if not self.max_iters >= 1:

@@ -105,6 +105,18 @@ def skew_problem(fx: float, skew: float) -> str | None:
             "rectify the images, or calibrate without skew")
 
 
+def integer_settings_problem(config) -> str | None:
+    """The first field of a settings dataclass annotated ``int`` (or ``int | None``) whose value is not an
+    integer, or None: a float block size looked for the weights file "detector_s8.0_t4.pt", a float
+    iteration count failed inside the solver's loop."""
+    for f in fields(config):
+        if str(f.type).replace(" ", "") in ("int", "int|None", "Optional[int]"):
+            value = getattr(config, f.name)
+            if not (value is None and "None" in str(f.type)) and (isinstance(value, bool) or not isinstance(value, numbers.Integral)):
+                return f"{f.name} must be an integer, got {value!r}"
+    return None
+
+
 def camera_problem(cam: Camera) -> str | None:
     """What makes ``cam`` no pinhole camera with a rigid pose, or None: K [3, 3] finite with fx, fy > 0,
     K[1, 0] = 0, no skew (|K[0, 1]| <= MAX_SKEW_RATIO fx), fx, fy, |cx|, |cy| <= MAX_INTRINSIC_PX and last row (0, 0, 1); T_world_cam [4, 4] finite with bottom row (0, 0, 0, 1) and a

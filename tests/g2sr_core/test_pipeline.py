@@ -225,6 +225,9 @@ def test_a_window_where_nothing_tracks_gives_no_surfels_and_no_error(frames, rec
         ({"block_size": 100000}, "block_size must be 2..64"),
         ({"block_size": 8, "splats_per_block": 65}, "splats_per_block 1..block_size"),
         ({"flow_finest_scale": -1}, "flow_finest_scale"),
+        ({"block_size": 8.0}, "block_size must be an integer, got 8.0"),  # looked for "detector_s8.0_t4.pt"
+        ({"flow_finest_scale": 1.5}, "flow_finest_scale must be an integer"),
+        ({"splats_per_block": True}, "splats_per_block must be an integer, got True"),
     ],
 )
 def test_config_is_validated(changes, match):

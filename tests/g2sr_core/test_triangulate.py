@@ -298,7 +298,7 @@ def test_bad_shapes_raise():
 
 
 @pytest.mark.parametrize("changes, match", [
-    ({"max_iters": 0}, "max_iters"), ({"min_parallax_deg": 90.0}, "min_parallax_deg"),
+    ({"max_iters": 0}, "max_iters"), ({"max_iters": 2.5}, "max_iters must be an integer, got 2.5"), ({"min_parallax_deg": 90.0}, "min_parallax_deg"),
     ({"straggler_fraction": 1.0}, "straggler_fraction"), ({"max_stretch": 0.5}, "max_stretch"),
     ({"max_objective": 0.0}, "max_objective"), ({"min_depth": float("nan")}, "min_depth"), ({"ftol": -1.0}, "ftol"),
 ])
