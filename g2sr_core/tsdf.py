@@ -81,6 +81,7 @@ class TsdfMap:
         if not np.issubdtype(np.asarray(depth_m).dtype, np.floating):  # 16UC1 millimetres read as metres fused nothing
             raise ValueError(f"depth must be float metres, got {np.asarray(depth_m).dtype} (16UC1 millimetres? divide by 1000)")
         depth = np.asarray(depth_m, dtype=np.float32)
+        rgb = np.asarray(rgb)
         if depth.ndim != 2:
             raise ValueError(f"depth must be [H, W], got shape {depth.shape}")
         if rgb.shape != depth.shape + (3,):
