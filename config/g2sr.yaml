@@ -20,6 +20,9 @@ g2sr:
                                   #   overwrites frames the node has not taken yet; DDS reports no loss, the node counts
                                   #   them from the sequence-number gaps (drop_image_lost etc. in /diagnostics)
     world_frame: map              # [restart] frame of ~/splats, ~/map_splats, ~/mesh (REP 105); poses must be in it (others dropped, counted)
+    camera_frame: ""              # optical frame of ~/depth: "" = the image's header.frame_id, and an image whose camera_info has
+                                  #   another frame_id is dropped (another camera's intrinsics; counted); set it when the two
+                                  #   publishers name the one camera differently, or neither names it
 
     # ---------------------------------------------------------------- synchronisation and poses
     sync_slop_s: 0.02             # image and camera_info pair when their stamps differ by at most this

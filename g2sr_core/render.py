@@ -14,6 +14,7 @@ Transmittance carries across slot chunks, so the result is exact.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -43,7 +44,7 @@ class RenderConfig:
     def validate(self) -> None:
         # written as "not (x > 0)" so that NaN fails too: a NaN cutoff or opacity rendered a blank image
         counts = (self.tile, self.chunk_pairs, self.chunk_pairs_cuda, self.group_pairs)
-        if not all(isinstance(c, int) and not isinstance(c, bool) and c > 0 for c in counts):
+        if not all(isinstance(c, numbers.Integral) and not isinstance(c, bool) and c > 0 for c in counts):
             raise ValueError(f"RenderConfig needs integer tile, chunk_pairs(_cuda), group_pairs > 0; got {counts}")
         if not (math.isfinite(self.sigma_cutoff) and self.sigma_cutoff > 0):
             raise ValueError(f"RenderConfig needs a finite sigma_cutoff > 0, got {self.sigma_cutoff}")

@@ -8,6 +8,7 @@ Open3D re-uses freed block buffers without clearing them).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import open3d as o3d
 import open3d.core as o3c
 
 from g2sr_core.files import replace_atomically
+from g2sr_core.types import RIGID_TOLERANCE
 
 BLOCK_RESOLUTION = 8  # voxels per block edge (Open3D's default)
 MESH_BLOCK_KEY_LIMIT = 1 << 20  # mesh_blocks packs keys in 21 bits per axis: |key| < 2^20 blocks
@@ -40,7 +42,8 @@ class TsdfConfig:
             )
         if self.clear_radius_m is not None and not (math.isfinite(self.clear_radius_m) and self.clear_radius_m > 0):
             raise ValueError(f"clear_radius_m must be finite and > 0, or None; got {self.clear_radius_m}")
-        if isinstance(self.initial_block_count, bool) or not isinstance(self.initial_block_count, int) or self.initial_block_count < 1:
+        count = self.initial_block_count
+        if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 1:
             raise ValueError(f"initial_block_count must be an integer >= 1, got {self.initial_block_count!r}")
 
 
@@ -95,9 +98,12 @@ class TsdfMap:
         depth_max = self.config.max_depth_m
         if self.config.clear_radius_m is not None:
             depth_max = min(depth_max, self.config.clear_radius_m)
-        if not (K[0, 0] > 0 and K[1, 1] > 0 and abs(np.linalg.det(T[:3, :3]) - 1.0) < 1e-3 and np.allclose(T[3], (0, 0, 0, 1))):
-            raise ValueError(f"K needs fx, fy > 0 and T_world_cam a rigid transform (rotation det 1, last row 0 0 0 1); "
-                             f"got fx {K[0, 0]:g}, fy {K[1, 1]:g}, det {np.linalg.det(T[:3, :3]):.6g}, last row {T[3].tolist()}")
+        R = T[:3, :3]
+        rigid = (np.abs(R.T @ R - np.eye(3)).max() <= RIGID_TOLERANCE and np.linalg.det(R) > 0
+                 and np.abs(T[3] - (0, 0, 0, 1)).max() <= RIGID_TOLERANCE)  # as camera_problem has it
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and rigid):
+            raise ValueError(f"K needs fx, fy > 0 and T_world_cam a rigid transform (a right-handed rotation, last row "
+                             f"0 0 0 1); got fx {K[0, 0]:g}, fy {K[1, 1]:g}, rotation {R.round(6).tolist()}, last row {T[3].tolist()}")
         # what Open3D would integrate (it keeps depth < depth_max); with none of it it raises "No block is touched"
         depth = np.where(np.isfinite(depth) & (depth > 0) & (depth < depth_max), depth, 0.0).astype(np.float32)
         if (depth > 0).any():

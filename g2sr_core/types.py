@@ -110,9 +110,10 @@ def integer_settings_problem(config) -> str | None:
     integer, or None: a float block size looked for the weights file "detector_s8.0_t4.pt", a float
     iteration count failed inside the solver's loop."""
     for f in fields(config):
-        if str(f.type).replace(" ", "") in ("int", "int|None", "Optional[int]"):
+        kind = "int" if f.type is int else str(f.type).replace(" ", "").replace("typing.", "")  # a string under PEP 563
+        if kind in ("int", "int|None", "None|int", "Optional[int]"):
             value = getattr(config, f.name)
-            if not (value is None and "None" in str(f.type)) and (isinstance(value, bool) or not isinstance(value, numbers.Integral)):
+            if not (value is None and kind != "int") and (isinstance(value, bool) or not isinstance(value, numbers.Integral)):
                 return f"{f.name} must be an integer, got {value!r}"
     return None
 

@@ -371,17 +371,20 @@ class G2srNode(Node):
         self._last_synced_s = time.monotonic()
         info: _Info = pair.info
         image_frame, info_frame = pair.image.header.frame_id.lstrip("/"), info.frame_id.lstrip("/")
+        if self.config.camera_frame:
+            image_frame = info_frame = self.config.camera_frame
         if image_frame and info_frame and image_frame != info_frame:
             # another camera's intrinsics (e.g. a RealSense remapped to its depth camera_info) reconstruct wrong depth
             self.drops["camera_info_other_frame"] += 1
             self.get_logger().warning(f"frame dropped: the image is in frame {image_frame!r} but its camera_info in "
-                                      f"{info_frame!r}: remap camera_info to the image's camera", throttle_duration_sec=5.0)
+                                      f"{info_frame!r}: remap camera_info to the image's camera, or set camera_frame if both are that camera",
+                                      throttle_duration_sec=5.0)
             return
         frame_id = image_frame or info_frame
         if not frame_id:  # depth and camera_info would go out in frame '', which tf cannot place
             self.drops["no_frame_id"] += 1
             self.get_logger().warning("frame dropped: neither the image nor its camera_info has a header.frame_id "
-                                      "(the camera's optical frame)", throttle_duration_sec=5.0)
+                                      "(the camera's optical frame): set the parameter camera_frame", throttle_duration_sec=5.0)
             return
         decision = self._keyframes.decide(pair.stamp_ns, T_world_cam)
         if decision != "keyframe":

@@ -55,6 +55,7 @@ class NodeConfig:
     input_qos: str = "sensor_data"
     input_qos_depth: int = 10
     world_frame: str = "map"
+    camera_frame: str = ""  # "" = the image's header.frame_id (checked against its camera_info's); else used as is
     # sync and poses
     sync_slop_s: float = 0.02
     sync_timeout_s: float = 1.0
@@ -163,6 +164,8 @@ class NodeConfig:
             e.append("world_frame must not be empty")
         elif self.world_frame.startswith("/"):  # tf2 refuses such frame ids: no output could be placed
             e.append(f"world_frame must not start with '/' (tf2 frame ids do not), got {self.world_frame!r}")
+        if self.camera_frame.startswith("/"):
+            e.append(f"camera_frame must not start with '/' (tf2 frame ids do not), got {self.camera_frame!r}")
         if not self.output_dir:
             e.append("output_dir must not be empty")
         else:

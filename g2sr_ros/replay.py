@@ -70,6 +70,7 @@ class ReplayOptions:
     map_every: int | None = None  # add every n-th window to the map/mesh/output bag (default: the context gap)
     pose_tolerance_s: float = 0.5  # bracketing poses farther apart than this: frame dropped
     depth_tolerance_s: float = 0.02
+    check_camera_info_frame: bool = True  # drop an image whose nearest camera_info has another frame_id
     write_bag: bool = True
     progress: bool = True
     reconstructor: ReconstructorConfig = field(default_factory=ReconstructorConfig)
@@ -182,7 +183,7 @@ class FrameLoader:
             T = found.T_world_cam
             _, K, w, h, info_frame = infos[int(np.abs(info_stamps - stamp).argmin())]
             image_frame = msg.header.frame_id.lstrip("/")
-            if image_frame and info_frame and image_frame != info_frame:  # another camera's intrinsics: wrong depth
+            if o.check_camera_info_frame and image_frame and info_frame and image_frame != info_frame:  # another camera's intrinsics
                 self._drop("camera_info_other_frame", ValueError(f"image in frame {image_frame!r}, camera_info in {info_frame!r}"))
                 continue
             try:
@@ -475,6 +476,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-info-topic", default="/camera/color/camera_info")
     p.add_argument("--pose-topic", default="/camera/pose")
     p.add_argument("--gt-depth-topic", default="/camera/depth/image_raw")
+    p.add_argument("--no-camera-info-frame-check", action="store_true",
+                   help="use the camera_info whatever its frame_id (a bag that names the one camera in two ways); by "
+                        "default an image whose camera_info has another frame_id is dropped: another camera's intrinsics")
     p.add_argument("--views", type=int, choices=(2, 3), default=2)
     p.add_argument("--context-gap", type=at_least(2), default=None, help="frames between context views (default: keyframe policy)")
     p.add_argument("--window-stride", type=at_least(1), default=1,
@@ -515,7 +519,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     opts = ReplayOptions(
         bag=a.bag, out=a.out, image_topic=a.image_topic, camera_info_topic=a.camera_info_topic, pose_topic=a.pose_topic,
-        gt_depth_topic=a.gt_depth_topic, views=a.views, context_gap=a.context_gap, window_stride=a.window_stride,
+        gt_depth_topic=a.gt_depth_topic, check_camera_info_frame=not a.no_camera_info_frame_check, views=a.views, context_gap=a.context_gap, window_stride=a.window_stride,
         width=a.width, height=a.height, device=reconstructor.device, max_windows=a.max_windows, method=a.method,
         map_every=a.map_every, write_bag=not a.no_output_bag, progress=not a.quiet,
         reconstructor=reconstructor,

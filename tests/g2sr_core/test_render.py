@@ -216,6 +216,9 @@ def test_rejects_bad_config():
             render_surfels(_camera(), disc, RenderConfig(**bad))
     with pytest.raises(ValueError):
         render_surfels(Camera(torch.eye(3), torch.eye(4), 0, 10), Surfels.empty())
+    import numpy as np
+
+    assert torch.isfinite(render_surfels(_camera(), disc, RenderConfig(tile=np.int64(8))).depth).any()
 
 
 def test_surfels_of_the_wrong_shape_are_refused_by_name():

@@ -185,7 +185,8 @@ def test_a_camera_that_is_not_rigid_or_a_nan_block_size_is_refused():
     depth, rgb = plane_depth(cam_at(0.0), -2.0), np.zeros((H, W, 3), np.uint8)
     scaled = np.diag([2.0, 2.0, 2.0, 1.0])
     singular = np.diag([1.0, 1.0, 0.0, 1.0])
-    for T in (scaled, singular):
+    sheared = np.diag([2.0, 0.5, 1.0, 1.0])  # det 1, no rotation
+    for T in (scaled, singular, sheared):
         with pytest.raises(ValueError, match="rigid transform"):
             m.integrate(depth, rgb, K, T)
     with pytest.raises(ValueError, match="fx, fy > 0"):
@@ -198,3 +199,7 @@ def test_a_camera_that_is_not_rigid_or_a_nan_block_size_is_refused():
     for count in (0, -5, 2.5):
         with pytest.raises(ValueError, match="initial_block_count must be an integer >= 1"):
             TsdfMap(TsdfConfig(initial_block_count=count))
+    assert TsdfMap(TsdfConfig(initial_block_count=np.int64(100))).num_blocks == 0  # numpy integers are integers
+    float32_pose = cam_at(0.3).astype(np.float32).astype(np.float64)
+    float32_pose[:3, :3] = np.array([[0.36, 0.48, -0.8], [-0.8, 0.6, 0.0], [0.48, 0.64, 0.6]], np.float32)
+    m.integrate(depth, rgb, K, float32_pose)  # a rotation rounded to float32 is rigid

@@ -87,3 +87,25 @@ def test_put_rows_writes_the_rows_it_is_given():
     put_rows(t, idx, torch.ones(2, 2, 2) * torch.tensor([2.0, 3.0]).view(2, 1, 1))
     assert t[:, 0, 0].tolist() == [0.0, 3.0, 0.0, 0.0, 2.0]
     assert torch.equal(take_rows(t, idx), t[idx])
+
+
+def test_integer_settings_are_checked_in_every_spelling_of_an_optional_int():
+    from dataclasses import dataclass as dc
+    from typing import Optional
+
+    from g2sr_core.types import integer_settings_problem
+
+    @dc
+    class Settings:
+        a: int = 1
+        b: "int | None" = None
+        c: "None | int" = None
+        d: Optional[int] = None
+        e: float = 0.5
+
+    assert integer_settings_problem(Settings()) is None
+    assert integer_settings_problem(Settings(a=np.int32(3), d=4)) is None
+    for field in "abcd":
+        assert integer_settings_problem(Settings(**{field: 2.0})) == f"{field} must be an integer, got 2.0"
+    assert integer_settings_problem(Settings(a=None)) == "a must be an integer, got None"
+    assert integer_settings_problem(Settings(a=True)) == "a must be an integer, got True"

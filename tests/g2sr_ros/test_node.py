@@ -906,7 +906,8 @@ def direct_node(ctx):
 
 def test_a_corrupt_compressed_image_is_a_counted_drop_and_blocks_no_later_frame(direct_node, frames, monkeypatch):
     """A JPEG whose header claims 65535 x 65535 pixels (a few flipped bits) made OpenCV raise, not return None: the
-    exception left the callback (ending spin()) and the frame stayed pending, re-raising on every callback."""
+    exception left the callback (ending spin()) and the frame stayed pending, re-raising on every callback. Its
+    header's size is now compared with the camera_info's before decoding (OpenCV's refusal: test_image_msg)."""
     import g2sr_ros.node as node_module
     from msg_adapters.image import decode_color
 
@@ -949,6 +950,13 @@ def test_a_camera_info_of_another_frame_or_no_frame_id_at_all_is_a_counted_drop(
         node._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, info_frame))
         node._on_image(color_to_image_msg(f.rgb, f.stamp_ns, image_frame))
     assert node.counts["keyframes"] == 2 and [k.frame_id for k in node._keyframes._window] == ["cam_optical"] * 2
+    named = direct_node(camera_frame="rig_camera")  # the two publishers name the one camera differently, or not at all
+    for f, (image_frame, info_frame) in zip((frames[0], frames[-1]), (("color_optical", "depth_optical"), ("", ""))):
+        named._on_pose(matrix_to_pose_stamped(f.T_world_cam, f.stamp_ns, "map"))
+        named._on_info(camera_info_msg(f.K, W, H, f.stamp_ns, info_frame))
+        named._on_image(color_to_image_msg(f.rgb, f.stamp_ns, image_frame))
+    assert named.counts["keyframes"] == 2 and not named.drops.get("camera_info_other_frame") and not named.drops.get("no_frame_id")
+    assert [k.frame_id for k in named._keyframes._window] == ["rig_camera"] * 2
 
 
 def test_parameters_that_would_fail_when_applied_are_refused(direct_node, tmp_path, monkeypatch):

@@ -47,6 +47,7 @@ def test_from_mapping_coerces_ints_for_doubles_but_not_strings():
         ({"keyframe_min_translation_m": 0.0, "keyframe_min_rotation_deg": 0.0}, "cannot both be 0"),
         ({"keyframe_min_translation_m": 0.0, "keyframe_min_rotation_deg": 720.0}, r"keyframe_min_rotation_deg must be <= 180"),
         ({"max_map_splats": 0}, "max_map_splats must be >= 1"),
+        ({"camera_frame": "/cam"}, "camera_frame must not start with '/'"),
         ({"tsdf_sdf_trunc_m": 0.01}, "tsdf_sdf_trunc_m"),
         ({"T_pose_camera": [0, 0, 0, 0, 0, 0, 2]}, "unit norm"),
         ({"T_pose_camera": [0, 0, 0, 1]}, "7 finite numbers"),

@@ -1,5 +1,6 @@
 """g2sr-replay on small generated bags: windows, metrics, outputs, and bad input."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -115,6 +116,8 @@ def test_bad_messages_are_counted_not_fatal(sequence, tmp_path):
     summary = run_replay(grid_opts(extra, tmp_path / "out", write_bag=False))
     dropped = summary["dropped"]
     assert dropped.get("image_size_mismatch") == 1 and dropped.get("camera_info_other_frame") == 1
+    trusted = run_replay(replace(grid_opts(extra, tmp_path / "out2", write_bag=False), check_camera_info_frame=False))
+    assert "camera_info_other_frame" not in trusted["dropped"] and trusted["frames"] == len(sequence) + 1
     assert sum(v for k, v in dropped.items() if k.startswith("no_pose")) == 1
     assert summary["frames"] == len(sequence)
     assert summary["windows"] == 5
