@@ -17,7 +17,7 @@ import open3d as o3d
 import open3d.core as o3c
 
 from g2sr_core.files import replace_atomically
-from g2sr_core.types import RIGID_TOLERANCE
+from g2sr_core.types import rigid_pose_problem
 
 BLOCK_RESOLUTION = 8  # voxels per block edge (Open3D's default)
 MESH_BLOCK_KEY_LIMIT = 1 << 20  # mesh_blocks packs keys in 21 bits per axis: |key| < 2^20 blocks
@@ -45,14 +45,6 @@ class TsdfConfig:
         count = self.initial_block_count
         if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 1:
             raise ValueError(f"initial_block_count must be an integer >= 1, got {self.initial_block_count!r}")
-
-
-def _depth_points_world(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
-    """depth [H, W] (0 = none) -> the valid pixels' points in the world, [M, 3] float32."""
-    v, u = np.nonzero(depth)
-    z = depth[v, u].astype(np.float64)
-    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)  # [M, 3]
-    return np.ascontiguousarray(cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3], dtype=np.float32)
 
 
 class TsdfMap:
@@ -98,12 +90,11 @@ class TsdfMap:
         depth_max = self.config.max_depth_m
         if self.config.clear_radius_m is not None:
             depth_max = min(depth_max, self.config.clear_radius_m)
-        R = T[:3, :3]
-        rigid = (np.abs(R.T @ R - np.eye(3)).max() <= RIGID_TOLERANCE and np.linalg.det(R) > 0
-                 and np.abs(T[3] - (0, 0, 0, 1)).max() <= RIGID_TOLERANCE)  # as camera_problem has it
-        if not (K[0, 0] > 0 and K[1, 1] > 0 and rigid):
-            raise ValueError(f"K needs fx, fy > 0 and T_world_cam a rigid transform (a right-handed rotation, last row "
-                             f"0 0 0 1); got fx {K[0, 0]:g}, fy {K[1, 1]:g}, rotation {R.round(6).tolist()}, last row {T[3].tolist()}")
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise ValueError(f"K needs fx, fy > 0, got fx {K[0, 0]:g}, fy {K[1, 1]:g}")
+        problem = rigid_pose_problem(T)
+        if problem is not None:
+            raise ValueError(problem)
         # what Open3D would integrate (it keeps depth < depth_max); with none of it it raises "No block is touched"
         depth = np.where(np.isfinite(depth) & (depth > 0) & (depth < depth_max), depth, 0.0).astype(np.float32)
         if (depth > 0).any():
@@ -119,8 +110,8 @@ class TsdfMap:
                 # surfels, every other row) can miss them all. Then the blocks of every valid pixel's point.
                 if "No block is touched" not in str(err):
                     raise
-                blocks = self._vbg.compute_unique_block_coordinates(
-                    o3d.t.geometry.PointCloud(o3c.Tensor(_depth_points_world(depth, K, T))), trunc_voxels)
+                points = o3d.t.geometry.PointCloud.create_from_depth_image(d, intr, extr, 1.0, depth_max, stride=1)
+                blocks = self._vbg.compute_unique_block_coordinates(points, trunc_voxels)
             self._vbg.integrate(blocks, d, c, intr, intr, extr, 1.0, depth_max, trunc_voxels)
         self.frames_integrated += 1
         if self.config.clear_radius_m is not None:

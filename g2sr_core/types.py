@@ -146,10 +146,15 @@ def camera_problem(cam: Camera) -> str | None:
     beyond = intrinsics_range_problem(*(float(K64[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2))))
     if beyond is not None:
         return f"K has {beyond}"
-    R = T64[:3, :3]
-    bottom = np.abs(T64[3] - (0.0, 0.0, 0.0, 1.0)).max()
+    return rigid_pose_problem(T64)
+
+
+def rigid_pose_problem(T: np.ndarray) -> str | None:
+    """What makes a finite [4, 4] float64 T_world_cam no rigid transform with a right-handed rotation, or None."""
+    R = T[:3, :3]
+    bottom = np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max()
     if bottom > RIGID_TOLERANCE or np.abs(R.T @ R - np.eye(3)).max() > RIGID_TOLERANCE:
-        return f"T_world_cam is not a rigid transform [[R, t], [0, 0, 0, 1]] (transposed?): {T64.tolist()}"
+        return f"T_world_cam is not a rigid transform [[R, t], [0, 0, 0, 1]] (transposed?): {T.tolist()}"
     if np.linalg.det(R) < 0:
         return "T_world_cam's rotation is a reflection (det -1): a left-handed frame"
     return None

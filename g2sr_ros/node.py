@@ -395,7 +395,7 @@ class G2srNode(Node):
             return
         try:
             # a compressed image's size from its header first: one claiming a huge size is not decoded
-            size = compressed_image_size(pair.image) if hasattr(pair.image, "format") else None
+            size = compressed_image_size(pair.image)
             rgb = decode_color(pair.image) if size in (None, (info.width, info.height)) else None
         except MessageDecodeError as err:
             self.drops["image_decode"] += 1

@@ -70,8 +70,10 @@ _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame 
 
 def compressed_image_size(msg) -> tuple[int, int] | None:
     """(width, height) that a PNG or JPEG CompressedImage's header claims, read without decoding; None for
-    other formats or a header that does not parse. Lets a caller that knows the camera's size refuse a
-    mismatch before decoding: a 17 KB JPEG claiming 32767x32767 took 12 s and 6 GB to decode."""
+    a raw Image, other formats or a header that does not parse. Lets a caller that knows the camera's size
+    refuse a mismatch before decoding: a 17 KB JPEG claiming 32767x32767 took 12 s and 6 GB to decode."""
+    if not _is_compressed(msg):
+        return None
     buf = as_bytes(msg.data, "CompressedImage.data").tobytes()
     if buf[:8] == b"\x89PNG\r\n\x1a\n" and buf[12:16] == b"IHDR" and len(buf) >= 24:
         return int.from_bytes(buf[16:20], "big"), int.from_bytes(buf[20:24], "big")

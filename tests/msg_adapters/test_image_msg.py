@@ -133,6 +133,7 @@ def test_the_size_a_compressed_header_claims_is_read_without_decoding(fmt):
     assert compressed_image_size(claiming(msg, 32767, 32000)) == (32767, 32000)
     assert compressed_image_size(SimpleNamespace(format=fmt, data=bytes(msg.data)[:3])) is None
     assert compressed_image_size(SimpleNamespace(format="bmp", data=cv2.imencode(".bmp", RGB)[1].tobytes())) is None
+    assert compressed_image_size(color_to_image_msg(RGB, 0, "cam")) is None  # a raw Image has no header to read
     # decoded anyway: OpenCV refuses it (by raising cv2.error or by returning None, which is MessageDecodeError either way)
     with pytest.raises(MessageDecodeError, match="OpenCV (refused the data|could not decode)"):
         decode_color(claiming(msg, 65535, 65535))
