@@ -1,3 +1,4 @@
+import gc
 import time
 
 import numpy as np
@@ -20,8 +21,15 @@ def test_peak_memory_sees_a_freed_allocation_and_not_an_earlier_one(monkeypatch,
     elif not profiling.reset_peak_resident():
         pytest.skip("no /proc/self/clear_refs here")
     _allocate_and_free(300)  # an earlier, larger peak must not count
-    with PeakMemory("cpu") as pm:
-        _allocate_and_free(80)
+    # no collection inside the window: earlier tests' cyclic garbage (tensors of a reconstruction) freed there
+    # lowers the resident set by as much as the 80 MB raise it (one clean-clone CI run measured 0.0 MB both ways)
+    gc.collect()
+    gc.disable()
+    try:
+        with PeakMemory("cpu") as pm:
+            _allocate_and_free(80)
+    finally:
+        gc.enable()
     assert pm.method == method
     assert 60 < pm.peak_mb < 200
 
