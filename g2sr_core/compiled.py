@@ -116,6 +116,10 @@ class Kernels:
                 if compiled is None:
                     compiled = cls._compiled[name] = compile_kernel(fn, name)
             return compiled(*args)
+        except torch.OutOfMemoryError:
+            # the device's memory, not the compiler: this call runs eagerly (or raises the same error), the
+            # next one tries the compiled kernel again
+            return fn(*args)
         except Exception as exc:  # noqa: BLE001 - a compiler failure: this kernel falls back, once, loudly
             result = fn(*args)  # raises where the inputs are at fault: the kernel then stays compiled
             with cls._lock:
@@ -200,7 +204,8 @@ def kernel_store_dir() -> Path | None:
     ``g2sr_kernels/<fingerprint>`` in torch's compile cache (``TORCHINDUCTOR_CACHE_DIR``): the stored
     programs hold the generated C++ / triton source, and the cache beside them its built libraries.
     The fingerprint covers what a stored program depends on: torch, Python, the CPU's vector ISA,
-    the inductor options and this package's source (a changed kernel never loads an old program).
+    the inductor options, this package's source (a changed kernel never loads an old program) and
+    what torch's loader checks for GPU programs (``_loader_system``).
     Other fingerprints' stores unused for STALE_STORE_DAYS are deleted (``_open_store``)."""
     chosen = os.environ.get(STORE_ENV)
     if chosen == "off" or not hasattr(torch.compiler, "load_compiled_function"):  # an older torch: no ahead-of-time API
@@ -216,11 +221,30 @@ def kernel_store_dir() -> Path | None:
 def _fingerprint() -> str:
     h = hashlib.sha256()
     for part in (torch.__version__, sys.version, platform.machine(), torch.backends.cpu.get_cpu_capability(),
-                 repr(sorted(INDUCTOR_OPTIONS.items())), repr(sorted(_PRECOMPILE_CONFIG.items()))):
+                 repr(sorted(INDUCTOR_OPTIONS.items())), repr(sorted(_PRECOMPILE_CONFIG.items())), _loader_system()):
         h.update(part.encode() + b"\0")
     for source in sorted(Path(__file__).parent.glob("*.py")):
         h.update(source.name.encode() + b"\0" + source.read_bytes())
     return h.hexdigest()[:16]
+
+
+def _loader_system() -> str:
+    """The GPU toolkit, triton version and GPU that torch's loader compares with a stored program's
+    (``SystemInfo``): one that differs refuses to load. In the fingerprint, a CUDA-less process, another
+    GPU or another toolkit sharing the cache keeps a store of its own instead of finding the others'
+    programs unloadable."""
+    try:
+        from torch._dynamo.package import SystemInfo
+
+        info = SystemInfo.current()
+        return repr((info.toolkit_version, info.triton_version, info.gpu_name))
+    except Exception:  # noqa: BLE001 - a torch without it (or a GPU query that fails): the toolkit alone
+        return repr((torch.version.cuda, torch.version.hip))
+
+
+# How torch's loader refuses a program made on another system (SystemInfo.check_compatibility), as
+# opposed to a damaged file: the program is fine, only not for this process.
+_INCOMPATIBLE = ("Compile package was created with", "is not available")
 
 
 class PrecompiledKernel:
@@ -317,8 +341,17 @@ class PrecompiledKernel:
         try:
             with open(path, "rb") as fh:
                 return torch.compiler.load_compiled_function(fh, f_globals=self.fn.__globals__)
-        except Exception as exc:  # noqa: BLE001 - a damaged or foreign file: compile anew, drop the file
-            log.warning("%s: ignoring unreadable stored program %s (%s: %s)", self.directory.name, path,
-                        type(exc).__name__, str(exc)[:200])
-            path.unlink(missing_ok=True)
-            return None
+        except RuntimeError as exc:
+            if any(marker in str(exc) for marker in _INCOMPATIBLE):  # kept: it serves the system that made it
+                log.info("%s: skipping stored program %s made for another system (%s)", self.directory.name, path, str(exc)[:200])
+                return None
+            return self._drop(path, exc)
+        except Exception as exc:  # noqa: BLE001 - a damaged or foreign file
+            return self._drop(path, exc)
+
+    def _drop(self, path: Path, exc: Exception) -> None:
+        """A damaged or foreign file: deleted (its kernel compiles anew) -> None."""
+        log.warning("%s: ignoring unreadable stored program %s (%s: %s)", self.directory.name, path,
+                    type(exc).__name__, str(exc)[:200])
+        path.unlink(missing_ok=True)
+        return None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -44,6 +45,16 @@ class DenseFlowTriangulator:
         self.fb = fb_threshold_px
         self.min_cos = float(np.cos(np.deg2rad(min_parallax_deg)))
         self.device = torch.device(device)
+
+    def triangulate_window(self, images: Sequence[np.ndarray | Tensor], cams: Sequence[Camera]) -> DensePoints:
+        """Every consecutive view pair of a window ((0,1), then (1,2) for 3 views: the pairs G2SR's
+        3-view pairs mode solves) -> their points concatenated, stage times summed."""
+        if len(images) != len(cams) or len(images) < 2:
+            raise ValueError(f"a dense window needs >= 2 views with one camera each, got {len(images)} images and {len(cams)} cameras")
+        parts = [self.triangulate(images[a], images[a + 1], cams[a].to(self.device), cams[a + 1].to(self.device))
+                 for a in range(len(images) - 1)]
+        timings = {k: sum(p.timings_ms[k] for p in parts) for k in parts[0].timings_ms}
+        return DensePoints(torch.cat([p.points for p in parts]), torch.cat([p.colors for p in parts]), timings)
 
     @torch.inference_mode()
     def triangulate(self, image0: np.ndarray, image1: np.ndarray, cam0: Camera, cam1: Camera) -> DensePoints:

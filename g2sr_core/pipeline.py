@@ -16,6 +16,7 @@ from g2sr_core.detect import DetectorConfig, build_detector
 from g2sr_core.flow import FlowConfig, build_flow, flows_forward_backward
 from g2sr_core.image import fit_to_multiple, image_std, to_rgb_float
 from g2sr_core.render import render_surfels
+from g2sr_core.profiling import synchronize
 from g2sr_core.track import BORDER_MARGIN_PX, track_splats, trackable_blocks
 from g2sr_core.triangulate import TriangulationConfig, triangulate_surfels
 from g2sr_core.types import Camera, Splats2D, Surfels, as_index, camera_problem, integer_settings_problem
@@ -84,8 +85,12 @@ class ReconstructorConfig:
             raise ValueError(f"border_margin_px must be >= 0 and finite, got {self.border_margin_px}")
         if not 0 <= self.min_splat_opacity < 1:
             raise ValueError(f"min_splat_opacity must be in [0, 1), got {self.min_splat_opacity}")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError(f"device {self.device!r} requested but CUDA is not available")
+        if kind == "cuda":
+            if not torch.cuda.is_available():
+                raise ValueError(f"device {self.device!r} requested but CUDA is not available")
+            index, count = torch.device(self.device).index, torch.cuda.device_count()
+            if index is not None and index >= count:  # else "invalid device ordinal" deep in the detector
+                raise ValueError(f"device {self.device!r} requested but this machine has {count} CUDA device(s): cuda:0..cuda:{count - 1}")
         self.triangulation.validate()
 
     def flow_config(self) -> FlowConfig:
@@ -156,17 +161,15 @@ class _StageTimer:
     STAGES = ("flow", "detect", "track", "triangulate", "total")
 
     def __init__(self, device: torch.device):
-        self.sync = device.type == "cuda"
+        self.device = device
         self.ms: dict[str, float] = dict.fromkeys(self.STAGES, 0.0)  # every stage, 0 where a window skips it
 
     @contextmanager
     def __call__(self, name: str) -> Iterator[None]:
-        if self.sync:
-            torch.cuda.synchronize()
+        synchronize(self.device)
         t0 = time.perf_counter()
         yield
-        if self.sync:
-            torch.cuda.synchronize()
+        synchronize(self.device)
         self.ms[name] = self.ms.get(name, 0.0) + 1e3 * (time.perf_counter() - t0)
 
 

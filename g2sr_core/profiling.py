@@ -20,6 +20,15 @@ def median(xs: list[float]) -> float:
     return float(np.median(xs)) if xs else math.nan
 
 
+def synchronize(device: torch.device | str) -> None:
+    """Wait for the device's queued work (CUDA; no-op elsewhere), so a host clock read after it covers it.
+    The device itself, not the current one: on ``cuda:1`` a bare ``torch.cuda.synchronize()`` waits for
+    device 0."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def resident_bytes() -> int:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * _PAGE
@@ -69,7 +78,7 @@ class PeakMemory:
 
     def __enter__(self) -> "PeakMemory":
         if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
+            synchronize(self.device)
             self._base = torch.cuda.memory_allocated(self.device)
             torch.cuda.reset_peak_memory_stats(self.device)
             return self
@@ -89,7 +98,7 @@ class PeakMemory:
 
     def __exit__(self, *exc) -> None:
         if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
+            synchronize(self.device)
             peak = torch.cuda.max_memory_allocated(self.device)
         elif self.method == "sampled":
             self._stop.set()

@@ -15,6 +15,7 @@ flow-triangulation baseline.
 from __future__ import annotations
 
 import argparse
+import math
 import platform
 import sys
 import time
@@ -29,7 +30,7 @@ from g2sr_core.dense_baseline import DenseFlowTriangulator, render_points_depth
 from g2sr_core.files import check_result_file, json_text, write_text_atomically
 from g2sr_core.detect import weights_file
 from g2sr_core.pipeline import Reconstructor, ReconstructorConfig, override_config
-from g2sr_core.profiling import PeakMemory, median
+from g2sr_core.profiling import PeakMemory, median, synchronize
 from g2sr_core.render import render_surfels
 from g2sr_core.types import Camera
 from g2sr_ros.cli_args import at_least, image_side
@@ -69,6 +70,11 @@ def machine_description(device: str) -> str:
     return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
 
 
+def _per_s(count: float, ms: float) -> float:
+    """count per second of ms; NaN for a stage that took no time (every window reused)."""
+    return count / (ms / 1e3) if ms > 0 else math.nan
+
+
 def run_bench(bag: Path | None, views: int, width: int, height: int, device: str, windows: int, warmup: int, gap: int,
               detector: str = "learned", three_view_mode: str = ReconstructorConfig.three_view_mode,
               flow_finest_scale: int | None = None, settings: Sequence[str] = (), sliding: bool = False) -> dict:
@@ -82,7 +88,8 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
     plan = plan_windows(len(frames), views, gap, stride=gap if sliding else 1)
     if not plan:
         raise ValueError(f"{bag or 'the synthetic sequence'} has {len(frames)} usable frames: too few for {views} views at gap {gap}")
-    plan = [plan[i % len(plan)] for i in range(warmup + windows)]
+    distinct = len(plan)  # a short bag's windows repeat to make up warmup + windows
+    plan = [plan[i % distinct] for i in range(warmup + windows)]
     rec = Reconstructor(cfg)
     # as the node does at start-up: compile the kernels first, so that the first window's peak is a
     # reconstruction's working set, not the compiler's
@@ -91,12 +98,15 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
     dense = DenseFlowTriangulator(cfg.flow_config(), device=device)  # the same flow
     tsdf = _tsdf_map()
     stages: dict[str, list[float]] = {}
-    peaks, counts, new_counts, dense_ms, dense_render_ms = [], [], [], [], []
+    peaks, counts, new_counts, dense_ms, dense_render_ms, dense_points = [], [], [], [], [], []
 
     def add(name: str, ms: float) -> None:
         stages.setdefault(name, []).append(ms)
 
     for i, win in enumerate(plan):
+        if sliding and i and i % distinct == 0:
+            # a repeated window would be found whole in the reuse cache: start over as a fresh node would
+            rec.clear_cache()
         ctx = [frames[j] for j in win.context]
         imgs, cams = [f.rgb for f in ctx], [f.camera for f in ctx]
         with PeakMemory(device) as pm:
@@ -111,9 +121,11 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
                            tgt.T_world_cam.cpu().numpy().astype(np.float64))
         t2 = time.perf_counter()
         d0 = time.perf_counter()
-        dp = dense.triangulate(imgs[0], imgs[1], cams[0].to(device), cams[1].to(device))
+        dp = dense.triangulate_window(imgs, cams)  # every consecutive pair, as g2sr-replay --method dense
+        synchronize(device)
         d1 = time.perf_counter()
         render_points_depth(tgt, dp.points)
+        synchronize(device)
         d2 = time.perf_counter()
         # The first (cold) call shows the step's real working set: later calls reuse allocator caches.
         peaks.append(pm.peak_mb)
@@ -128,6 +140,7 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         new_counts.append(len(out.new_surfels))
         dense_ms.append(1e3 * (d1 - d0))
         dense_render_ms.append(1e3 * (d2 - d1))
+        dense_points.append(float(len(dp.points)))
     total = median(stages["total"])
     n_tri = median([float(c) for c in counts])
     wpath = weights_file(cfg.weights_path, cfg.block_size, cfg.splats_per_block)
@@ -142,6 +155,7 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         "detector": cfg.detector,
         "weights": str(wpath) if cfg.detector == "learned" else None,
         "windows": windows,
+        "distinct_windows": distinct,
         "rps": 1e3 / total,
         "per_stage_ms": {k: median(v) for k, v in stages.items()},
         "peak_mem_mb": max(peaks),
@@ -152,8 +166,10 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         "weights_mb": wpath.stat().st_size / 2**20 if cfg.detector == "learned" and wpath.exists() else 0.0,
         "splats_per_window": n_tri,
         "new_splats_per_window": median([float(c) for c in new_counts]),  # solved in this window (sliding: < all)
-        "triangulated_surfels_per_s": n_tri / (median(stages["triangulate"]) / 1e3),
-        "dense_baseline": {"rps": 1e3 / median(dense_ms), "total_ms": median(dense_ms), "render_ms": median(dense_render_ms)},
+        # the surfels this window solved (sliding: not the reused pair's) over the time it solved them in
+        "triangulated_surfels_per_s": _per_s(median([float(c) for c in new_counts]), median(stages["triangulate"])),
+        "dense_baseline": {"rps": 1e3 / median(dense_ms), "total_ms": median(dense_ms), "render_ms": median(dense_render_ms),
+                           "pairs": views - 1, "points_per_window": median(dense_points)},
         "g2sr_over_dense_rps": median(dense_ms) / total,
     }
 
@@ -168,6 +184,7 @@ def print_report(r: dict, out=None) -> None:
         print(f"{k:<24}{v:>12.2f}", file=out)
     rows = [
         ("RPS (detect-track-triangulate)", f"{r['rps']:.2f}"),
+        ("timed windows (distinct)", f"{r['windows']} ({r['distinct_windows']})"),
         ("peak memory [MB] (cold / warm median)", f"{r['peak_mem_mb']:.1f} / {r['peak_mem_mb_warm_median']:.1f}"),
         ("peak memory measured by", r["peak_mem_method"]),
         ("kernel compilation first [s / MB]", f"{r['compile_s']:.1f} / {r['compile_peak_mem_mb']:.0f}"),

@@ -19,7 +19,6 @@ from typing import Sequence
 
 import cv2
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from g2sr_core.compiled import use_persistent_compile_cache
@@ -240,14 +239,9 @@ class Replay:
             rec = self.reconstructor.reconstruct(imgs, cams)
             self.uniform_view_windows += bool(rec.uniform_views)
             return rec.surfels, rec.timings_ms
-        parts, timings = [], Counter()
         t0 = time.perf_counter()
-        for a, b in zip(range(len(frames) - 1), range(1, len(frames))):
-            dp = self.dense.triangulate(imgs[a], imgs[b], cams[a].to(self.opts.device), cams[b].to(self.opts.device))
-            parts.append(dp.points)
-            timings.update(dp.timings_ms)
-        timings["total"] = 1e3 * (time.perf_counter() - t0)
-        return torch.cat(parts), dict(timings)
+        dp = self.dense.triangulate_window(imgs, cams)
+        return dp.points, {**dp.timings_ms, "total": 1e3 * (time.perf_counter() - t0)}
 
     def _render(self, result, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
         cam = cam.to(self.opts.device)

@@ -277,3 +277,51 @@ def test_opening_a_store_deletes_only_other_versions_stores_unused_for_a_month(t
     assert not stale.exists() and recent.exists() and foreign.exists() and unrelated.exists()
     assert (root / ("a" * 16) / "last_used").exists()  # this version's store: stamped as used now
     CK._open_store.cache_clear()
+
+
+def test_a_program_made_for_another_gpu_is_kept_and_this_process_compiles_its_own(kernel_store, caplog, monkeypatch):
+    x, w = torch.randn(50, 3), torch.randn(50, 3)
+    CK.Kernels(True).run(weighted_rows, 50, x, w)
+    (stored,) = kernel_store.rglob("*.bin")
+    CK.Kernels._compiled.clear()
+
+    def refuse(fh, f_globals=None):  # torch's own refusal (SystemInfo.check_compatibility)
+        raise RuntimeError("Compile package was created with different GPU: cached=NVIDIA A100, current=NVIDIA H100")
+
+    monkeypatch.setattr(torch.compiler, "load_compiled_function", refuse)
+    with caplog.at_level(logging.INFO, logger=CK.__name__):
+        torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
+    assert "made for another system" in caplog.text and "unreadable" not in caplog.text
+    assert stored.exists() and len(list(kernel_store.rglob("*.bin"))) == 2  # the other system's, and this one's
+
+
+def test_the_store_is_per_gpu_toolkit_and_triton(monkeypatch):
+    here = CK._fingerprint()
+    monkeypatch.setattr(CK, "_loader_system", lambda: repr(("12.8", (3, 4), "NVIDIA H100 80GB HBM3")))
+    CK._fingerprint.cache_clear()
+    try:
+        assert CK._fingerprint() != here
+    finally:
+        monkeypatch.undo()
+        CK._fingerprint.cache_clear()
+    assert CK._fingerprint() == here
+
+
+def test_running_out_of_gpu_memory_does_not_turn_a_kernel_off(compiling, monkeypatch):
+    calls = []
+
+    def compiled_once_short_of_memory(fn, name):
+        def run(*args):
+            calls.append(len(calls))
+            if len(calls) == 1:
+                raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+            return fn(*args)
+        return run
+
+    monkeypatch.setattr(compiling, "compile_kernel", compiled_once_short_of_memory)
+    kernels, x = CK.Kernels(True), torch.arange(4.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "failed, running it eagerly" warning
+        assert torch.equal(kernels.run(double, 4, x), 2 * x)  # this call: eagerly
+        assert torch.equal(kernels.run(double, 4, x), 2 * x)  # the next: compiled again
+    assert calls == [0, 1] and CK.Kernels.failed() == {}

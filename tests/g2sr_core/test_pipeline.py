@@ -322,3 +322,42 @@ def test_warm_up_runs_every_kernel_and_is_skipped_when_nothing_compiles(reconstr
         "g2sr_core.triangulate.finish_problem",
         "g2sr_core.render._blend",
     }
+
+
+def test_a_cuda_device_the_machine_lacks_is_refused_by_index(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ValueError, match=r"'cuda:3' requested but this machine has 1 CUDA device\(s\): cuda:0..cuda:0"):
+        ReconstructorConfig(device="cuda:3").validate()
+    for device in ("cuda", "cuda:0"):
+        ReconstructorConfig(device=device).validate()
+
+
+def test_stage_times_wait_for_the_reconstructions_own_gpu(monkeypatch):
+    from g2sr_core.pipeline import _StageTimer
+
+    waited = []
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: waited.append(device))
+    timer = _StageTimer(torch.device("cuda:1"))
+    with timer("flow"):
+        pass
+    assert waited == [torch.device("cuda:1")] * 2  # a bare synchronize() waits for cuda:0 only
+    waited.clear()
+    with _StageTimer(torch.device("cpu"))("flow"):
+        pass
+    assert waited == []
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_compiled_cuda_kernels_match_eager_cuda(frames, compiling):
+    # the suite runs kernels eagerly (tests/conftest.py): this is the one check of the triton programs
+    ctx = [frames[0], frames[GAP]]
+    config = ReconstructorConfig(device="cuda")
+    with compiling.eager_kernels():
+        eager = Reconstructor(config).reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx])
+    compiled = Reconstructor(config).reconstruct([f.rgb for f in ctx], [_camera(f) for f in ctx])
+    assert compiling.Kernels.failed() == {}, compiling.Kernels.failed()
+    assert compiling.Kernels._compiled  # the detector's and the triangulation's kernels did compile
+    assert abs(len(compiled.surfels) - len(eager.surfels)) <= 0.01 * len(eager.surfels)
+    m_eager, m_compiled = (_score(r.surfels.to("cpu"), frames[GAP // 2]) for r in (eager, compiled))
+    assert abs(m_compiled.abs_rel - m_eager.abs_rel) < 0.002 and abs(m_compiled.coverage - m_eager.coverage) < 0.01

@@ -450,8 +450,11 @@ def test_cuda_matches_cpu():
     cuda = {k: (v.cuda() if torch.is_tensor(v) else v) for k, v in sc.items() if k != "cams"}
     cuda["cams"] = sc["cams"]
     out = _run(cuda).to("cpu")
-    assert torch.equal(out.valid, cpu.valid)
-    torch.testing.assert_close(out.means[out.valid], cpu.means[cpu.valid], rtol=1e-4, atol=1e-5)
+    # float32 rounding differs between the devices: a splat at a validity threshold (the straggler
+    # cut-off, max_objective) may fall either side
+    assert (out.valid != cpu.valid).sum() <= 3 and cpu.valid.sum() > 2500
+    both = out.valid & cpu.valid
+    torch.testing.assert_close(out.means[both], cpu.means[both], rtol=1e-4, atol=1e-5)
 
 
 def test_surfels_seen_nearly_edge_on_are_invalid():

@@ -96,3 +96,30 @@ def test_bench_refuses_bad_devices_sizes_and_json_targets_before_running(tmp_pat
     notes.write_text("mine")
     assert main(["--bag", str(bag), "--json", str(notes)]) == 2
     assert "is not a JSON file: not replacing it" in capsys.readouterr().err and notes.read_text() == "mine"
+
+
+def test_the_3_view_dense_baseline_triangulates_both_pairs_as_the_replay_does(tmp_path):
+    reports = {}
+    for views in (2, 3):
+        out = tmp_path / f"{views}.json"
+        assert main(["--synthetic", "--views", str(views), "--width", "128", "--height", "96", "--windows", "1",
+                     "--warmup", "0", "--detector", "grid", "--json", str(out)]) == 0
+        reports[views] = json.loads(out.read_text())["dense_baseline"]
+    assert (reports[2]["pairs"], reports[3]["pairs"]) == (1, 2)
+    # windows (0, 4) and (0, 4, 8): the second pair's points come on top of the first's
+    assert reports[3]["points_per_window"] > 1.6 * reports[2]["points_per_window"] > 0
+
+
+def test_sliding_windows_of_a_short_bag_start_over_rather_than_reuse_every_window(monkeypatch, tmp_path):
+    import g2sr_ros.bench as bench
+
+    frames = bench.synthetic_frames
+    monkeypatch.setattr(bench, "synthetic_frames", lambda w, h: frames(w, h)[:13])  # two sliding 3-view windows
+    out = tmp_path / "short.json"
+    assert main(["--synthetic", "--views", "3", "--width", "128", "--height", "96", "--windows", "4", "--warmup", "1",
+                 "--sliding", "--detector", "grid", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["distinct_windows"] == 2 and r["windows"] == 4
+    # every window solves its new pair (the first of each pass both): none is found whole in the cache
+    assert r["per_stage_ms"]["triangulate"] > 0 and r["new_splats_per_window"] > 0
+    assert r["triangulated_surfels_per_s"] > 0
