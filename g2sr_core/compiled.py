@@ -20,6 +20,7 @@ import hashlib
 import logging
 import os
 import platform
+import re
 import shutil
 import sys
 import threading
@@ -116,9 +117,10 @@ class Kernels:
                 if compiled is None:
                     compiled = cls._compiled[name] = compile_kernel(fn, name)
             return compiled(*args)
-        except torch.OutOfMemoryError:
+        except torch.OutOfMemoryError as exc:
             # the device's memory, not the compiler: this call runs eagerly (or raises the same error), the
             # next one tries the compiled kernel again
+            log.warning("%s ran out of memory compiled (%s); this call runs eagerly", name, str(exc)[:200])
             return fn(*args)
         except Exception as exc:  # noqa: BLE001 - a compiler failure: this kernel falls back, once, loudly
             result = fn(*args)  # raises where the inputs are at fault: the kernel then stays compiled
@@ -204,8 +206,9 @@ def kernel_store_dir() -> Path | None:
     ``g2sr_kernels/<fingerprint>`` in torch's compile cache (``TORCHINDUCTOR_CACHE_DIR``): the stored
     programs hold the generated C++ / triton source, and the cache beside them its built libraries.
     The fingerprint covers what a stored program depends on: torch, Python, the CPU's vector ISA,
-    the inductor options, this package's source (a changed kernel never loads an old program) and
-    what torch's loader checks for GPU programs (``_loader_system``).
+    the inductor options and this package's source (a changed kernel never loads an old program); a
+    GPU program's file name adds the GPU it was made for (``program_tag``), so one store serves every
+    process of a machine whether or not it sees the GPU.
     Other fingerprints' stores unused for STALE_STORE_DAYS are deleted (``_open_store``)."""
     chosen = os.environ.get(STORE_ENV)
     if chosen == "off" or not hasattr(torch.compiler, "load_compiled_function"):  # an older torch: no ahead-of-time API
@@ -221,30 +224,38 @@ def kernel_store_dir() -> Path | None:
 def _fingerprint() -> str:
     h = hashlib.sha256()
     for part in (torch.__version__, sys.version, platform.machine(), torch.backends.cpu.get_cpu_capability(),
-                 repr(sorted(INDUCTOR_OPTIONS.items())), repr(sorted(_PRECOMPILE_CONFIG.items())), _loader_system()):
+                 repr(sorted(INDUCTOR_OPTIONS.items())), repr(sorted(_PRECOMPILE_CONFIG.items()))):
         h.update(part.encode() + b"\0")
     for source in sorted(Path(__file__).parent.glob("*.py")):
         h.update(source.name.encode() + b"\0" + source.read_bytes())
     return h.hexdigest()[:16]
 
 
-def _loader_system() -> str:
-    """The GPU toolkit, triton version and GPU that torch's loader compares with a stored program's
-    (``SystemInfo``): one that differs refuses to load. In the fingerprint, a CUDA-less process, another
-    GPU or another toolkit sharing the cache keeps a store of its own instead of finding the others'
-    programs unloadable."""
+@functools.lru_cache(maxsize=1)
+def _gpu_tag() -> str:
+    """"gpu" + a hash of the GPU toolkit, triton version and GPU that torch's loader compares with a GPU
+    program's (``SystemInfo.check_compatibility``: one that differs refuses to load). Asked only where
+    a GPU program is stored or found: it starts CUDA, as torch's own loader does."""
     try:
         from torch._dynamo.package import SystemInfo
 
         info = SystemInfo.current()
-        return repr((info.toolkit_version, info.triton_version, info.gpu_name))
-    except Exception:  # noqa: BLE001 - a torch without it (or a GPU query that fails): the toolkit alone
-        return repr((torch.version.cuda, torch.version.hip))
+        system = (info.toolkit_version, info.triton_version, info.gpu_name)
+    except Exception:  # noqa: BLE001 - a torch without it, or a GPU query that fails: the toolkit alone
+        system = (torch.version.cuda, torch.version.hip)
+    return "gpu" + hashlib.sha256(repr(system).encode()).hexdigest()[:12]
+
+
+def program_tag(args: tuple) -> str:
+    """The system a program compiled for these arguments runs on: "cpu" (any process of the machine
+    loads it) or ``_gpu_tag()`` (only a process with the same GPU, toolkit and triton can)."""
+    gpu = any(isinstance(a, torch.Tensor) and a.device.type != "cpu" for a in args)
+    return _gpu_tag() if gpu else "cpu"
 
 
 # How torch's loader refuses a program made on another system (SystemInfo.check_compatibility), as
 # opposed to a damaged file: the program is fine, only not for this process.
-_INCOMPATIBLE = ("Compile package was created with", "is not available")
+_INCOMPATIBLE = re.compile(r"Compile package was created with .*|(cuda|xpu) is not available", re.DOTALL)
 
 
 class PrecompiledKernel:
@@ -273,7 +284,7 @@ class PrecompiledKernel:
                 program = self._match(args)  # another thread may have compiled it meanwhile
                 if program is None and self._jit is None and len(self.programs) < MAX_PROGRAMS_PER_KERNEL:
                     with self._store_lock():
-                        self._load_new()  # another process may have stored one since
+                        self._load_new(args)  # another process may have stored one since
                         program = self._match(args)
                         if program is None:
                             self._add_program(args)
@@ -296,6 +307,8 @@ class PrecompiledKernel:
         try:
             with torch._dynamo.config.patch(**_PRECOMPILE_CONFIG):
                 program = _jit(self.fn).aot_compile((args, {}))
+        except torch.OutOfMemoryError:
+            raise  # the device's memory, not the capture: Kernels.run runs this call eagerly, the next compiles
         except Exception as exc:  # noqa: BLE001 - dynamo's ahead-of-time capture is narrower than its JIT
             log.info("%s: no ahead-of-time program (%s: %s); compiling it at each start",
                      self.directory.name, type(exc).__name__, str(exc)[:200])
@@ -304,7 +317,7 @@ class PrecompiledKernel:
         self.programs = self.programs + (program,)
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            path = self.directory / f"{uuid.uuid4().hex}.bin"
+            path = self.directory / f"{program_tag(args)}-{uuid.uuid4().hex}.bin"
             program.save_compiled_function(str(path))  # written atomically
             self._seen.add(path)
         except Exception as exc:  # noqa: BLE001 - an unwritable store costs the next start its compile, nothing else
@@ -327,10 +340,14 @@ class PrecompiledKernel:
             if lock is not None:
                 lock.release()
 
-    def _load_new(self) -> None:
-        """Loads the stored programs not loaded yet."""
+    def _load_new(self, args: tuple = ()) -> None:
+        """Loads the stored programs not loaded yet that can run here: the CPU ones, and the GPU ones made
+        for this process's GPU once a call brings GPU arguments (asking which GPU before would start
+        CUDA in a process that may never use it). Other systems' programs stay on disk for them."""
+        here = program_tag(args)
         for path in sorted(self.directory.glob("*.bin")):
-            if path in self._seen:
+            tag = path.name.split("-", 1)[0]
+            if path in self._seen or (tag.startswith("gpu") and tag != here):
                 continue
             self._seen.add(path)
             program = self._load(path)
@@ -341,8 +358,12 @@ class PrecompiledKernel:
         try:
             with open(path, "rb") as fh:
                 return torch.compiler.load_compiled_function(fh, f_globals=self.fn.__globals__)
+        except torch.OutOfMemoryError as exc:  # the file is fine: a later search may load it
+            log.warning("%s: no memory to load %s (%s)", self.directory.name, path, str(exc)[:200])
+            self._seen.discard(path)
+            return None
         except RuntimeError as exc:
-            if any(marker in str(exc) for marker in _INCOMPATIBLE):  # kept: it serves the system that made it
+            if _INCOMPATIBLE.fullmatch(str(exc)):  # kept: it serves the system that made it
                 log.info("%s: skipping stored program %s made for another system (%s)", self.directory.name, path, str(exc)[:200])
                 return None
             return self._drop(path, exc)

@@ -155,7 +155,8 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         "detector": cfg.detector,
         "weights": str(wpath) if cfg.detector == "learned" else None,
         "windows": windows,
-        "distinct_windows": distinct,
+        "warmup": warmup,
+        "distinct_windows": min(distinct, warmup + windows),  # of the warmup + windows run (fewer: some repeat)
         "rps": 1e3 / total,
         "per_stage_ms": {k: median(v) for k, v in stages.items()},
         "peak_mem_mb": max(peaks),
@@ -184,7 +185,7 @@ def print_report(r: dict, out=None) -> None:
         print(f"{k:<24}{v:>12.2f}", file=out)
     rows = [
         ("RPS (detect-track-triangulate)", f"{r['rps']:.2f}"),
-        ("timed windows (distinct)", f"{r['windows']} ({r['distinct_windows']})"),
+        ("windows timed (distinct of all run)", f"{r['windows']} ({r['distinct_windows']} of {r['warmup'] + r['windows']})"),
         ("peak memory [MB] (cold / warm median)", f"{r['peak_mem_mb']:.1f} / {r['peak_mem_mb_warm_median']:.1f}"),
         ("peak memory measured by", r["peak_mem_method"]),
         ("kernel compilation first [s / MB]", f"{r['compile_s']:.1f} / {r['compile_peak_mem_mb']:.0f}"),

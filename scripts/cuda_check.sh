@@ -23,7 +23,8 @@ step() {  # step LIMIT_S NAME COMMAND...
   shift 2
   echo "=== $name (limit ${limit} s)"
   local t0=$SECONDS
-  timeout -k 15 "$limit" "$@" 2>&1  # -k: a step stuck in the driver ignores SIGTERM | tee "$OUT_DIR/$name.log"
+  # -k: a step stuck in the driver may ignore SIGTERM
+  timeout -k 15 "$limit" "$@" 2>&1 | tee "$OUT_DIR/$name.log"
   local rc=${PIPESTATUS[0]}
   echo "=== $name: exit $rc after $((SECONDS - t0)) s"
   [ "$rc" -eq 0 ] || status=1

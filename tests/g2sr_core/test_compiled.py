@@ -279,14 +279,20 @@ def test_opening_a_store_deletes_only_other_versions_stores_unused_for_a_month(t
     CK._open_store.cache_clear()
 
 
-def test_a_program_made_for_another_gpu_is_kept_and_this_process_compiles_its_own(kernel_store, caplog, monkeypatch):
+def test_a_program_torch_refuses_as_another_systems_is_kept_and_this_process_compiles_its_own(kernel_store, caplog, monkeypatch):
+    import dataclasses
+
+    from torch._dynamo.package import SystemInfo
+
     x, w = torch.randn(50, 3), torch.randn(50, 3)
     CK.Kernels(True).run(weighted_rows, 50, x, w)
     (stored,) = kernel_store.rglob("*.bin")
     CK.Kernels._compiled.clear()
 
-    def refuse(fh, f_globals=None):  # torch's own refusal (SystemInfo.check_compatibility)
-        raise RuntimeError("Compile package was created with different GPU: cached=NVIDIA A100, current=NVIDIA H100")
+    def refuse(fh, f_globals=None):  # torch's own refusal: "cuda is not available" here, "different GPU" on a GPU
+        here = SystemInfo.current()
+        here.check_compatibility(dataclasses.replace(here, gpu_name="another GPU"), "cuda")
+        raise AssertionError("SystemInfo.check_compatibility accepted another GPU")
 
     monkeypatch.setattr(torch.compiler, "load_compiled_function", refuse)
     with caplog.at_level(logging.INFO, logger=CK.__name__):
@@ -295,16 +301,34 @@ def test_a_program_made_for_another_gpu_is_kept_and_this_process_compiles_its_ow
     assert stored.exists() and len(list(kernel_store.rglob("*.bin"))) == 2  # the other system's, and this one's
 
 
-def test_the_store_is_per_gpu_toolkit_and_triton(monkeypatch):
-    here = CK._fingerprint()
-    monkeypatch.setattr(CK, "_loader_system", lambda: repr(("12.8", (3, 4), "NVIDIA H100 80GB HBM3")))
+def test_gpu_programs_carry_their_gpu_in_the_name_and_other_gpus_programs_are_left_alone(kernel_store, monkeypatch):
+    import dataclasses
+
+    from torch._dynamo.package import SystemInfo
+
+    x, w = torch.randn(50, 3), torch.randn(50, 3)
+    CK.Kernels(True).run(weighted_rows, 50, x, w)
+    (stored,) = kernel_store.rglob("*.bin")
+    assert stored.name.startswith("cpu-")  # any process of the machine loads it, whether it sees a GPU or not
+    other_gpu = stored.with_name("gpu0123456789ab-" + stored.name.split("-", 1)[1])
+    other_gpu.write_bytes(b"not loadable here")  # would be dropped as damaged if this process tried it
+    CK.Kernels._compiled.clear()
+    CK.Kernels(True).run(weighted_rows, 50, x, w)
+    assert CK.Kernels._compiled[f"{__name__}.weighted_rows"].loaded == 1 and other_gpu.exists()
+
+    # the tag follows the arguments' device and the GPU torch's loader checks; the store's name does not
+    store, gpu = CK._fingerprint(), (torch.empty(1, device="meta"),)
+    assert CK.program_tag((x, w)) == "cpu" and CK.program_tag(gpu).startswith("gpu")
+    here = CK.program_tag(gpu)
+    another = dataclasses.replace(SystemInfo.current(), gpu_name="NVIDIA H100 80GB HBM3", toolkit_version="12.8")
+    monkeypatch.setattr(SystemInfo, "current", classmethod(lambda cls: another))
+    CK._gpu_tag.cache_clear()
     CK._fingerprint.cache_clear()
     try:
-        assert CK._fingerprint() != here
+        assert CK.program_tag(gpu) != here and CK._fingerprint() == store
     finally:
         monkeypatch.undo()
-        CK._fingerprint.cache_clear()
-    assert CK._fingerprint() == here
+        CK._gpu_tag.cache_clear()
 
 
 def test_running_out_of_gpu_memory_does_not_turn_a_kernel_off(compiling, monkeypatch):
@@ -325,3 +349,24 @@ def test_running_out_of_gpu_memory_does_not_turn_a_kernel_off(compiling, monkeyp
         assert torch.equal(kernels.run(double, 4, x), 2 * x)  # this call: eagerly
         assert torch.equal(kernels.run(double, 4, x), 2 * x)  # the next: compiled again
     assert calls == [0, 1] and CK.Kernels.failed() == {}
+
+
+def test_running_out_of_memory_while_compiling_compiles_at_the_next_call(kernel_store, monkeypatch):
+    real_jit, attempts = CK._jit, []
+
+    class ShortOfMemoryOnce:  # as torch.compile(...) whose first ahead-of-time capture runs out of memory
+        def __init__(self, fn):
+            self.fn = fn
+
+        def aot_compile(self, spec):
+            attempts.append(len(attempts))
+            if len(attempts) == 1:
+                raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+            return real_jit(self.fn).aot_compile(spec)
+
+    monkeypatch.setattr(CK, "_jit", ShortOfMemoryOnce)  # not callable: a fallback to the just-in-time path fails
+    x, w = torch.randn(50, 3), torch.randn(50, 3)
+    torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
+    assert list(kernel_store.rglob("*.bin")) == [] and CK.Kernels.failed() == {}
+    torch.testing.assert_close(CK.Kernels(True).run(weighted_rows, 50, x, w), weighted_rows(x, w))
+    assert attempts == [0, 1] and len(list(kernel_store.rglob("*.bin"))) == 1 and CK.Kernels.failed() == {}

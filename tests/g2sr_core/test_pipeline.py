@@ -349,7 +349,7 @@ def test_stage_times_wait_for_the_reconstructions_own_gpu(monkeypatch):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_compiled_cuda_kernels_match_eager_cuda(frames, compiling):
+def test_compiled_cuda_kernels_match_eager_cuda(frames, compiling, kernel_store):
     # the suite runs kernels eagerly (tests/conftest.py): this is the one check of the triton programs
     ctx = [frames[0], frames[GAP]]
     config = ReconstructorConfig(device="cuda")

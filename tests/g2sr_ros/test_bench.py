@@ -13,6 +13,7 @@ def test_bench_reports_every_stage_and_the_baseline(tmp_path, capsys):
     r = json.loads(out.read_text())
     assert set(r["per_stage_ms"]) >= {"detect", "flow", "track", "triangulate", "total", "render", "tsdf"}
     assert r["windows"] == 2 and r["size"] == "128x96" and r["rps"] > 0
+    assert r["distinct_windows"] == 3  # the warm-up window and both timed ones: no window repeats
     assert abs(r["rps"] - 1e3 / r["per_stage_ms"]["total"]) < 1e-9
     assert r["splats_per_window"] > 100 and r["weights_mb"] > 0
     assert r["compile_s"] == 0.0  # tests/conftest.py turns compiling off: nothing to warm up
@@ -20,6 +21,7 @@ def test_bench_reports_every_stage_and_the_baseline(tmp_path, capsys):
     assert r["peak_mem_method"] in ("high-water mark", "sampled") and r["peak_mem_mb"] >= 0
     printed = capsys.readouterr().out
     assert "RPS (detect-track-triangulate)" in printed and "dense baseline RPS" in printed
+    assert "2 (3 of 3)" in printed
 
 
 def test_bench_refuses_an_unknown_setting_before_running(capsys):
@@ -119,7 +121,7 @@ def test_sliding_windows_of_a_short_bag_start_over_rather_than_reuse_every_windo
     assert main(["--synthetic", "--views", "3", "--width", "128", "--height", "96", "--windows", "4", "--warmup", "1",
                  "--sliding", "--detector", "grid", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
-    assert r["distinct_windows"] == 2 and r["windows"] == 4
+    assert r["distinct_windows"] == 2 and r["windows"] == 4 and r["warmup"] == 1
     # every window solves its new pair (the first of each pass both): none is found whole in the cache
     assert r["per_stage_ms"]["triangulate"] > 0 and r["new_splats_per_window"] > 0
     assert r["triangulated_surfels_per_s"] > 0
