@@ -303,6 +303,19 @@ def _check_principal_point(K: np.ndarray, size: tuple[int, int]) -> tuple[int, i
     return size
 
 
+def read_image(path: Path | None, flags: int) -> np.ndarray | None:
+    """The image file at path, None when it is missing or does not wholly decode: cv2.imread fills the
+    missing rows of a cut-short JPEG (an interrupted copy) with grey and says so only on stderr, where
+    cv2.imdecode of the same bytes refuses them."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        data = np.fromfile(path, np.uint8)
+        return cv2.imdecode(data, flags) if data.size else None
+    except (OSError, cv2.error):
+        return None
+
+
 def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, problems: Counter) -> Iterator[BagFrame]:
     """Load frames lazily, counting in ``problems`` the frames skipped (and those kept without depth) by reason."""
     size = src.size  # (width, height) the intrinsics hold for: meta.json's, else the first frame's
@@ -312,7 +325,7 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
         if not _pose_ok(spec.T_world_cam):
             problems["skipped: missing, non-finite or non-rotation pose"] += 1
             continue
-        bgr = cv2.imread(str(spec.color), cv2.IMREAD_COLOR) if spec.color.is_file() else None
+        bgr = read_image(spec.color, cv2.IMREAD_COLOR)
         if bgr is None:
             problems["skipped: missing or unreadable image"] += 1
             continue
@@ -326,7 +339,7 @@ def load_frames(src: Source, specs: list[FrameSpec], fps: float, t0_ns: int, pro
         if src.distortion is not None:
             rgb = undistort_color(rgb, src.K, src.distortion)
         depth = None
-        raw = cv2.imread(str(spec.depth), cv2.IMREAD_UNCHANGED) if spec.depth is not None else None
+        raw = read_image(spec.depth, cv2.IMREAD_UNCHANGED)
         if raw is not None and raw.ndim == 2 and raw.dtype == np.uint16:
             if src.depth_K is not None and (problem := pinhole_problem(src.depth_K, raw.shape[1], raw.shape[0])):
                 raise ValueError(f"the depth camera's K {problem}")  # else every depth pixel lands outside the colour image

@@ -229,6 +229,9 @@ def recover_mcap(src: str | Path, out: str | Path, overwrite: bool = False) -> R
     src, out = Path(src), Path(out)
     files = mcap_files(src)
     report = RecoveryReport()
+    source, target = src.resolve(), out.resolve()
+    if target == source or target in source.parents or source in target.parents:  # SRC is only read
+        raise ValueError(f"OUT {out} would replace SRC {src} or lie inside it: choose an OUT outside the damaged recording")
     BagWriter.check_target(out, overwrite, "--overwrite")
     # a typestore of its own: the recorded schemas of types Jazzy lacks are registered into it
     with BagWriter(out, overwrite=overwrite, typestore=get_typestore(Stores.ROS2_JAZZY)) as writer:

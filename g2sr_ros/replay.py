@@ -40,7 +40,7 @@ from g2sr_ros.pose_buffer import PoseBuffer
 from g2sr_ros.window_plan import Frame, Window, plan_windows
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
-from msg_adapters.image import color_to_image_msg, decode_color, decode_depth, depth_to_image_msg
+from msg_adapters.image import color_to_image_msg, compressed_image_size, decode_color, decode_depth, depth_to_image_msg
 from msg_adapters.markers import serialize_mesh_blocks
 from msg_adapters.pointcloud import surfels_to_pointcloud2
 from msg_adapters.pose import matrix_to_pose_stamped, pose_to_matrix
@@ -131,6 +131,18 @@ class FrameLoader:
                 raise ValueError(f"topic {topic} carries {topics[topic]}, expected {' or '.join(accepted)}; the bag has:\n  {listing}")
         return has_gt
 
+    def _check_all_topics_read(self, bag: BagReader, topics: list[str], read: Counter) -> None:
+        """ValueError for a topic the bag's index lists messages on but whose reading gave none: rosbags
+        skips storage channels whose type is not the one metadata.yaml names, without a word, and the
+        replay would blame the poses or the images instead."""
+        for topic in topics:
+            listed = bag.message_count([topic])
+            if listed and not read[topic]:
+                raise ValueError(
+                    f"{self.opts.bag}: its index lists {listed} messages on {topic} [{bag.topics()[topic]}] but none could be "
+                    f"read ({bag.decode_errors} of the bag's messages did not deserialise): the metadata.yaml may name another "
+                    "type than the recording holds (for an MCAP bag, g2sr-recover-bag SRC OUT rebuilds it from the recorded schemas)")
+
     def load(self) -> list[Frame]:
         o = self.opts
         with BagReader(o.bag) as bag:
@@ -142,9 +154,9 @@ class FrameLoader:
             infos: list[tuple[int, np.ndarray, int, int]] = []
             images: list[tuple[int, object]] = []
             depths: dict[int, object] = {}
-            read = 0
+            read: Counter[str] = Counter()
             for topic, _type, _t, msg in bag.messages(wanted):
-                read += 1
+                read[topic] += 1
                 try:
                     stamp = stamp_to_ns(msg.header.stamp)
                     if topic == o.pose_topic:
@@ -161,8 +173,10 @@ class FrameLoader:
                     self._drop(f"bad_{topic.strip('/').replace('/', '_')}", err)
             self.drops["bag_decode_errors"] += bag.decode_errors
             if bag.read_error is not None:  # a damaged chunk: the rest of the bag could not be read
-                self.drops["bag_unread_messages"] += max(0, bag.message_count(wanted) - read - bag.decode_errors)
+                self.drops["bag_unread_messages"] += max(0, bag.message_count(wanted) - sum(read.values()) - bag.decode_errors)
                 self.read_error = bag.read_error
+            else:
+                self._check_all_topics_read(bag, wanted, read)
         if not infos:
             raise ValueError(f"no valid camera_info on {o.camera_info_topic}")
         info_stamps = np.array([s for s, *_ in infos])
@@ -186,12 +200,15 @@ class FrameLoader:
                 self._drop("camera_info_other_frame", ValueError(f"image in frame {image_frame!r}, camera_info in {info_frame!r}"))
                 continue
             try:
-                rgb = decode_color(msg)
+                # a compressed image's size from its header first: one claiming a huge size is not decoded
+                claimed = compressed_image_size(msg)
+                rgb = decode_color(msg) if claimed in (None, (w, h)) else None
             except MessageDecodeError as err:
                 self._drop("bad_image", err)
                 continue
-            if rgb.shape[:2] != (h, w):
-                self._drop("image_size_mismatch", ValueError(f"image {rgb.shape[1]}x{rgb.shape[0]}, camera_info {w}x{h}"))
+            size = claimed if rgb is None else (rgb.shape[1], rgb.shape[0])
+            if size != (w, h):
+                self._drop("image_size_mismatch", ValueError(f"image {size[0]}x{size[1]}, camera_info {w}x{h}"))
                 continue
             cam = Camera.from_arrays(K, T, w, h)
             gt = None
@@ -323,6 +340,19 @@ def print_table(summary: dict, out=None) -> None:
 OUTPUT_FILES = ("splats.ply", "mesh.ply", "output")  # output: the bag of the node's topics
 
 
+OUTPUT_TOPIC_PREFIX = "/g2sr/"  # every topic of the output bag
+
+
+def _foreign_topics(bag_path: Path) -> list[str]:
+    """The topics of the bag at bag_path that no replay writes (a user's recording saved as DIR/output);
+    an unreadable bag is foreign as a whole."""
+    try:
+        with BagReader(bag_path) as bag:
+            return sorted(t for t in bag.topics() if not t.startswith(OUTPUT_TOPIC_PREFIX))
+    except (ValueError, OSError) as err:
+        return [f"nothing readable: {err}"]
+
+
 def _check_out(opts: ReplayOptions) -> None:
     """Before any work: --out must be a folder (or not yet exist), and its output/ a bag or absent."""
     out, bag_path = opts.out, opts.out / "output"
@@ -338,6 +368,11 @@ def _check_out(opts: ReplayOptions) -> None:
             BagWriter.check_target(bag_path, overwrite=True)
         except FileExistsError:
             raise ValueError(f"{bag_path} exists and is not a rosbag2 bag: not replacing it (move it, or pass --no-output-bag)") from None
+        if bag_path.exists():
+            foreign = _foreign_topics(bag_path)
+            if foreign:
+                raise ValueError(f"{bag_path} is a bag this replay did not write (it holds {', '.join(foreign)}): not replacing it "
+                                 "(move it, choose another --out, or pass --no-output-bag)")
 
 
 def _check_frames(opts: ReplayOptions, loader: FrameLoader, frames: list[Frame]) -> None:
@@ -433,7 +468,7 @@ def run_replay(opts: ReplayOptions) -> dict:
                 errors.append(f"{name}: {type(exc).__name__}: {exc}")
                 tqdm.write(f"could not write {out / name}: {exc}")
 
-        if replay.map_parts:
+        if any(len(part) for part in replay.map_parts):  # a run that reconstructed nothing keeps the earlier map (stale)
             attempt("splats.ply", lambda: write_splat_ply(out / "splats.ply", Surfels.cat(replay.map_parts)))
             attempt("mesh.ply", lambda: write_mesh_ply(out / "mesh.ply", tsdf.extract_mesh()))
             if writer is not None and frames:
@@ -442,9 +477,10 @@ def run_replay(opts: ReplayOptions) -> dict:
                                                                   serialize_mesh_blocks(tsdf.mesh_blocks(), [], stamp, WORLD_FRAME), stamp))
         if writer is not None:
             def close_output() -> Path | None:
-                # no window made it, or the run crashed with an earlier run's bag there: that bag stays
-                # (named stale below); otherwise it is replaced only now, by this run's closed bag
-                if not writer.counts or (crashed and (bag_path.exists() or bag_path.is_symlink())):
+                # no window made it, or the run crashed or reconstructed no surfel with an earlier run's bag
+                # there: that bag stays (named stale below); otherwise it is replaced only now, by this run's
+                empty = not any(len(part) for part in replay.map_parts)
+                if not writer.counts or ((crashed or empty) and (bag_path.exists() or bag_path.is_symlink())):
                     writer.discard()
                     return None
                 writer.close()

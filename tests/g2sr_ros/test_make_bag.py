@@ -488,3 +488,22 @@ def test_images_of_another_size_than_meta_json_says_are_not_given_its_intrinsics
     (g2sr_folder / "meta.json").write_text(json.dumps(meta))  # no size in meta.json: the first image's
     assert main([str(g2sr_folder), str(tmp_path / "big2"), "--intrinsics", f"60,62,{2 * W - 1},{2 * H - 1}"]) == 2
     assert "principal point" in capsys.readouterr().err
+
+
+def test_a_cut_short_colour_jpeg_is_skipped_not_written_half_grey(tmp_path, capsys):
+    root = tmp_path / "seq"
+    (root / "color").mkdir(parents=True)
+    w, h = 192, 144  # large enough that the cut falls in the scan data, where cv2.imread fills the rest in grey
+    np.savetxt(root / "intrinsics.txt", np.array([[150.0, 0, 95.5], [0, 150.0, 71.5], [0, 0, 1]]))
+    (root / "poses.txt").write_text("".join(" ".join(f"{v:.12f}" for v in pose(i).reshape(-1)) + "\n" for i in range(3)))
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(root / "color" / f"{i:06d}.jpg"), rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95])
+    cut = root / "color" / "000001.jpg"
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])  # an interrupted copy
+    assert cv2.imread(str(cut)) is not None  # what the converter read before: half a picture, no error
+    assert main([str(root), str(tmp_path / "bag")]) == 0
+    text = capsys.readouterr().out
+    assert "3 frames selected, 2 written" in text and "skipped: missing or unreadable image: 1" in text
+    assert len(read_bag(tmp_path / "bag")["/camera/color/image_raw"]) == 2

@@ -234,3 +234,15 @@ def test_cli_reports_what_it_recovered(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"recovered {len(msgs)} messages" in out and f"{IMAGE}: {len(msgs)}" in out
     assert read_all(tmp_path / "fixed") == msgs
+
+
+def test_out_may_not_be_src_or_hold_it_or_lie_in_it(tmp_path, capsys):
+    bag = tmp_path / "bag"
+    write_images(bag, n=3)
+    mcap = the_mcap(bag)
+    before = mcap.read_bytes()
+    # the damaged recording itself, its folder (for its lone MCAP file), a folder inside it
+    for src, out in ((bag, bag), (mcap, bag), (mcap, mcap), (bag, bag / "recovered")):
+        assert recover_main([str(src), str(out), "--overwrite"]) == 1
+        assert "would replace SRC" in capsys.readouterr().err
+    assert mcap.read_bytes() == before and sorted(p.name for p in bag.iterdir()) == sorted([mcap.name, "metadata.yaml"])

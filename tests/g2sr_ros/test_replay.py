@@ -373,3 +373,78 @@ def test_a_missing_ground_truth_topic_is_said(bag, tmp_path, capsys):
     summary = run_replay(grid_opts(bag, tmp_path / "a", write_bag=False, gt_depth_topic="/camera/depth/imag_raw"))
     assert summary["windows"] == 5 and summary["windows_scored"] == 0
     assert "/camera/depth/imag_raw is not in the bag: no depth is scored" in capsys.readouterr().err
+
+
+def test_a_users_recording_at_out_output_is_refused_and_the_replays_own_is_replaced(bag, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "data"
+    shutil.copytree(bag, out / "output")  # a user's recording saved as DIR/output, not the replay's input
+    assert main([str(bag), "--out", str(out), "--quiet", "--detector", "grid", "--context-gap", "4"]) == 1
+    err = capsys.readouterr().err
+    assert "is a bag this replay did not write (it holds /camera/color/camera_info" in err
+    with BagReader(out / "output") as r:
+        assert "/camera/color/image_raw" in r.topics()
+    shutil.rmtree(out / "output")
+    for _ in range(2):  # the second run replaces the first one's bag
+        assert main([str(bag), "--out", str(out), "--quiet", "--detector", "grid", "--context-gap", "4"]) == 0
+    with BagReader(out / "output") as r:
+        assert r.topics() and all(t.startswith("/g2sr/") for t in r.topics())
+
+
+def test_a_rerun_that_reconstructs_nothing_keeps_the_earlier_map(bag, sequence, tmp_path):
+    out = tmp_path / "out"
+    first = run_replay(grid_opts(bag, out))
+    assert first["outputs"] == ["splats.ply", "mesh.ply", "output"]
+    kept = len(read_splat_ply(out / "splats.ply"))
+    with BagReader(out / "output") as r:
+        kept_messages = r.message_count()
+    still = tmp_path / "still"  # the camera never moves: every window is empty
+    write_frames_to_bag([BagFrame(f.rgb, f.depth, f.K, sequence[0].T_world_cam, f.stamp_ns) for f in sequence], still)
+    second = run_replay(grid_opts(still, out))
+    assert second["windows_empty"] == second["windows"] > 0
+    assert second["outputs"] == [] and second["stale_outputs"] == ["splats.ply", "mesh.ply", "output"]
+    assert len(read_splat_ply(out / "splats.ply")) == kept > 0
+    with BagReader(out / "output") as r:
+        assert r.message_count() == kept_messages
+
+
+def test_a_topic_whose_metadata_type_disagrees_with_the_recording_is_a_clear_error(bag, tmp_path, capsys):
+    import shutil
+
+    import yaml
+
+    lying = tmp_path / "lying"
+    shutil.copytree(bag, lying)
+    meta_path = lying / "metadata.yaml"
+    meta = yaml.safe_load(meta_path.read_text())
+    for topic in meta["rosbag2_bagfile_information"]["topics_with_message_count"]:
+        if topic["topic_metadata"]["name"] == "/camera/pose":
+            topic["topic_metadata"]["type"] = "nav_msgs/msg/Odometry"  # accepted as a pose type, but not what was recorded
+    meta_path.write_text(yaml.safe_dump(meta))
+    assert main([str(lying), "--out", str(tmp_path / "out"), "--quiet", "--detector", "grid", "--context-gap", "4"]) == 1
+    err = capsys.readouterr().err
+    assert "its index lists 9 messages on /camera/pose [nav_msgs/msg/Odometry] but none could be read" in err
+    assert "metadata.yaml may name another type" in err  # not "no_pose_wait 9", which blamed the poses
+
+
+def test_a_compressed_image_claiming_another_size_is_dropped_before_decoding(sequence, tmp_path, monkeypatch):
+    import g2sr_ros.replay as replay_module
+    from msg_adapters.image import color_to_compressed_msg
+
+    jpegs = tmp_path / "jpegs"
+    write_frames_to_bag(sequence, jpegs, compressed=True)
+    path = tmp_path / "bomb"
+    huge = np.zeros((4 * H, 4 * W, 3), np.uint8)  # stands for a header claiming 30000x30000 (12 s and GBs to decode)
+    with BagReader(jpegs) as r, BagWriter(path) as w:
+        for topic, msgtype, t, raw in r.raw_messages():
+            w.write_raw(topic, msgtype, raw, t)
+        image_topic = "/camera/color/image_raw"  # CompressedImage here
+        t = sequence[2].stamp_ns + 1000
+        w.write(image_topic, color_to_compressed_msg(huge, t, CAMERA_FRAME), t)
+    decoded = []
+    decode_color = replay_module.decode_color
+    monkeypatch.setattr(replay_module, "decode_color", lambda msg: decoded.append(msg.header.stamp) or decode_color(msg))
+    summary = run_replay(grid_opts(path, tmp_path / "out", write_bag=False))
+    assert summary["dropped"]["image_size_mismatch"] == 1 and summary["frames"] == len(sequence)
+    assert len(decoded) == len(sequence)  # every frame but the one claiming another size
