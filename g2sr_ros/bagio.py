@@ -5,6 +5,8 @@ directories with MCAP storage from rclpy message objects.
 """
 from __future__ import annotations
 
+from collections import Counter
+
 import logging
 import re
 import shutil
@@ -127,6 +129,7 @@ class BagReader:
         if self.path.is_dir() and not (self.path / "metadata.yaml").is_file():
             raise ValueError(f"cannot open bag {self.path}: {_no_metadata_reason(self.path)}")
         self.decode_errors = 0
+        self.decode_errors_by_topic: Counter[str] = Counter()
         self.read_error: str | None = None  # set when the storage itself failed mid-iteration
         try:
             self._reader = AnyReader([self.path], default_typestore=_TYPESTORE)
@@ -188,6 +191,7 @@ class BagReader:
                 msg = self._reader.deserialize(data, msgtype)
             except Exception as err:  # truncated/garbled CDR
                 self.decode_errors += 1
+                self.decode_errors_by_topic[topic] += 1
                 log.warning("%s: cannot deserialize a %s on %s at %d ns: %s", self.path, msgtype, topic, t_ns, err)
                 continue
             yield topic, msgtype, t_ns, msg

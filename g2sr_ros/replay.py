@@ -132,16 +132,16 @@ class FrameLoader:
         return has_gt
 
     def _check_all_topics_read(self, bag: BagReader, topics: list[str], read: Counter) -> None:
-        """ValueError for a topic the bag's index lists messages on but whose reading gave none: rosbags
-        skips storage channels whose type is not the one metadata.yaml names, without a word, and the
-        replay would blame the poses or the images instead."""
+        """ValueError for a required topic the bag's index lists messages on but whose reading gave none,
+        not even one that failed to deserialise: rosbags skips storage channels whose type is not the one
+        metadata.yaml names, without a word, and the replay would blame the poses or the images instead."""
         for topic in topics:
             listed = bag.message_count([topic])
-            if listed and not read[topic]:
+            if listed and not read[topic] and not bag.decode_errors_by_topic[topic]:
                 raise ValueError(
                     f"{self.opts.bag}: its index lists {listed} messages on {topic} [{bag.topics()[topic]}] but none could be "
-                    f"read ({bag.decode_errors} of the bag's messages did not deserialise): the metadata.yaml may name another "
-                    "type than the recording holds (for an MCAP bag, g2sr-recover-bag SRC OUT rebuilds it from the recorded schemas)")
+                    "read: the metadata.yaml may name another type than the recording holds (for an MCAP bag, "
+                    "g2sr-recover-bag SRC OUT rebuilds it from the recorded schemas)")
 
     def load(self) -> list[Frame]:
         o = self.opts
@@ -176,7 +176,7 @@ class FrameLoader:
                 self.drops["bag_unread_messages"] += max(0, bag.message_count(wanted) - sum(read.values()) - bag.decode_errors)
                 self.read_error = bag.read_error
             else:
-                self._check_all_topics_read(bag, wanted, read)
+                self._check_all_topics_read(bag, [o.image_topic, o.camera_info_topic, o.pose_topic], read)
         if not infos:
             raise ValueError(f"no valid camera_info on {o.camera_info_topic}")
         info_stamps = np.array([s for s, *_ in infos])
@@ -215,12 +215,15 @@ class FrameLoader:
             if depth_stamps.size:
                 j = int(np.abs(depth_stamps - stamp).argmin())
                 if abs(int(depth_stamps[j]) - stamp) <= o.depth_tolerance_s * 1e9:
+                    depth_msg = depths[int(depth_stamps[j])]
+                    claimed = compressed_image_size(depth_msg)  # as for the image: a huge claim is not decoded
                     try:
-                        gt = decode_depth(depths[int(depth_stamps[j])])
+                        gt = decode_depth(depth_msg) if claimed in (None, (w, h)) else None
                     except MessageDecodeError as err:
                         self._drop("bad_gt_depth", err)
-                    if gt is not None and gt.shape != (h, w):  # not registered to the colour image: cannot score
-                        self._drop("gt_depth_size_mismatch", ValueError(f"depth {gt.shape[1]}x{gt.shape[0]}, image {w}x{h}"))
+                    size = claimed if gt is None else (gt.shape[1], gt.shape[0])
+                    if size is not None and size != (w, h):  # not registered to the colour image: cannot score
+                        self._drop("gt_depth_size_mismatch", ValueError(f"depth {size[0]}x{size[1]}, image {w}x{h}"))
                         gt = None
             if o.width and o.height:
                 gt = None if gt is None else resize_and_crop(gt, cam, o.width, o.height, interpolation=cv2.INTER_NEAREST)[0]
@@ -343,14 +346,15 @@ OUTPUT_FILES = ("splats.ply", "mesh.ply", "output")  # output: the bag of the no
 OUTPUT_TOPIC_PREFIX = "/g2sr/"  # every topic of the output bag
 
 
-def _foreign_topics(bag_path: Path) -> list[str]:
-    """The topics of the bag at bag_path that no replay writes (a user's recording saved as DIR/output);
-    an unreadable bag is foreign as a whole."""
+def _output_bag_problem(bag_path: Path) -> str | None:
+    """Why the bag at bag_path is not an earlier replay's output bag, which may be replaced: it holds topics
+    no replay writes (a user's recording saved as DIR/output), or it cannot be read to tell."""
     try:
         with BagReader(bag_path) as bag:
-            return sorted(t for t in bag.topics() if not t.startswith(OUTPUT_TOPIC_PREFIX))
+            foreign = sorted(t for t in bag.topics() if not t.startswith(OUTPUT_TOPIC_PREFIX))
     except (ValueError, OSError) as err:
-        return [f"nothing readable: {err}"]
+        return f"cannot be read to tell whether this replay wrote it ({err})"
+    return f"is a bag this replay did not write (it holds {', '.join(foreign)})" if foreign else None
 
 
 def _check_out(opts: ReplayOptions) -> None:
@@ -368,11 +372,9 @@ def _check_out(opts: ReplayOptions) -> None:
             BagWriter.check_target(bag_path, overwrite=True)
         except FileExistsError:
             raise ValueError(f"{bag_path} exists and is not a rosbag2 bag: not replacing it (move it, or pass --no-output-bag)") from None
-        if bag_path.exists():
-            foreign = _foreign_topics(bag_path)
-            if foreign:
-                raise ValueError(f"{bag_path} is a bag this replay did not write (it holds {', '.join(foreign)}): not replacing it "
-                                 "(move it, choose another --out, or pass --no-output-bag)")
+        problem = _output_bag_problem(bag_path) if bag_path.exists() else None
+        if problem is not None:
+            raise ValueError(f"{bag_path} {problem}: not replacing it (move it, choose another --out, or pass --no-output-bag)")
 
 
 def _check_frames(opts: ReplayOptions, loader: FrameLoader, frames: list[Frame]) -> None:
@@ -468,19 +470,27 @@ def run_replay(opts: ReplayOptions) -> dict:
                 errors.append(f"{name}: {type(exc).__name__}: {exc}")
                 tqdm.write(f"could not write {out / name}: {exc}")
 
-        if any(len(part) for part in replay.map_parts):  # a run that reconstructed nothing keeps the earlier map (stale)
-            attempt("splats.ply", lambda: write_splat_ply(out / "splats.ply", Surfels.cat(replay.map_parts)))
-            attempt("mesh.ply", lambda: write_mesh_ply(out / "mesh.ply", tsdf.extract_mesh()))
+        # no surfel in the mapped windows (a camera that never moved): an earlier run's outputs stay (named
+        # stale below); with none there, the empty ones are written
+        empty = not any(len(part) for part in replay.map_parts)
+
+        def earlier(name: str) -> bool:
+            return empty and ((out / name).exists() or (out / name).is_symlink())
+
+        if replay.map_parts:
+            if not earlier("splats.ply"):
+                attempt("splats.ply", lambda: write_splat_ply(out / "splats.ply", Surfels.cat(replay.map_parts)))
+            if not earlier("mesh.ply"):
+                attempt("mesh.ply", lambda: write_mesh_ply(out / "mesh.ply", tsdf.extract_mesh()))
             if writer is not None and frames:
                 stamp = frames[-1].stamp_ns
                 attempt("output (mesh)", lambda: writer.write_raw("/g2sr/mesh", "visualization_msgs/msg/MarkerArray",
                                                                   serialize_mesh_blocks(tsdf.mesh_blocks(), [], stamp, WORLD_FRAME), stamp))
         if writer is not None:
             def close_output() -> Path | None:
-                # no window made it, or the run crashed or reconstructed no surfel with an earlier run's bag
-                # there: that bag stays (named stale below); otherwise it is replaced only now, by this run's
-                empty = not any(len(part) for part in replay.map_parts)
-                if not writer.counts or ((crashed or empty) and (bag_path.exists() or bag_path.is_symlink())):
+                # no window made it, or the run crashed or mapped no surfel with an earlier run's bag there:
+                # that bag stays (named stale below); otherwise it is replaced only now, by this run's closed bag
+                if not writer.counts or (crashed and (bag_path.exists() or bag_path.is_symlink())) or earlier("output"):
                     writer.discard()
                     return None
                 writer.close()

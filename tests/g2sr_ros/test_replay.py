@@ -448,3 +448,60 @@ def test_a_compressed_image_claiming_another_size_is_dropped_before_decoding(seq
     summary = run_replay(grid_opts(path, tmp_path / "out", write_bag=False))
     assert summary["dropped"]["image_size_mismatch"] == 1 and summary["frames"] == len(sequence)
     assert len(decoded) == len(sequence)  # every frame but the one claiming another size
+
+
+def test_optional_or_undecodable_topics_are_not_taken_for_a_metadata_type_disagreement(bag, tmp_path):
+    def cut_depth(topic, msgtype, t, raw):  # every ground-truth depth message cut short: they do not deserialise
+        yield topic, msgtype, raw[:40] if topic == "/camera/depth/image_raw" else raw, t
+
+    summary = run_replay(grid_opts(_rewritten(bag, tmp_path / "cut", cut_depth), tmp_path / "out", write_bag=False))
+    assert summary["dropped"]["bag_decode_errors"] == 9 and summary["windows"] == 5  # as before: counted, not fatal
+
+    def cut_poses(topic, msgtype, t, raw):
+        yield topic, msgtype, raw[:20] if topic == "/camera/pose" else raw, t
+
+    with pytest.raises(ValueError, match="no usable image") as info:  # the poses' own failure, not the metadata
+        run_replay(grid_opts(_rewritten(bag, tmp_path / "cut_poses", cut_poses), tmp_path / "out2", write_bag=False))
+    assert "metadata.yaml" not in str(info.value)
+
+
+def test_a_first_run_that_maps_no_surfel_still_writes_its_empty_outputs(sequence, tmp_path):
+    still = tmp_path / "still"
+    write_frames_to_bag([BagFrame(f.rgb, f.depth, f.K, sequence[0].T_world_cam, f.stamp_ns) for f in sequence], still)
+    summary = run_replay(grid_opts(still, tmp_path / "out"))
+    assert "splats.ply" in summary["outputs"] and "output" in summary["outputs"] and "stale_outputs" not in summary
+    assert len(read_splat_ply(tmp_path / "out" / "splats.ply")) == 0
+
+
+def test_an_unreadable_bag_at_out_output_is_not_replaced_and_says_why(bag, tmp_path, capsys):
+    out = tmp_path / "run"
+    (out / "output").mkdir(parents=True)
+    (out / "output" / "metadata.yaml").write_text("not: [a bag")
+    assert main([str(bag), "--out", str(out), "--quiet", "--detector", "grid", "--context-gap", "4"]) == 1
+    assert "cannot be read to tell whether this replay wrote it" in capsys.readouterr().err
+    assert (out / "output" / "metadata.yaml").read_text() == "not: [a bag"
+
+
+def test_a_compressed_depth_claiming_another_size_is_dropped_before_decoding(bag, sequence, tmp_path, monkeypatch):
+    import cv2
+
+    import g2sr_ros.replay as replay_module
+    from sensor_msgs.msg import CompressedImage
+
+    from msg_adapters.time import ns_to_stamp
+
+    path = tmp_path / "depth_png"
+    with BagReader(bag) as r, BagWriter(path) as w:
+        for topic, msgtype, t, raw in r.raw_messages():
+            if topic != "/camera/depth/image_raw":
+                w.write_raw(topic, msgtype, raw, t)
+        for i, f in enumerate(sequence):  # 16-bit PNGs of millimetres; the third claims 4x the size
+            mm = np.zeros((4 * H, 4 * W) if i == 2 else (H, W), np.uint16)
+            msg = CompressedImage(format="16UC1; png", data=cv2.imencode(".png", mm)[1].tobytes())
+            msg.header.stamp, msg.header.frame_id = ns_to_stamp(f.stamp_ns), CAMERA_FRAME
+            w.write("/camera/depth/image_raw", msg, f.stamp_ns)
+    decoded = []
+    decode_depth = replay_module.decode_depth
+    monkeypatch.setattr(replay_module, "decode_depth", lambda msg: decoded.append(1) or decode_depth(msg))
+    summary = run_replay(grid_opts(path, tmp_path / "out", write_bag=False, max_windows=0))
+    assert summary["dropped"]["gt_depth_size_mismatch"] == 1 and len(decoded) == len(sequence) - 1
