@@ -70,6 +70,9 @@ class ReplayOptions:
     pose_tolerance_s: float = 0.5  # bracketing poses farther apart than this: frame dropped
     depth_tolerance_s: float = 0.02
     check_camera_info_frame: bool = True  # drop an image whose nearest camera_info has another frame_id
+    # the poses' frame, which the outputs are labelled with; None: the first pose's (WORLD_FRAME if it names none).
+    # A pose in another frame is dropped (pose_wrong_frame), as in the node.
+    world_frame: str | None = None
     write_bag: bool = True
     progress: bool = True
     reconstructor: ReconstructorConfig = field(default_factory=ReconstructorConfig)
@@ -111,6 +114,7 @@ class FrameLoader:
         self.read_error: str | None = None  # why the bag could not be read to its end, if it could not
         self.images_read = 0
         self.has_gt = False
+        self.world_frame: str | None = None if opts.world_frame is None else opts.world_frame.lstrip("/")
 
     def _drop(self, category: str, err: Exception | None = None) -> None:
         self.drops[category] += 1
@@ -160,6 +164,12 @@ class FrameLoader:
                 try:
                     stamp = stamp_to_ns(msg.header.stamp)
                     if topic == o.pose_topic:
+                        frame = msg.header.frame_id.lstrip("/")
+                        if frame and self.world_frame is None:
+                            self.world_frame = frame
+                        if frame and frame != self.world_frame:  # its splats would go out in the wrong frame
+                            self._drop("pose_wrong_frame", ValueError(f"pose in frame {frame!r}, the map's is {self.world_frame!r}"))
+                            continue
                         status = poses.add(stamp, pose_to_matrix(msg))
                         if status != "ok":
                             self._drop(f"pose_{status}")
@@ -399,6 +409,7 @@ def run_replay(opts: ReplayOptions) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     loader = FrameLoader(opts)
     frames = loader.load()
+    world = loader.world_frame or WORLD_FRAME
     _check_frames(opts, loader, frames)
     if opts.context_gap is not None:
         windows = plan_windows(len(frames), opts.views, opts.context_gap, opts.window_stride)
@@ -442,11 +453,11 @@ def run_replay(opts: ReplayOptions) -> dict:
             tsdf.integrate(depth.astype(np.float32), ref.rgb, K, T)
             if writer is not None:
                 w, h = ref.camera.width, ref.camera.height
-                writer.write("/g2sr/splats", surfels_to_pointcloud2(result.to("cpu"), ref.stamp_ns, WORLD_FRAME), ref.stamp_ns)
+                writer.write("/g2sr/splats", surfels_to_pointcloud2(result.to("cpu"), ref.stamp_ns, world), ref.stamp_ns)
                 writer.write("/g2sr/depth", depth_to_image_msg(depth.astype(np.float32), ref.stamp_ns, OPTICAL_FRAME), ref.stamp_ns)
                 writer.write("/g2sr/depth/camera_info", camera_info_msg(K, w, h, ref.stamp_ns, OPTICAL_FRAME), ref.stamp_ns)
                 writer.write("/g2sr/image", color_to_image_msg(ref.rgb, ref.stamp_ns, OPTICAL_FRAME), ref.stamp_ns)
-                writer.write("/g2sr/pose", matrix_to_pose_stamped(T, ref.stamp_ns, WORLD_FRAME), ref.stamp_ns)
+                writer.write("/g2sr/pose", matrix_to_pose_stamped(T, ref.stamp_ns, world), ref.stamp_ns)
     except KeyboardInterrupt:
         tqdm.write("interrupted: writing what was reconstructed so far")
     except BaseException:
@@ -456,6 +467,7 @@ def run_replay(opts: ReplayOptions) -> dict:
         # every output gets its own attempt: one that fails (a full disk) must not cost the others, and
         # the bag must be closed (its metadata written) whatever happened
         summary = replay.summary(len(frames), len(windows), loader.drops)
+        summary["world_frame"] = world
         if loader.read_error is not None:
             summary["bag_read_error"] = loader.read_error
         if loader.drop_reasons:
@@ -485,7 +497,7 @@ def run_replay(opts: ReplayOptions) -> dict:
             if writer is not None and frames:
                 stamp = frames[-1].stamp_ns
                 attempt("output (mesh)", lambda: writer.write_raw("/g2sr/mesh", "visualization_msgs/msg/MarkerArray",
-                                                                  serialize_mesh_blocks(tsdf.mesh_blocks(), [], stamp, WORLD_FRAME), stamp))
+                                                                  serialize_mesh_blocks(tsdf.mesh_blocks(), [], stamp, world), stamp))
         if writer is not None:
             def close_output() -> Path | None:
                 # no window made it, or the run crashed or mapped no surfel with an earlier run's bag there:
@@ -519,6 +531,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-camera-info-frame-check", action="store_true",
                    help="use the camera_info whatever its frame_id (a bag that names the one camera in two ways); by "
                         "default an image whose camera_info has another frame_id is dropped: another camera's intrinsics")
+    p.add_argument("--world-frame", default=None,
+                   help="the poses' frame, which the outputs are labelled with (default: the first pose's, else map); "
+                        "poses in another frame are dropped")
     p.add_argument("--views", type=int, choices=(2, 3), default=2)
     p.add_argument("--context-gap", type=at_least(2), default=None, help="frames between context views (default: keyframe policy)")
     p.add_argument("--window-stride", type=at_least(1), default=1,
@@ -559,7 +574,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     opts = ReplayOptions(
         bag=a.bag, out=a.out, image_topic=a.image_topic, camera_info_topic=a.camera_info_topic, pose_topic=a.pose_topic,
-        gt_depth_topic=a.gt_depth_topic, check_camera_info_frame=not a.no_camera_info_frame_check, views=a.views, context_gap=a.context_gap, window_stride=a.window_stride,
+        gt_depth_topic=a.gt_depth_topic, check_camera_info_frame=not a.no_camera_info_frame_check, world_frame=a.world_frame, views=a.views, context_gap=a.context_gap, window_stride=a.window_stride,
         width=a.width, height=a.height, device=reconstructor.device, max_windows=a.max_windows, method=a.method,
         map_every=a.map_every, write_bag=not a.no_output_bag, progress=not a.quiet,
         reconstructor=reconstructor,

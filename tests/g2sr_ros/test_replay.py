@@ -505,3 +505,29 @@ def test_a_compressed_depth_claiming_another_size_is_dropped_before_decoding(bag
     monkeypatch.setattr(replay_module, "decode_depth", lambda msg: decoded.append(1) or decode_depth(msg))
     summary = run_replay(grid_opts(path, tmp_path / "out", write_bag=False, max_windows=0))
     assert summary["dropped"]["gt_depth_size_mismatch"] == 1 and len(decoded) == len(sequence) - 1
+
+
+def test_the_outputs_are_in_the_poses_frame_and_a_pose_in_another_is_dropped(bag, sequence, tmp_path):
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    stray = sequence[4].stamp_ns
+
+    def in_odom(topic, msgtype, t, raw):
+        if topic != "/camera/pose":
+            yield topic, msgtype, raw, t
+            return
+        msg = ts.deserialize_cdr(raw, msgtype)
+        msg.header.frame_id = "base_link" if t == stray else "odom"  # one pose in another frame
+        yield topic, msgtype, ts.serialize_cdr(msg, msgtype), t
+
+    path = _rewritten(bag, tmp_path / "odom", in_odom)
+    summary = run_replay(grid_opts(path, tmp_path / "out"))
+    assert summary["world_frame"] == "odom" and summary["dropped"]["pose_wrong_frame"] == 1
+    with BagReader(tmp_path / "out" / "output") as r:
+        frames = {m.header.frame_id for topic, _, _, m in r.messages(["/g2sr/splats", "/g2sr/pose"])}
+    assert frames == {"odom"}  # labelled "map" before, whatever the poses' frame
+    from g2sr_ros.replay import FrameLoader
+
+    chosen = FrameLoader(replace(grid_opts(path, tmp_path / "out2"), world_frame="/base_link"))  # --world-frame
+    assert len(chosen.load()) <= 1 and chosen.drops["pose_wrong_frame"] == len(sequence) - 1
