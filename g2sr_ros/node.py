@@ -47,7 +47,7 @@ from g2sr_ros.sync import ApproxTimeSync, Pair
 from g2sr_ros.transport_loss import PublicationGaps
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
-from msg_adapters.image import compressed_image_size, decode_color, depth_to_image_msg
+from msg_adapters.image import decode_color, decode_if_size, depth_to_image_msg
 from msg_adapters.markers import MeshBlockDiff, serialize_mesh_blocks
 from msg_adapters.pointcloud import surfels_to_pointcloud2
 from msg_adapters.pose import pose_to_matrix
@@ -394,15 +394,11 @@ class G2srNode(Node):
                 self.counts["no_motion"] += 1
             return
         try:
-            # a compressed image's size from its header first: one claiming a huge size is not decoded
-            size = compressed_image_size(pair.image)
-            rgb = decode_color(pair.image) if size in (None, (info.width, info.height)) else None
+            rgb, size = decode_if_size(decode_color, pair.image, info.width, info.height)  # a huge claim is not decoded
         except MessageDecodeError as err:
             self.drops["image_decode"] += 1
             self.get_logger().warning(f"image dropped: {err}", throttle_duration_sec=5.0)
             return
-        if rgb is not None:
-            size = (rgb.shape[1], rgb.shape[0])
         if size != (info.width, info.height):
             self.drops["size_mismatch"] += 1
             self.get_logger().warning(

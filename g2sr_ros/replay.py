@@ -40,7 +40,7 @@ from g2sr_ros.pose_buffer import PoseBuffer
 from g2sr_ros.window_plan import Frame, Window, plan_windows
 from msg_adapters.camera_info import camera_info_msg, intrinsics_from_camera_info
 from msg_adapters.errors import MessageDecodeError
-from msg_adapters.image import color_to_image_msg, compressed_image_size, decode_color, decode_depth, depth_to_image_msg
+from msg_adapters.image import color_to_image_msg, decode_color, decode_depth, decode_if_size, depth_to_image_msg
 from msg_adapters.markers import serialize_mesh_blocks
 from msg_adapters.pointcloud import surfels_to_pointcloud2
 from msg_adapters.pose import matrix_to_pose_stamped, pose_to_matrix
@@ -210,13 +210,10 @@ class FrameLoader:
                 self._drop("camera_info_other_frame", ValueError(f"image in frame {image_frame!r}, camera_info in {info_frame!r}"))
                 continue
             try:
-                # a compressed image's size from its header first: one claiming a huge size is not decoded
-                claimed = compressed_image_size(msg)
-                rgb = decode_color(msg) if claimed in (None, (w, h)) else None
+                rgb, size = decode_if_size(decode_color, msg, w, h)  # a huge claim is not decoded
             except MessageDecodeError as err:
                 self._drop("bad_image", err)
                 continue
-            size = claimed if rgb is None else (rgb.shape[1], rgb.shape[0])
             if size != (w, h):
                 self._drop("image_size_mismatch", ValueError(f"image {size[0]}x{size[1]}, camera_info {w}x{h}"))
                 continue
@@ -225,13 +222,11 @@ class FrameLoader:
             if depth_stamps.size:
                 j = int(np.abs(depth_stamps - stamp).argmin())
                 if abs(int(depth_stamps[j]) - stamp) <= o.depth_tolerance_s * 1e9:
-                    depth_msg = depths[int(depth_stamps[j])]
-                    claimed = compressed_image_size(depth_msg)  # as for the image: a huge claim is not decoded
                     try:
-                        gt = decode_depth(depth_msg) if claimed in (None, (w, h)) else None
+                        gt, size = decode_if_size(decode_depth, depths[int(depth_stamps[j])], w, h)
                     except MessageDecodeError as err:
                         self._drop("bad_gt_depth", err)
-                    size = claimed if gt is None else (gt.shape[1], gt.shape[0])
+                        size = None
                     if size is not None and size != (w, h):  # not registered to the colour image: cannot score
                         self._drop("gt_depth_size_mismatch", ValueError(f"depth {size[0]}x{size[1]}, image {w}x{h}"))
                         gt = None

@@ -5,6 +5,8 @@ as a CompressedImage when it has a ``format`` attribute.
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import cv2
 import numpy as np
 from sensor_msgs.msg import CompressedImage, Image
@@ -95,6 +97,17 @@ def compressed_image_size(msg) -> tuple[int, int] | None:
         else:
             i += 2 + int.from_bytes(buf[i + 2:i + 4], "big")
     return None
+
+
+def decode_if_size(decode: Callable[[object], np.ndarray], msg, width: int, height: int) -> tuple[np.ndarray | None, tuple[int, int]]:
+    """(decode(msg), its (width, height)), or (None, the size its header claims) when a compressed image's
+    header claims another size than width x height: such an image is not decoded. The caller compares
+    the size. MessageDecodeError as decode raises it."""
+    claimed = compressed_image_size(msg)
+    if claimed not in (None, (width, height)):
+        return None, claimed
+    image = decode(msg)
+    return image, (image.shape[1], image.shape[0])
 
 
 def _imdecode(msg) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 
 from msg_adapters.errors import MessageDecodeError
 from msg_adapters.image import (
-    color_to_compressed_msg, color_to_image_msg, compressed_image_size, decode_color, decode_depth, depth_to_image_msg,
+    color_to_compressed_msg, color_to_image_msg, compressed_image_size, decode_color, decode_depth, decode_if_size, depth_to_image_msg,
 )
 
 RNG = np.random.default_rng(0)
@@ -173,3 +173,18 @@ def test_one_row_views_get_the_step_of_their_own_row():
         msg = depth_to_image_msg(depth[:1, :5], 0, "cam", encoding)
         assert msg.step == 5 * (4 if encoding == "32FC1" else 2)
         np.testing.assert_allclose(decode_depth(msg), depth[:1, :5], atol=1e-3)
+
+
+@pytest.mark.parametrize("fmt", ["png", "jpeg"])
+def test_decode_if_size_decodes_only_an_image_of_the_expected_size(fmt):
+    msg, calls = color_to_compressed_msg(RGB, 0, "cam", fmt), []
+
+    def decode(m):
+        calls.append(m)
+        return decode_color(m)
+
+    image, size = decode_if_size(decode, msg, 7, 6)
+    assert size == (7, 6) and image.shape == (6, 7, 3)
+    assert decode_if_size(decode, claiming(msg, 32767, 32000), 7, 6) == (None, (32767, 32000)) and len(calls) == 1
+    raw = color_to_image_msg(RGB, 0, "cam")  # no header to read: decoded, and its size is the decoded one
+    assert decode_if_size(decode, raw, 70, 60)[1] == (7, 6) and len(calls) == 2
