@@ -5,14 +5,13 @@ directories with MCAP storage from rclpy message objects.
 """
 from __future__ import annotations
 
-from collections import Counter
-
 import logging
 import re
 import shutil
 import struct
 import tempfile
 import zlib
+from collections import Counter
 from pathlib import Path
 from typing import Iterable, Iterator
 

@@ -143,6 +143,7 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         dense_points.append(float(len(dp.points)))
     total = median(stages["total"])
     n_tri = median([float(c) for c in counts])
+    n_new = median([float(c) for c in new_counts])  # solved in this window (sliding: < all)
     wpath = weights_file(cfg.weights_path, cfg.block_size, cfg.splats_per_block)
     return {
         "machine": machine_description(device),
@@ -166,9 +167,9 @@ def run_bench(bag: Path | None, views: int, width: int, height: int, device: str
         "compile_peak_mem_mb": pm_compile.peak_mb,
         "weights_mb": wpath.stat().st_size / 2**20 if cfg.detector == "learned" and wpath.exists() else 0.0,
         "splats_per_window": n_tri,
-        "new_splats_per_window": median([float(c) for c in new_counts]),  # solved in this window (sliding: < all)
+        "new_splats_per_window": n_new,
         # the surfels this window solved (sliding: not the reused pair's) over the time it solved them in
-        "triangulated_surfels_per_s": _per_s(median([float(c) for c in new_counts]), median(stages["triangulate"])),
+        "triangulated_surfels_per_s": _per_s(n_new, median(stages["triangulate"])),
         "dense_baseline": {"rps": 1e3 / median(dense_ms), "total_ms": median(dense_ms), "render_ms": median(dense_render_ms),
                            "pairs": views - 1, "points_per_window": median(dense_points)},
         "g2sr_over_dense_rps": median(dense_ms) / total,
