@@ -73,8 +73,12 @@ def project_points(cam: Camera, X: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
     Points at z <= 0 get finite garbage; callers mask with ``z > 0``.
     """
-    Tcw = cam.T_cam_world.to(X)
-    K = cam.K.to(X)
+    return project_points_with(cam.T_cam_world.to(X), cam.K.to(X), X)
+
+
+def project_points_with(Tcw: Tensor, K: Tensor, X: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """project_points at the camera Tcw [4, 4] (world to camera), K [3, 3], in X's dtype: tensors only,
+    so that a compiled kernel can call it."""
     xc = transform_points(Tcw, X)  # [N, 3]
     z = xc[:, 2]
     zs = torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)
@@ -108,11 +112,18 @@ def project_surfels(cam: Camera, means: Tensor, quats: Tensor, scales: Tensor) -
     means [N, 3], quats [N, 4], scales [N, 2] ->
     mu2 [N, 2], S2 [N, 2, 2] = M Mᵀ, depth [N] (camera z of the mean), M [N, 2, 3] = J R_cw R diag(s_u, s_v, ε).
     """
-    uv, z, J = project_points(cam, means)
+    return project_surfels_with(cam.T_cam_world.to(means), cam.K.to(means), means, quats, scales)
+
+
+def project_surfels_with(Tcw: Tensor, K: Tensor, means: Tensor, quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """project_surfels at the camera Tcw [4, 4] (world to camera), K [3, 3]: tensors only, as project_points_with."""
+    uv, z, J = project_points_with(Tcw, K, means)
     L = surfel_axes(quats, scales, surfel_eps(scales))  # [N, 3, 3]
-    Rcw = cam.R_cw.to(means)
-    M = J @ (Rcw @ L)  # [N, 2, 3]
-    return uv, M @ M.transpose(-1, -2), z, M
+    # the 3x3 products as broadcast sums, not matmul: compiled (the renderer's footprints), they fuse
+    # into one loop over the surfels, where a batched matmul of 3x3 blocks is an external call each
+    A = (Tcw[:3, :3, None] * L[:, None]).sum(2)  # [N, 3, 3] = R_cw L
+    M = (J[..., None] * A[:, None]).sum(2)  # [N, 2, 3]
+    return uv, (M[:, :, None] * M[:, None]).sum(-1), z, M
 
 
 def look_at(eye: Tensor, target: Tensor, up: Tensor | None = None) -> Tensor:

@@ -9,7 +9,8 @@ Compositing is front-to-back and tile-based: surfels are sorted once by centre d
 the depth-ordered list of surfels whose pixel box touches it, and tiles with similar list lengths are
 blended together as dense [tiles, slots, tile pixels] tensors (cumulative product of 1 - α over the
 slots), in chunks of bounded size, by one compiled kernel per chunk (``_blend``, g2sr_core.compiled).
-Transmittance carries across slot chunks, so the result is exact.
+Transmittance carries across slot chunks, so the result is exact. The per-surfel quantities the blend
+reads come from one compiled kernel too (``_footprints``).
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import torch
 from torch import Tensor
 
 from g2sr_core.compiled import Kernels
-from g2sr_core.geometry import project_surfels, quat_to_rotmat
+from g2sr_core.geometry import project_surfels_with, quat_to_rotmat
 from g2sr_core.types import Camera, Surfels, camera_problem
 
 
@@ -67,7 +68,7 @@ class RenderOutput:
 class _Projected:
     """Per-surfel quantities for the surfels that reach the image, sorted front to back."""
 
-    params: Tensor  # [16, M + 1] packed fields per surfel (layout in _project); the last is a no-op padding surfel
+    params: Tensor  # [16, M + 1] packed fields per surfel (layout in _footprints); the last is a no-op padding surfel
     box: Tensor  # [M, 4] long: x0, y0, width, height of the clipped pixel box
 
 
@@ -109,57 +110,75 @@ def _project(cam: Camera, surfels: Surfels, config: RenderConfig, dtype: torch.d
     """EWA-project, cull (behind camera, off-image, non-finite, transparent) and sort by centre depth."""
     if len(surfels) == 0:
         return None
-    means, quats = surfels.means.to(dtype), surfels.quats.to(dtype)
-    scales = surfels.scales.to(dtype).abs()
+    means = surfels.means.to(dtype)
     colors, opac = surfels.colors.to(device=means.device, dtype=dtype), surfels.opacities.to(device=means.device, dtype=dtype)
-    mu2, S2, z, _ = project_surfels(cam, means, quats, scales)  # [N, 2], [N, 2, 2], [N]
-    a = S2[:, 0, 0] + config.blur_px2
-    b = S2[:, 0, 1]
-    c = S2[:, 1, 1] + config.blur_px2
-    det = a * c - b * b
-    r = config.sigma_cutoff
-    ru, rv = r * a.clamp_min(0).sqrt(), r * c.clamp_min(0).sqrt()  # exact half-extents of the cutoff ellipse
-    x0 = torch.ceil(mu2[:, 0] - ru).clamp(min=0)
-    x1 = torch.floor(mu2[:, 0] + ru).clamp(max=cam.width - 1)
-    y0 = torch.ceil(mu2[:, 1] - rv).clamp(min=0)
-    y1 = torch.floor(mu2[:, 1] + rv).clamp(max=cam.height - 1)
-    finite = torch.isfinite(mu2).all(-1) & torch.isfinite(S2).flatten(1).all(-1) & torch.isfinite(colors).all(-1)
-    keep = finite & (z > config.near) & (det > 0) & (x1 >= x0) & (y1 >= y0) & (opac > 0)
-    if not bool(keep.any()):
+    bounds = torch.tensor([cam.width - 1, cam.height - 1], dtype=dtype, device=means.device)
+    # one compiled loop over the surfels: eagerly, ~150 small batched ops (7 of a 2-view render's ~45 ms)
+    fields, box, sort_key, keep = Kernels(config.compile_kernels).run(
+        _footprints, len(surfels), means, surfels.quats.to(dtype), surfels.scales.to(dtype), colors, opac,
+        cam.T_cam_world, cam.K, bounds, config.blur_px2, config.sigma_cutoff, config.near, config.max_alpha,
+        config.min_alpha)
+    kept = int(keep.sum())
+    if kept == 0:
         return None
-    order = torch.argsort(torch.where(keep, z, torch.full_like(z, float("inf"))))[: int(keep.sum())]  # [M] front to back
+    order = torch.argsort(sort_key)[:kept]  # [M] front to back
+    pad = torch.zeros_like(fields[:, :1])
+    pad[6, 0], pad[11, 0], pad[12, 0] = float("inf"), 1.0, 1.0  # never passes the alpha threshold
+    return _Projected(torch.cat([fields.index_select(1, order), pad], 1), box[order].long())
+
+
+def _footprints(means: Tensor, quats: Tensor, scales: Tensor, colors: Tensor, opac: Tensor, Tcw: Tensor, K: Tensor,
+                bounds: Tensor, blur_px2: float, sigma_cutoff: float, near: float, max_alpha: float, min_alpha: float):
+    """Every surfel's footprint, plane and colour at one camera; one kernel.
+
+    means [N, 3], quats [N, 4], scales [N, 2], colors [N, 3], opac [N]; camera Tcw [4, 4] (world to
+    camera), K [3, 3], bounds [2] = (width - 1, height - 1) -> fields [16, N] (the packed layout below;
+    field-major, so that a gather by slot table yields one contiguous [n, K] tensor per field),
+    box [N, 4] = (x0, y0, width, height) of the clipped pixel box, sort_key [N] (centre depth; inf
+    where culled), keep [N].
+    """
+    scales = scales.abs()
+    mu2, S2, z, _ = project_surfels_with(Tcw, K, means, quats, scales)  # [N, 2], [N, 2, 2], [N]
+    a = S2[:, 0, 0] + blur_px2
+    b = S2[:, 0, 1]
+    c = S2[:, 1, 1] + blur_px2
+    det = a * c - b * b
+    r = sigma_cutoff
+    ru, rv = r * a.clamp_min(0).sqrt(), r * c.clamp_min(0).sqrt()  # exact half-extents of the cutoff ellipse
+    x0 = torch.ceil(mu2[:, 0] - ru).clamp_min(0)
+    x1 = torch.minimum(torch.floor(mu2[:, 0] + ru), bounds[0])
+    y0 = torch.ceil(mu2[:, 1] - rv).clamp_min(0)
+    y1 = torch.minimum(torch.floor(mu2[:, 1] + rv), bounds[1])
+    finite = torch.isfinite(mu2).all(-1) & torch.isfinite(S2).flatten(1).all(-1) & torch.isfinite(colors).all(-1)
+    keep = finite & (z > near) & (det > 0) & (x1 >= x0) & (y1 >= y0) & (opac > 0)
 
     # Plane through the mean with normal n, camera coordinates: the ray of pixel (u, v), (x, y, 1) z,
     # meets it at z = (n·p) / (n_x (u - cx)/fx + n_y (v - cy)/fy + n_z) = p3 / (p0 u + p1 v + p2).
-    fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
-    n = quat_to_rotmat(quats[order])[:, :, 2] @ cam.R_cw.T  # [M, 3]
-    p = means[order] @ cam.R_cw.T + cam.t_cw  # [M, 3]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    R_cw = Tcw[:3, :3]
+    n = quat_to_rotmat(quats)[:, :, 2] @ R_cw.T  # [N, 3]
+    p = means @ R_cw.T + Tcw[:3, 3]  # [N, 3]
     n = n * torch.where((n * p).sum(-1) < 0, -1.0, 1.0)[:, None]  # orient so p3 > 0; z is sign-free
     p3 = (n * p).sum(-1).clamp_min(1e-12)
     # Any point of the disc within the cutoff lies within r·s_max of the mean, hence within that much in
     # z; the factor 2 covers the affine footprint reaching slightly past the disc under perspective.
     # Clamping the denominator to [p3/z_max, p3/z_min] keeps grazing rays on the disc's depth range.
-    reach = 2.0 * r * scales[order].max(-1).values
-    z_min, z_max = (z[order] - reach).clamp_min(config.near), z[order] + reach
-    ao, bo, co, do = a[order], b[order], c[order], det[order]
-    log_o = torch.log(opac[order].clamp(max=config.max_alpha))  # caps alpha = o exp(-q/2) at max_alpha
-    # alpha = exp(Q), Q = log o - q/2 with q = (co du² - 2 bo du dv + ao dv²) / det; the pair counts when
+    reach = 2.0 * r * scales.max(-1).values
+    z_min, z_max = (z - reach).clamp_min(near), z + reach
+    log_o = torch.log(opac.clamp(max=max_alpha))  # caps alpha = o exp(-q/2) at max_alpha
+    # alpha = exp(Q), Q = log o - q/2 with q = (c du² - 2 b du dv + a dv²) / det; the pair counts when
     # q <= r² and alpha >= min_alpha, i.e. Q >= thr.
-    thr = torch.clamp_min(log_o - 0.5 * r * r, math.log(config.min_alpha))
-    params = torch.stack(
+    thr = torch.clamp_min(log_o - 0.5 * r * r, math.log(min_alpha))
+    fields = torch.stack(
         [
-            mu2[order, 0], mu2[order, 1], -0.5 * co / do, bo / do, -0.5 * ao / do, log_o, thr,  # 0-6 footprint
+            mu2[:, 0], mu2[:, 1], -0.5 * c / det, b / det, -0.5 * a / det, log_o, thr,  # 0-6 footprint
             n[:, 0] / fx, n[:, 1] / fy, n[:, 2] - n[:, 0] * cx / fx - n[:, 1] * cy / fy, p3,  # 7-10 plane
             p3 / z_max, p3 / z_min,  # 11-12 denominator range
-            colors[order, 0], colors[order, 1], colors[order, 2],  # 13-15 rgb
-        ],
-        -1,
+            colors[:, 0], colors[:, 1], colors[:, 2],  # 13-15 rgb
+        ]
     )
-    pad = torch.zeros_like(params[:1])
-    pad[0, 6], pad[0, 11], pad[0, 12] = float("inf"), 1.0, 1.0  # never passes the alpha threshold
-    box = torch.stack([x0[order], y0[order], x1[order] - x0[order] + 1, y1[order] - y0[order] + 1], -1).long()
-    # Field-major so that a gather by slot table yields one contiguous [n, K] tensor per field.
-    return _Projected(torch.cat([params, pad]).T.contiguous(), box)
+    box = torch.stack([x0, y0, x1 - x0 + 1, y1 - y0 + 1], -1)
+    return fields, box, torch.where(keep, z, torch.full_like(z, float("inf"))), keep
 
 
 def _composite(proj: _Projected, W: int, H: int, config: RenderConfig) -> tuple[Tensor, Tensor, Tensor]:
@@ -207,7 +226,8 @@ def _composite_group(
     sid = torch.repeat_interleave(torch.arange(s0, s1, device=device), counts, output_size=n_pairs)  # [Q]
     local = torch.arange(n_pairs, device=device) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts, output_size=n_pairs)
     j = sid - s0
-    tile = (ty0[j] + local // tw[j]) * ntx + tx0[j] + local % tw[j]  # [Q]
+    tw_j = tw[j]
+    tile = (ty0[j] + local // tw_j) * ntx + tx0[j] + local % tw_j  # [Q]
     per_tile = torch.bincount(tile, minlength=trans.shape[0])  # [T]
     # Tiles ordered by list length, cut into batches of similar length, bound the padding waste; a stable
     # sort of the pairs by that order groups them per tile and keeps the depth order inside each tile.
@@ -224,6 +244,11 @@ def _composite_group(
 
     kernels = Kernels(config.compile_kernels)
     off = torch.arange(ts, device=device, dtype=dtype)
+    xs = ((tile_order % ntx) * ts).to(dtype)[:, None, None, None] + off  # [R, 1, 1, ts] in rank order
+    ys = ((tile_order // ntx) * ts).to(dtype)[:, None, None, None] + off[:, None]  # [R, 1, ts, 1]
+    # The accumulators in rank order, so that each batch of tiles is a slice: one gather and one scatter
+    # per group instead of one per batch
+    t_ranked, d_ranked, c_ranked = trans[tile_order], acc_depth[tile_order], acc_color[tile_order]
     chunk = config.chunk_pairs_cuda if device.type == "cuda" else config.chunk_pairs
     k_step = max(1, chunk // n_px)
     r0 = 0
@@ -233,19 +258,17 @@ def _composite_group(
         q0, q1 = starts[r0], starts[r1 - 1] + lengths[r1 - 1]
         table = torch.full((r1 - r0, k), M, dtype=torch.long, device=device)  # [n, K] surfel ids, padded
         table[pair_rank[q0:q1] - r0, slot[q0:q1]] = sid[q0:q1]
-        tid = tile_order[r0:r1]  # [n]
-        xs = ((tid % ntx) * ts).to(dtype)[:, None, None, None] + off  # [n, 1, 1, ts]
-        ys = ((tid // ntx) * ts).to(dtype)[:, None, None, None] + off[:, None]  # [n, 1, ts, 1]
-        t_in, d_sum, c_sum = trans[tid], acc_depth[tid], acc_color[tid]
+        t_in, d_sum, c_sum = t_ranked[r0:r1], d_ranked[r0:r1], c_ranked[r0:r1]
         for k0 in range(0, k, k_step):
             ids = table[:, k0 : k0 + k_step]
             prm = proj.params.index_select(1, ids.reshape(-1)).view(-1, *ids.shape)  # [16, n, K]
             # batch size min(tiles, slots): a batch of one tile or one slot runs eagerly (a size of 1
             # would specialise the compiled program)
-            d, c, t_out = kernels.run(_blend, min(ids.shape), prm, xs, ys, t_in)
+            d, c, t_out = kernels.run(_blend, min(ids.shape), prm, xs[r0:r1], ys[r0:r1], t_in)
             d_sum, c_sum, t_in = d_sum + d, c_sum + c, t_out
-        trans[tid], acc_depth[tid], acc_color[tid] = t_in, d_sum, c_sum
+        t_ranked[r0:r1], d_ranked[r0:r1], c_ranked[r0:r1] = t_in, d_sum, c_sum
         r0 = r1
+    trans[tile_order], acc_depth[tile_order], acc_color[tile_order] = t_ranked, d_ranked, c_ranked
 
 
 def _blend(prm: Tensor, xs: Tensor, ys: Tensor, t_in: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -266,6 +289,7 @@ def _blend(prm: Tensor, xs: Tensor, ys: Tensor, t_in: Tensor) -> tuple[Tensor, T
     C = torch.cumprod(1.0 - alpha, dim=1)  # [n, K, P] transmittance after each slot
     w = torch.cat([1.0 - C[:, :1], C[:, :-1] - C[:, 1:]], 1)  # blending weight = transmittance before - after
     den = ((f[7] * xs + f[9]) + f[8] * ys).clamp(f[11], f[12]).reshape(n, K, -1)
-    depth = torch.bmm((w / den).transpose(1, 2), prm[10, :, :, None])[..., 0]  # [n, P]: sum_k w p3 / den
-    color = torch.bmm(w.transpose(1, 2), prm[13:16].permute(1, 2, 0))  # [n, P, 3]
+    # Sums over the slots, not bmm: compiled, they fuse with the weights (0.72x the blend's time, 2026-12-22)
+    depth = (w * (prm[10, :, :, None] / den)).sum(1)  # [n, P]: sum_k w p3 / den
+    color = torch.stack([(w * prm[13 + i, :, :, None]).sum(1) for i in range(3)], -1)  # [n, P, 3]
     return t_in * depth, t_in[..., None] * color, t_in * C[:, -1]

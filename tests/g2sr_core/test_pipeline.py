@@ -320,6 +320,7 @@ def test_warm_up_runs_every_kernel_and_is_skipped_when_nothing_compiles(reconstr
         "g2sr_core.lm_kernels.normal_equations",
         "g2sr_core.lm_kernels.lm_iteration",
         "g2sr_core.triangulate.finish_problem",
+        "g2sr_core.render._footprints",
         "g2sr_core.render._blend",
     }
 

@@ -180,18 +180,25 @@ def test_chunking_does_not_change_the_result():
     assert torch.allclose(other_tile.opacity, ref.opacity, atol=1e-5)
 
 
-def test_compiled_blend_matches_eager(kernel_store):
-    """The renderer's blend runs compiled in the product (the suite runs it eagerly elsewhere)."""
+def test_compiled_kernels_match_eager(kernel_store):
+    """The renderer's footprints and blend run compiled in the product (the suite runs them eagerly elsewhere)."""
     import g2sr_core.compiled as CK
 
     cam = _camera()
-    surfels, *_ = _plane_grid("cpu")
+    grid, *_ = _plane_grid("cpu")
+    # and surfels the footprint kernel must cull: behind the camera, off the image, NaN, transparent
+    culled = Surfels.cat([_disc([0.0, 0.0, -1.0], torch.eye(3), 0.3, [1.0, 0.0, 0.0], 0.9),
+                          _disc([9.0, 0.0, 1.0], torch.eye(3), 0.1, [1.0, 0.0, 0.0], 0.9),
+                          _disc([float("nan"), 0.0, 2.0], torch.eye(3), 0.1, [1.0, 0.0, 0.0], 0.9),
+                          _disc([0.0, 0.0, 1.0], torch.eye(3), 0.1, [1.0, 0.0, 0.0], 0.0)])
+    surfels = Surfels.cat([culled, grid])
     eager = render_surfels(cam, surfels, RenderConfig(compile_kernels=False))
+    torch.testing.assert_close(eager.opacity, render_surfels(cam, grid, RenderConfig(compile_kernels=False)).opacity)
     # small chunks: many batches of different tile and slot counts through one compiled program
     for cfg in (RenderConfig(), RenderConfig(chunk_pairs=64 * 40, group_pairs=500)):
         compiled = render_surfels(cam, surfels, cfg)
         assert CK.Kernels.failed() == {}, CK.Kernels.failed()
-        assert "g2sr_core.render._blend" in CK.Kernels._compiled
+        assert {"g2sr_core.render._blend", "g2sr_core.render._footprints"} <= set(CK.Kernels._compiled)
         torch.testing.assert_close(compiled.opacity, eager.opacity, atol=1e-5, rtol=0)
         torch.testing.assert_close(compiled.color, eager.color, atol=1e-5, rtol=0)
         assert torch.equal(torch.isfinite(compiled.depth), torch.isfinite(eager.depth))
