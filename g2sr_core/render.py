@@ -92,18 +92,30 @@ def render_surfels(cam: Camera, surfels: Surfels, config: RenderConfig = RenderC
 
     proj = _project(cam, surfels, config, dtype)
     if proj is None:
-        trans = torch.ones(H * W, dtype=dtype, device=device)
-        acc_depth, acc_color = torch.zeros_like(trans), torch.zeros(H * W, 3, dtype=dtype, device=device)
-    else:
-        trans, acc_depth, acc_color = _composite(proj, W, H, config)
+        return RenderOutput(torch.full((H, W), float("nan"), dtype=dtype, device=device),
+                            torch.zeros(H, W, 3, dtype=dtype, device=device), torch.zeros(H, W, dtype=dtype, device=device))
+    trans, acc_depth, acc_color = _composite(proj, W, H, config)  # per tile [T, P], [T, P], [T, P, 3]
+    depth, color, opacity = Kernels(config.compile_kernels).run(_finish, trans.shape[0], trans, acc_depth, acc_color,
+                                                                config.min_opacity)
+    ts, ntx = config.tile, -(-W // config.tile)
 
-    opacity = (1.0 - trans).clamp(0.0, 1.0)  # [H*W]
+    def to_image(x: Tensor) -> Tensor:  # [T, ts*ts, ...] -> [H, W, ...]; tiles may overhang right and bottom
+        x = x.reshape(-1, ntx, ts, ts, *x.shape[2:]).transpose(1, 2).reshape(-1, ntx * ts, *x.shape[2:])
+        return x[:H, :W].contiguous()
+
+    return RenderOutput(to_image(depth), to_image(color), to_image(opacity))
+
+
+def _finish(trans: Tensor, acc_depth: Tensor, acc_color: Tensor, min_opacity: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Transmittance [T, P], depth and colour sums [T, P], [T, P, 3] -> depth (NaN below min_opacity),
+    colour normalised by opacity, opacity; one kernel."""
+    opacity = (1.0 - trans).clamp(0.0, 1.0)
     has = opacity > 0
     denom = torch.where(has, opacity, torch.ones_like(opacity))
-    color = torch.where(has[:, None], acc_color / denom[:, None], torch.zeros_like(acc_color)).clamp(0.0, 1.0)
-    shown = has & (opacity >= config.min_opacity)
+    color = torch.where(has[..., None], acc_color / denom[..., None], torch.zeros_like(acc_color)).clamp(0.0, 1.0)
+    shown = has & (opacity >= min_opacity)
     depth = torch.where(shown, acc_depth / denom, torch.full_like(acc_depth, float("nan")))
-    return RenderOutput(depth.reshape(H, W), color.reshape(H, W, 3), opacity.reshape(H, W))
+    return depth, color, opacity
 
 
 def _project(cam: Camera, surfels: Surfels, config: RenderConfig, dtype: torch.dtype) -> _Projected | None:
@@ -182,7 +194,8 @@ def _footprints(means: Tensor, quats: Tensor, scales: Tensor, colors: Tensor, op
 
 
 def _composite(proj: _Projected, W: int, H: int, config: RenderConfig) -> tuple[Tensor, Tensor, Tensor]:
-    """Blend all surfels tile by tile -> transmittance [H*W], depth and colour sums [H*W], [H*W, 3]."""
+    """Blend all surfels tile by tile -> per tile (row-major tiles of config.tile² pixels, row-major):
+    transmittance [T, P], depth and colour sums [T, P], [T, P, 3]."""
     device, dtype = proj.params.device, proj.params.dtype
     ts = config.tile
     ntx = -(-W // ts)
@@ -203,12 +216,7 @@ def _composite(proj: _Projected, W: int, H: int, config: RenderConfig) -> tuple[
     for s0, s1 in zip(bounds[:-1], bounds[1:]):
         if s1 > s0:
             _composite_group(proj, s0, s1, (tx0, ty0, tw, counts), ntx, config, acc)
-
-    def to_image(x: Tensor) -> Tensor:  # [T, ts*ts, ...] -> [H*W, ...]; tiles may overhang right and bottom
-        x = x.reshape(-1, ntx, ts, ts, *x.shape[2:]).transpose(1, 2).reshape(-1, ntx * ts, *x.shape[2:])
-        return x[:H, :W].reshape(H * W, *x.shape[2:])
-
-    return tuple(to_image(x) for x in acc)
+    return acc
 
 
 def _composite_group(

@@ -322,6 +322,7 @@ def test_warm_up_runs_every_kernel_and_is_skipped_when_nothing_compiles(reconstr
         "g2sr_core.triangulate.finish_problem",
         "g2sr_core.render._footprints",
         "g2sr_core.render._blend",
+        "g2sr_core.render._finish",
     }
 
 

@@ -198,7 +198,7 @@ def test_compiled_kernels_match_eager(kernel_store):
     for cfg in (RenderConfig(), RenderConfig(chunk_pairs=64 * 40, group_pairs=500)):
         compiled = render_surfels(cam, surfels, cfg)
         assert CK.Kernels.failed() == {}, CK.Kernels.failed()
-        assert {"g2sr_core.render._blend", "g2sr_core.render._footprints"} <= set(CK.Kernels._compiled)
+        assert {"g2sr_core.render._footprints", "g2sr_core.render._blend", "g2sr_core.render._finish"} <= set(CK.Kernels._compiled)
         torch.testing.assert_close(compiled.opacity, eager.opacity, atol=1e-5, rtol=0)
         torch.testing.assert_close(compiled.color, eager.color, atol=1e-5, rtol=0)
         assert torch.equal(torch.isfinite(compiled.depth), torch.isfinite(eager.depth))

@@ -15,7 +15,7 @@ KERNELS = {
     "g2sr_core.detect._encode_images", "g2sr_core.detect._decode_tokens", "g2sr_core.detect.decode_block_splats",
     "g2sr_core.triangulate.setup_problem", "g2sr_core.lm_kernels.normal_equations",
     "g2sr_core.lm_kernels.lm_iteration", "g2sr_core.triangulate.finish_problem", "g2sr_core.render._footprints",
-    "g2sr_core.render._blend",
+    "g2sr_core.render._blend", "g2sr_core.render._finish",
 }
 
 
