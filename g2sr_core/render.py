@@ -10,7 +10,8 @@ the depth-ordered list of surfels whose pixel box touches it, and tiles with sim
 blended together as dense [tiles, slots, tile pixels] tensors (cumulative product of 1 - α over the
 slots), in chunks of bounded size, by one compiled kernel per chunk (``_blend``, g2sr_core.compiled).
 Transmittance carries across slot chunks, so the result is exact. The per-surfel quantities the blend
-reads come from one compiled kernel too (``_footprints``).
+reads come from one compiled kernel too (``_footprints``), and the output from the per-tile sums from a
+third (``_finish``).
 """
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ class RenderConfig:
     chunk_pairs: int = 524_288
     chunk_pairs_cuda: int = 4_194_304  # the same on CUDA, where fewer, larger kernels win
     group_pairs: int = 2_000_000  # (surfel, tile) pairs per depth-ordered surfel group: bounds memory
-    compile_kernels: bool = True  # the per-batch blend through torch.compile (g2sr_core.compiled)
+    compile_kernels: bool = True  # footprints, per-batch blend and output through torch.compile (g2sr_core.compiled)
 
     def validate(self) -> None:
         # written as "not (x > 0)" so that NaN fails too: a NaN cutoff or opacity rendered a blank image
@@ -129,7 +130,7 @@ def _project(cam: Camera, surfels: Surfels, config: RenderConfig, dtype: torch.d
     fields, box, sort_key, keep = Kernels(config.compile_kernels).run(
         _footprints, len(surfels), means, surfels.quats.to(dtype), surfels.scales.to(dtype), colors, opac,
         cam.T_cam_world, cam.K, bounds, config.blur_px2, config.sigma_cutoff, config.near, config.max_alpha,
-        config.min_alpha)
+        math.log(config.min_alpha))
     kept = int(keep.sum())
     if kept == 0:
         return None
@@ -140,7 +141,7 @@ def _project(cam: Camera, surfels: Surfels, config: RenderConfig, dtype: torch.d
 
 
 def _footprints(means: Tensor, quats: Tensor, scales: Tensor, colors: Tensor, opac: Tensor, Tcw: Tensor, K: Tensor,
-                bounds: Tensor, blur_px2: float, sigma_cutoff: float, near: float, max_alpha: float, min_alpha: float):
+                bounds: Tensor, blur_px2: float, sigma_cutoff: float, near: float, max_alpha: float, log_min_alpha: float):
     """Every surfel's footprint, plane and colour at one camera; one kernel.
 
     means [N, 3], quats [N, 4], scales [N, 2], colors [N, 3], opac [N]; camera Tcw [4, 4] (world to
@@ -180,7 +181,7 @@ def _footprints(means: Tensor, quats: Tensor, scales: Tensor, colors: Tensor, op
     log_o = torch.log(opac.clamp(max=max_alpha))  # caps alpha = o exp(-q/2) at max_alpha
     # alpha = exp(Q), Q = log o - q/2 with q = (c du² - 2 b du dv + a dv²) / det; the pair counts when
     # q <= r² and alpha >= min_alpha, i.e. Q >= thr.
-    thr = torch.clamp_min(log_o - 0.5 * r * r, math.log(min_alpha))
+    thr = torch.clamp_min(log_o - 0.5 * r * r, log_min_alpha)
     fields = torch.stack(
         [
             mu2[:, 0], mu2[:, 1], -0.5 * c / det, b / det, -0.5 * a / det, log_o, thr,  # 0-6 footprint
@@ -252,8 +253,6 @@ def _composite_group(
 
     kernels = Kernels(config.compile_kernels)
     off = torch.arange(ts, device=device, dtype=dtype)
-    xs = ((tile_order % ntx) * ts).to(dtype)[:, None, None, None] + off  # [R, 1, 1, ts] in rank order
-    ys = ((tile_order // ntx) * ts).to(dtype)[:, None, None, None] + off[:, None]  # [R, 1, ts, 1]
     # The accumulators in rank order, so that each batch of tiles is a slice: one gather and one scatter
     # per group instead of one per batch
     t_ranked, d_ranked, c_ranked = trans[tile_order], acc_depth[tile_order], acc_color[tile_order]
@@ -266,13 +265,18 @@ def _composite_group(
         q0, q1 = starts[r0], starts[r1 - 1] + lengths[r1 - 1]
         table = torch.full((r1 - r0, k), M, dtype=torch.long, device=device)  # [n, K] surfel ids, padded
         table[pair_rank[q0:q1] - r0, slot[q0:q1]] = sid[q0:q1]
-        t_in, d_sum, c_sum = t_ranked[r0:r1], d_ranked[r0:r1], c_ranked[r0:r1]
+        tid = tile_order[r0:r1]  # [n]
+        xs = ((tid % ntx) * ts).to(dtype)[:, None, None, None] + off  # [n, 1, 1, ts]
+        ys = ((tid // ntx) * ts).to(dtype)[:, None, None, None] + off[:, None]  # [n, 1, ts, 1]
+        # the kernel's inputs are fresh tensors: a slice's storage offset is part of the compiled program's
+        # guards (0 is specialised), and each new kind of offset would compile another program
+        t_in, d_sum, c_sum = t_ranked[r0:r1].clone(), d_ranked[r0:r1], c_ranked[r0:r1]
         for k0 in range(0, k, k_step):
             ids = table[:, k0 : k0 + k_step]
             prm = proj.params.index_select(1, ids.reshape(-1)).view(-1, *ids.shape)  # [16, n, K]
             # batch size min(tiles, slots): a batch of one tile or one slot runs eagerly (a size of 1
             # would specialise the compiled program)
-            d, c, t_out = kernels.run(_blend, min(ids.shape), prm, xs[r0:r1], ys[r0:r1], t_in)
+            d, c, t_out = kernels.run(_blend, min(ids.shape), prm, xs, ys, t_in)
             d_sum, c_sum, t_in = d_sum + d, c_sum + c, t_out
         t_ranked[r0:r1], d_ranked[r0:r1], c_ranked[r0:r1] = t_in, d_sum, c_sum
         r0 = r1

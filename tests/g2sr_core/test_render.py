@@ -180,30 +180,50 @@ def test_chunking_does_not_change_the_result():
     assert torch.allclose(other_tile.opacity, ref.opacity, atol=1e-5)
 
 
-def test_compiled_kernels_match_eager(kernel_store):
-    """The renderer's footprints and blend run compiled in the product (the suite runs them eagerly elsewhere)."""
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_kernels_match_eager(kernel_store, dtype, monkeypatch):
+    """The renderer's footprints, blend and output run compiled in the product (the suite runs them eagerly elsewhere)."""
     import g2sr_core.compiled as CK
 
-    cam = _camera()
+    # A view's storage offset is part of a compiled program's guards (0 is specialised): the kernels get
+    # fresh tensors, or real windows would compile programs the warm-up did not
+    offsets = set()
+    run = CK.Kernels.run
+
+    def recording_run(self, fn, n, *args):
+        offsets.update(a.storage_offset() for a in args if isinstance(a, torch.Tensor))
+        return run(self, fn, n, *args)
+
+    monkeypatch.setattr(CK.Kernels, "run", recording_run)
+
+    cam = _camera().to(dtype=dtype)
     grid, *_ = _plane_grid("cpu")
     # and surfels the footprint kernel must cull: behind the camera, off the image, NaN, transparent
     culled = Surfels.cat([_disc([0.0, 0.0, -1.0], torch.eye(3), 0.3, [1.0, 0.0, 0.0], 0.9),
                           _disc([9.0, 0.0, 1.0], torch.eye(3), 0.1, [1.0, 0.0, 0.0], 0.9),
                           _disc([float("nan"), 0.0, 2.0], torch.eye(3), 0.1, [1.0, 0.0, 0.0], 0.9),
                           _disc([0.0, 0.0, 1.0], torch.eye(3), 0.1, [1.0, 0.0, 0.0], 0.0)])
-    surfels = Surfels.cat([culled, grid])
-    eager = render_surfels(cam, surfels, RenderConfig(compile_kernels=False))
-    torch.testing.assert_close(eager.opacity, render_surfels(cam, grid, RenderConfig(compile_kernels=False)).opacity)
-    # small chunks: many batches of different tile and slot counts through one compiled program
-    for cfg in (RenderConfig(), RenderConfig(chunk_pairs=64 * 40, group_pairs=500)):
+    surfels, grid = Surfels.cat([culled, grid]).to(dtype=dtype), grid.to(dtype=dtype)
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    programs = {}
+    # small chunks: many batches of different tile and slot counts (slices of the accumulators); tiles of
+    # 7 px do not divide the 320x240 image
+    for cfg in (RenderConfig(), RenderConfig(chunk_pairs=64 * 40, group_pairs=500), RenderConfig(tile=7)):
+        eager = render_surfels(cam, surfels, RenderConfig(tile=cfg.tile, compile_kernels=False))
         compiled = render_surfels(cam, surfels, cfg)
         assert CK.Kernels.failed() == {}, CK.Kernels.failed()
-        assert {"g2sr_core.render._footprints", "g2sr_core.render._blend", "g2sr_core.render._finish"} <= set(CK.Kernels._compiled)
-        torch.testing.assert_close(compiled.opacity, eager.opacity, atol=1e-5, rtol=0)
-        torch.testing.assert_close(compiled.color, eager.color, atol=1e-5, rtol=0)
+        for name in ("_footprints", "_blend", "_finish"):
+            kernel = CK.Kernels._compiled[f"g2sr_core.render.{name}"]
+            programs.setdefault(name, len(kernel.programs))
+            assert len(kernel.programs) == programs[name], f"{name} compiled again for {cfg}"
+        assert compiled.depth.dtype == dtype
+        torch.testing.assert_close(compiled.opacity, eager.opacity, atol=tol, rtol=0)
+        torch.testing.assert_close(compiled.color, eager.color, atol=tol, rtol=0)
         assert torch.equal(torch.isfinite(compiled.depth), torch.isfinite(eager.depth))
         both = torch.isfinite(eager.depth)
-        torch.testing.assert_close(compiled.depth[both], eager.depth[both], rtol=1e-5, atol=0)
+        torch.testing.assert_close(compiled.depth[both], eager.depth[both], rtol=tol, atol=0)
+    torch.testing.assert_close(eager.opacity, render_surfels(cam, grid, RenderConfig(tile=7, compile_kernels=False)).opacity)
+    assert offsets == {0}
 
 
 def test_float64_input_keeps_dtype():
