@@ -95,16 +95,7 @@ def render_surfels(cam: Camera, surfels: Surfels, config: RenderConfig = RenderC
     if proj is None:
         return RenderOutput(torch.full((H, W), float("nan"), dtype=dtype, device=device),
                             torch.zeros(H, W, 3, dtype=dtype, device=device), torch.zeros(H, W, dtype=dtype, device=device))
-    trans, acc_depth, acc_color = _composite(proj, W, H, config)  # per tile [T, P], [T, P], [T, P, 3]
-    depth, color, opacity = Kernels(config.compile_kernels).run(_finish, trans.shape[0], trans, acc_depth, acc_color,
-                                                                config.min_opacity)
-    ts, ntx = config.tile, -(-W // config.tile)
-
-    def to_image(x: Tensor) -> Tensor:  # [T, ts*ts, ...] -> [H, W, ...]; tiles may overhang right and bottom
-        x = x.reshape(-1, ntx, ts, ts, *x.shape[2:]).transpose(1, 2).reshape(-1, ntx * ts, *x.shape[2:])
-        return x[:H, :W].contiguous()
-
-    return RenderOutput(to_image(depth), to_image(color), to_image(opacity))
+    return RenderOutput(*_composite(proj, W, H, config))
 
 
 def _finish(trans: Tensor, acc_depth: Tensor, acc_color: Tensor, min_opacity: float) -> tuple[Tensor, Tensor, Tensor]:
@@ -195,8 +186,7 @@ def _footprints(means: Tensor, quats: Tensor, scales: Tensor, colors: Tensor, op
 
 
 def _composite(proj: _Projected, W: int, H: int, config: RenderConfig) -> tuple[Tensor, Tensor, Tensor]:
-    """Blend all surfels tile by tile -> per tile (row-major tiles of config.tile² pixels, row-major):
-    transmittance [T, P], depth and colour sums [T, P], [T, P, 3]."""
+    """Blend all surfels tile by tile -> depth [H, W], colour [H, W, 3], opacity [H, W] (as RenderOutput)."""
     device, dtype = proj.params.device, proj.params.dtype
     ts = config.tile
     ntx = -(-W // ts)
@@ -217,7 +207,13 @@ def _composite(proj: _Projected, W: int, H: int, config: RenderConfig) -> tuple[
     for s0, s1 in zip(bounds[:-1], bounds[1:]):
         if s1 > s0:
             _composite_group(proj, s0, s1, (tx0, ty0, tw, counts), ntx, config, acc)
-    return acc
+    outputs = Kernels(config.compile_kernels).run(_finish, n_tiles, *acc, config.min_opacity)  # on the tiles, then rows
+
+    def to_image(x: Tensor) -> Tensor:  # [T, ts*ts, ...] -> [H, W, ...]; tiles may overhang right and bottom
+        x = x.reshape(-1, ntx, ts, ts, *x.shape[2:]).transpose(1, 2).reshape(-1, ntx * ts, *x.shape[2:])
+        return x[:H, :W].contiguous()
+
+    return tuple(to_image(x) for x in outputs)
 
 
 def _composite_group(
@@ -253,9 +249,6 @@ def _composite_group(
 
     kernels = Kernels(config.compile_kernels)
     off = torch.arange(ts, device=device, dtype=dtype)
-    # The accumulators in rank order, so that each batch of tiles is a slice: one gather and one scatter
-    # per group instead of one per batch
-    t_ranked, d_ranked, c_ranked = trans[tile_order], acc_depth[tile_order], acc_color[tile_order]
     chunk = config.chunk_pairs_cuda if device.type == "cuda" else config.chunk_pairs
     k_step = max(1, chunk // n_px)
     r0 = 0
@@ -268,9 +261,7 @@ def _composite_group(
         tid = tile_order[r0:r1]  # [n]
         xs = ((tid % ntx) * ts).to(dtype)[:, None, None, None] + off  # [n, 1, 1, ts]
         ys = ((tid // ntx) * ts).to(dtype)[:, None, None, None] + off[:, None]  # [n, 1, ts, 1]
-        # the kernel's inputs are fresh tensors: a slice's storage offset is part of the compiled program's
-        # guards (0 is specialised), and each new kind of offset would compile another program
-        t_in, d_sum, c_sum = t_ranked[r0:r1].clone(), d_ranked[r0:r1], c_ranked[r0:r1]
+        t_in, d_sum, c_sum = trans[tid], acc_depth[tid], acc_color[tid]
         for k0 in range(0, k, k_step):
             ids = table[:, k0 : k0 + k_step]
             prm = proj.params.index_select(1, ids.reshape(-1)).view(-1, *ids.shape)  # [16, n, K]
@@ -278,9 +269,8 @@ def _composite_group(
             # would specialise the compiled program)
             d, c, t_out = kernels.run(_blend, min(ids.shape), prm, xs, ys, t_in)
             d_sum, c_sum, t_in = d_sum + d, c_sum + c, t_out
-        t_ranked[r0:r1], d_ranked[r0:r1], c_ranked[r0:r1] = t_in, d_sum, c_sum
+        trans[tid], acc_depth[tid], acc_color[tid] = t_in, d_sum, c_sum
         r0 = r1
-    trans[tile_order], acc_depth[tile_order], acc_color[tile_order] = t_ranked, d_ranked, c_ranked
 
 
 def _blend(prm: Tensor, xs: Tensor, ys: Tensor, t_in: Tensor) -> tuple[Tensor, Tensor, Tensor]:
